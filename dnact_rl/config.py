@@ -1,0 +1,507 @@
+"""Configuration: one dataclass per component, composed by :class:`DNActConfig`.
+
+Every dataclass validates itself in ``__post_init__``; errors name the field and the bad
+value (``ConfigError: train.batch_size must be > 0, got -1``). Configs round-trip through
+JSON (:meth:`DNActConfig.to_json` / :meth:`DNActConfig.from_json`) and hash stably
+(:meth:`DNActConfig.section_hash`), which is what the flows use to cache stages.
+
+Two presets (:func:`make_config`):
+
+* ``paper`` — the paper's sizes: 100³ voxels × 10 channels, 3D UNet to 64 channels, 4096
+  points, 32-d point features, 64-d language, 32-d proprio, 1024-d fused feature, 512-d
+  distilled feature, 72 rotation bins, 100 DDPM steps, batch 32, Adam 5e-4 / wd 1e-6,
+  50K iterations, loss weights 300/1/1/1/5, feature weight 0.01, 512 rays.
+* ``tiny`` — the same architecture scaled down so the whole pipeline runs on 2 CPU cores
+  in minutes.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, get_type_hints
+
+PRESETS = ("tiny", "paper", "smoke")
+FEATURE_EXTRACTORS = ("efficientnet", "stable-diffusion", "clip", "dinov2")
+LANGUAGE_ENCODERS = ("minilm", "clip")
+
+
+class ConfigError(ValueError):
+    """A configuration value is invalid; the message names the field and the value."""
+
+
+def _check(cond: bool, name: str, msg: str, value: Any) -> None:
+    if not cond:
+        raise ConfigError(f"{name} {msg}, got {value!r}")
+
+
+def _positive(obj: Any, *fields: str) -> None:
+    for f in fields:
+        v = getattr(obj, f)
+        _check(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0, f"{obj._section}.{f}", "must be > 0", v)
+
+
+def _non_negative(obj: Any, *fields: str) -> None:
+    for f in fields:
+        v = getattr(obj, f)
+        _check(isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0, f"{obj._section}.{f}", "must be >= 0", v)
+
+
+class _Section:
+    """Mixin: JSON-friendly dict conversion for one config section."""
+
+    _section = "config"
+
+    def to_dict(self) -> dict[str, Any]:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]):
+        hints = get_type_hints(cls)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ConfigError(f"{cls._section}: unknown field(s) {sorted(unknown)}; known: {sorted(known)}")
+        kwargs = {}
+        for k, v in data.items():
+            t = hints[k]
+            if isinstance(t, type) and issubclass(t, _Section):
+                kwargs[k] = t.from_dict(v)
+            elif isinstance(v, list):
+                kwargs[k] = _to_tuple(v)
+            else:
+                kwargs[k] = v
+        return cls(**kwargs)
+
+    def hash(self) -> str:
+        """Stable 16-hex-digit hash of this section's values."""
+        blob = json.dumps(self.to_dict(), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def _to_tuple(v: Any) -> Any:
+    if isinstance(v, list):
+        return tuple(_to_tuple(x) for x in v)
+    return v
+
+
+# ----------------------------------------------------------------------------- components
+@dataclass
+class EnvConfig(_Section):
+    """Simulation, cameras and keyframe execution."""
+
+    _section = "env"
+    # cameras
+    camera_names: tuple[str, ...] = ("front", "left_shoulder", "right_shoulder", "wrist")
+    image_size: int = 128
+    # workspace bounds (world frame, metres): ((x_min, y_min, z_min), (x_max, y_max, z_max))
+    bounds: tuple[tuple[float, float, float], tuple[float, float, float]] = ((-0.45, -0.5, -0.05), (0.55, 0.5, 0.95))
+    # keyframe execution
+    max_keyframes: int = 20  # step budget per episode (keyframe actions)
+    planner_time_limit: float = 1.0  # seconds per RRT-Connect query
+    max_control_steps_per_keyframe: int = 400
+    sim_backend: str = "cpu"
+
+    def __post_init__(self) -> None:
+        _check(len(self.camera_names) > 0, "env.camera_names", "must name at least one camera", self.camera_names)
+        _positive(self, "image_size", "max_keyframes", "planner_time_limit", "max_control_steps_per_keyframe")
+        lo, hi = self.bounds
+        _check(len(lo) == 3 and len(hi) == 3 and all(a < b for a, b in zip(lo, hi)), "env.bounds", "must be ((x0,y0,z0),(x1,y1,z1)) with lower < upper", self.bounds)
+        _check(self.sim_backend in ("cpu", "gpu"), "env.sim_backend", "must be 'cpu' or 'gpu'", self.sim_backend)
+
+
+@dataclass
+class DemoConfig(_Section):
+    """Expert demonstrations and keyframe extraction."""
+
+    _section = "demos"
+    tasks: tuple[str, ...] = ()  # empty = every task of the suite
+    demos_per_task: int = 50
+    seed_offset: int = 0  # demo seeds are seed_offset + i; evaluation seeds start at 10_000
+    velocity_threshold: float = 0.1  # |qvel| below this counts as stopped (rad/s)
+    stopped_buffer: int = 4  # frames after a stop before another stop can count (PerAct)
+    action_seq_len: int = 8  # T: horizon of the diffusion target (next T keyframe actions, padded)
+    max_attempts_factor: int = 3  # give up after demos_per_task * factor failed attempts
+
+    def __post_init__(self) -> None:
+        _positive(self, "demos_per_task", "velocity_threshold", "action_seq_len", "max_attempts_factor")
+        _non_negative(self, "seed_offset", "stopped_buffer")
+
+
+@dataclass
+class FeatureConfig(_Section):
+    """2D foundation-model features distilled by neural rendering, and the language encoder."""
+
+    _section = "features"
+    extractor: str = "efficientnet"
+    model_path: str | None = None  # local directory or hub id; None = the extractor's default
+    feature_dim: int = 512
+    language_encoder: str = "minilm"
+    language_model_path: str | None = None
+    language_dim: int = 384
+    batch_size: int = 16
+
+    def __post_init__(self) -> None:
+        _check(self.extractor in FEATURE_EXTRACTORS, "features.extractor", f"must be one of {FEATURE_EXTRACTORS}", self.extractor)
+        _check(self.language_encoder in LANGUAGE_ENCODERS, "features.language_encoder", f"must be one of {LANGUAGE_ENCODERS}", self.language_encoder)
+        _positive(self, "feature_dim", "language_dim", "batch_size")
+
+
+@dataclass
+class VoxelConfig(_Section):
+    """Point cloud → voxel grid (bounds are ``env.bounds``)."""
+
+    _section = "voxel"
+    resolution: int = 100
+    in_channels: int = 10  # mean xyz (3), mean rgb (3), occupancy (1), normalised voxel index (3)
+
+    def __post_init__(self) -> None:
+        _positive(self, "resolution")
+        _check(self.in_channels == 10, "voxel.in_channels", "must be 10 (xyz, rgb, occupancy, voxel index)", self.in_channels)
+
+
+@dataclass
+class EncoderConfig(_Section):
+    """The Appendix's 3D UNet voxel encoder."""
+
+    _section = "encoder"
+    widths: tuple[int, ...] = (8, 16, 32, 64, 128, 256)
+    out_channels: int = 64
+    negative_slope: float = 0.01
+
+    def __post_init__(self) -> None:
+        _check(len(self.widths) == 6 and all(isinstance(w, int) and w > 0 for w in self.widths), "encoder.widths", "must be 6 positive ints", self.widths)
+        _positive(self, "out_channels")
+
+
+@dataclass
+class RenderConfig(_Section):
+    """Neural feature field and volume rendering used for pretraining."""
+
+    _section = "render"
+    hidden_dim: int = 256
+    num_layers: int = 4
+    pos_freqs: int = 6
+    dir_freqs: int = 4
+    ray_batch: int = 512
+    num_samples: int = 64  # stratified coarse samples per ray
+    num_importance: int = 32  # importance (fine) samples per ray; 0 disables
+    near: float = 0.05
+    far: float = 2.0
+    feature_weight: float = 0.01  # lambda_feat
+    extra_views: int = 0  # extra rendered supervision views per keyframe (GNFactor used 21)
+
+    def __post_init__(self) -> None:
+        _positive(self, "hidden_dim", "num_layers", "ray_batch", "num_samples", "near", "far")
+        _non_negative(self, "pos_freqs", "dir_freqs", "num_importance", "feature_weight", "extra_views")
+        _check(self.far > self.near, "render.far", f"must be > render.near={self.near}", self.far)
+
+
+@dataclass
+class PretrainConfig(_Section):
+    """3D encoder pretraining by neural rendering."""
+
+    _section = "pretrain"
+    tasks: tuple[str, ...] = ()  # demos to pretrain on; empty = the training tasks (task-agnostic ablation: others)
+    iterations: int = 20000
+    lr: float = 5e-4
+    log_every: int = 100
+    eval_every: int = 1000
+    checkpoint_every: int = 5000
+    holdout_fraction: float = 0.1
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        _positive(self, "iterations", "lr", "log_every", "eval_every", "checkpoint_every")
+        _check(0 <= self.holdout_fraction < 1, "pretrain.holdout_fraction", "must be in [0, 1)", self.holdout_fraction)
+
+
+@dataclass
+class PointNeXtConfig(_Section):
+    """PointNeXt point encoder trained from scratch (v_p)."""
+
+    _section = "pointnext"
+    num_points: int = 4096
+    width: int = 32  # D_p, output per-point feature size
+    num_stages: int = 2
+    stride: int = 4
+    radius: float = 0.05
+    num_neighbors: int = 16
+    blocks_per_stage: int = 1
+
+    def __post_init__(self) -> None:
+        _positive(self, "num_points", "width", "num_stages", "stride", "radius", "num_neighbors", "blocks_per_stage")
+
+
+@dataclass
+class FusionConfig(_Section):
+    """Fusion decoder of set-abstraction layers → v_f."""
+
+    _section = "fusion"
+    language_dim: int = 64
+    proprio_dim: int = 32
+    fused_dim: int = 1024
+    sa_points: tuple[int, ...] = (512, 128)  # centroids of each set-abstraction layer
+    sa_widths: tuple[int, ...] = (256, 512)
+    sa_radius: tuple[float, ...] = (0.1, 0.2)
+    num_neighbors: int = 32
+
+    def __post_init__(self) -> None:
+        _positive(self, "language_dim", "proprio_dim", "fused_dim", "num_neighbors")
+        _check(len(self.sa_points) == len(self.sa_widths) == len(self.sa_radius) and len(self.sa_points) > 0,
+               "fusion.sa_points", "must have the same non-zero length as sa_widths and sa_radius", self.sa_points)
+
+
+@dataclass
+class DiffusionConfig(_Section):
+    """FiLM-conditioned 1-D UNet noise predictor and DDPM schedule."""
+
+    _section = "diffusion"
+    num_train_timesteps: int = 100
+    num_inference_steps: int = 100
+    beta_schedule: str = "squaredcos_cap_v2"
+    down_dims: tuple[int, ...] = (256, 512, 1024)
+    kernel_size: int = 5
+    n_groups: int = 8
+    step_embed_dim: int = 128
+
+    def __post_init__(self) -> None:
+        _positive(self, "num_train_timesteps", "num_inference_steps", "kernel_size", "n_groups", "step_embed_dim")
+        _check(self.num_inference_steps <= self.num_train_timesteps, "diffusion.num_inference_steps",
+               f"must be <= num_train_timesteps={self.num_train_timesteps}", self.num_inference_steps)
+        _check(len(self.down_dims) > 0 and all(d % self.n_groups == 0 for d in self.down_dims), "diffusion.down_dims",
+               f"must be non-empty and divisible by n_groups={self.n_groups}", self.down_dims)
+
+
+@dataclass
+class PolicyConfig(_Section):
+    """Q-heads: translation MLP and the shared rotation/open/collision MLP."""
+
+    _section = "policy"
+    hidden_dim: int = 512
+    rotation_bins: int = 72  # 360 / 5
+
+    def __post_init__(self) -> None:
+        _positive(self, "hidden_dim", "rotation_bins")
+        _check(360 % self.rotation_bins == 0, "policy.rotation_bins", "must divide 360", self.rotation_bins)
+
+
+@dataclass
+class LossConfig(_Section):
+    """Loss weights (paper Table: 300 / 1 / 1 / 1 / 5)."""
+
+    _section = "loss"
+    trans: float = 300.0
+    rot: float = 1.0
+    open: float = 1.0
+    collision: float = 1.0
+    diffusion: float = 5.0
+
+    def __post_init__(self) -> None:
+        _non_negative(self, "trans", "rot", "open", "collision", "diffusion")
+
+
+@dataclass
+class VariantConfig(_Section):
+    """The paper's ablations as flags."""
+
+    _section = "variant"
+    use_pretrained_encoder: bool = True  # False = learning from scratch (LfS): PointNeXt only
+    use_diffusion: bool = True  # False = w/o diffusion objective
+    actions_from_diffusion: bool = False  # act with DDPM samples instead of the policy MLP
+
+    def __post_init__(self) -> None:
+        for f in ("use_pretrained_encoder", "use_diffusion", "actions_from_diffusion"):
+            _check(isinstance(getattr(self, f), bool), f"variant.{f}", "must be a bool", getattr(self, f))
+        _check(not (self.actions_from_diffusion and not self.use_diffusion), "variant.actions_from_diffusion",
+               "requires variant.use_diffusion=True", self.actions_from_diffusion)
+
+
+@dataclass
+class TrainConfig(_Section):
+    """Policy training."""
+
+    _section = "train"
+    batch_size: int = 32
+    lr: float = 5e-4
+    weight_decay: float = 1e-6
+    iterations: int = 50000
+    checkpoint_every: int = 5000
+    log_every: int = 100
+    seed: int = 0
+    augment: bool = True  # SE(3) augmentation (recomputes v_s through the encoder)
+    augment_translation: float = 0.125
+    augment_yaw_deg: float = 45.0
+    buffer_storage: str = "memmap"  # "memmap" (LazyMemmapStorage) or "memory" (LazyTensorStorage)
+
+    def __post_init__(self) -> None:
+        _positive(self, "batch_size", "lr", "iterations", "checkpoint_every", "log_every")
+        _non_negative(self, "weight_decay", "augment_translation", "augment_yaw_deg")
+        _check(self.buffer_storage in ("memmap", "memory"), "train.buffer_storage", "must be 'memmap' or 'memory'", self.buffer_storage)
+
+
+@dataclass
+class EvalConfig(_Section):
+    """Evaluation protocol (paper: 25 episodes × 3 seeds, final and best checkpoints)."""
+
+    _section = "eval"
+    episodes_per_task: int = 25
+    seeds: tuple[int, ...] = (0, 1, 2)
+    validation_episodes: int = 5
+    seed_base: int = 10_000  # evaluation env seeds = seed_base + 1000 * seed + episode (never demo seeds)
+    validation_seed_base: int = 50_000
+    generalization: bool = True
+
+    def __post_init__(self) -> None:
+        _positive(self, "episodes_per_task", "validation_episodes")
+        _check(len(self.seeds) > 0, "eval.seeds", "must list at least one seed", self.seeds)
+        _check(self.seed_base >= 10_000, "eval.seed_base", "must be >= 10000 so evaluation never reuses demo seeds", self.seed_base)
+        _check(self.validation_seed_base >= self.seed_base + 1000 * (max(self.seeds) + 1), "eval.validation_seed_base",
+               "must lie above every test seed", self.validation_seed_base)
+
+
+@dataclass
+class TrackingConfig(_Section):
+    """MLflow tracking."""
+
+    _section = "tracking"
+    tracking_uri: str | None = None  # None = sqlite:///<workdir>/mlflow.db
+    experiment: str = "dnact"
+    register_model: bool = True
+    model_name: str = "dnact-policy"
+
+
+# ----------------------------------------------------------------------------- top level
+@dataclass
+class DNActConfig(_Section):
+    """Top-level configuration composing every component."""
+
+    _section = "config"
+    preset: str = "paper"
+    env: EnvConfig = field(default_factory=EnvConfig)
+    demos: DemoConfig = field(default_factory=DemoConfig)
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    voxel: VoxelConfig = field(default_factory=VoxelConfig)
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+    pretrain: PretrainConfig = field(default_factory=PretrainConfig)
+    pointnext: PointNeXtConfig = field(default_factory=PointNeXtConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    variant: VariantConfig = field(default_factory=VariantConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+
+    def __post_init__(self) -> None:
+        _check(self.preset in PRESETS, "config.preset", f"must be one of {PRESETS}", self.preset)
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            hint = get_type_hints(type(self))[f.name]
+            if isinstance(hint, type) and issubclass(hint, _Section):
+                _check(isinstance(v, hint), f"config.{f.name}", f"must be a {hint.__name__}", type(v).__name__)
+
+    # -- serialisation
+    def to_json(self, path: str | Path | None = None) -> str:
+        text = json.dumps(self.to_dict(), indent=2, sort_keys=True)
+        if path is not None:
+            Path(path).write_text(text)
+        return text
+
+    @classmethod
+    def from_json(cls, text_or_path: str | Path) -> "DNActConfig":
+        p = Path(text_or_path) if not str(text_or_path).lstrip().startswith("{") else None
+        text = p.read_text() if p is not None else str(text_or_path)
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"config JSON {p or '<string>'} is not valid JSON: {e}") from e
+        return cls.from_dict(data)
+
+    def section_hash(self, *sections: str) -> str:
+        """Hash of the named sections (e.g. ``("demos", "env")``): the cache key of a pipeline stage."""
+        blob = json.dumps({s: getattr(self, s).to_dict() if s != "preset" else self.preset for s in sections}, sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+    def replace(self, **overrides: Any) -> "DNActConfig":
+        """Return a copy with dotted overrides applied: ``cfg.replace(**{"train.batch_size": 8})``."""
+        data = self.to_dict()
+        for key, value in overrides.items():
+            node = data
+            parts = key.split(".")
+            for p in parts[:-1]:
+                if p not in node or not isinstance(node[p], dict):
+                    raise ConfigError(f"unknown config section {p!r} in override {key!r}")
+                node = node[p]
+            if parts[-1] not in node:
+                raise ConfigError(f"unknown config field {key!r}")
+            node[parts[-1]] = list(value) if isinstance(value, tuple) else value
+        return DNActConfig.from_dict(data)
+
+
+def paper_config() -> DNActConfig:
+    """The paper's sizes (the dataclass defaults)."""
+    return DNActConfig(preset="paper")
+
+
+def tiny_config() -> DNActConfig:
+    """Same architecture, scaled so the full pipeline runs on 2 CPU cores in minutes."""
+    return DNActConfig(
+        preset="tiny",
+        env=EnvConfig(image_size=64, max_keyframes=12),
+        demos=DemoConfig(demos_per_task=10, action_seq_len=4),
+        features=FeatureConfig(feature_dim=64, batch_size=8),
+        voxel=VoxelConfig(resolution=32),
+        encoder=EncoderConfig(widths=(4, 8, 16, 32, 32, 64), out_channels=16),
+        render=RenderConfig(hidden_dim=64, num_layers=2, ray_batch=256, num_samples=24, num_importance=8, pos_freqs=4, dir_freqs=2),
+        pretrain=PretrainConfig(iterations=300, log_every=20, eval_every=100, checkpoint_every=100),
+        pointnext=PointNeXtConfig(num_points=512, width=16, num_stages=2, stride=4, radius=0.08, num_neighbors=8),
+        fusion=FusionConfig(language_dim=32, proprio_dim=16, fused_dim=128, sa_points=(64, 16), sa_widths=(64, 128), sa_radius=(0.15, 0.3), num_neighbors=8),
+        diffusion=DiffusionConfig(down_dims=(32, 64), kernel_size=3, step_embed_dim=32, num_inference_steps=100),
+        policy=PolicyConfig(hidden_dim=128),
+        train=TrainConfig(batch_size=16, iterations=1500, checkpoint_every=250, log_every=25, augment=False, buffer_storage="memory"),
+        eval=EvalConfig(episodes_per_task=5, seeds=(0, 1), validation_episodes=2),
+    )
+
+
+def smoke_config() -> DNActConfig:
+    """Smaller than tiny: for tests of the whole pipeline (seconds per stage, learns nothing)."""
+    cfg = tiny_config()
+    return cfg.replace(**{
+        "preset": "smoke",
+        "env.image_size": 32,
+        "env.camera_names": ("front", "wrist"),
+        "env.max_keyframes": 4,
+        "demos.demos_per_task": 1,
+        "voxel.resolution": 16,
+        "pretrain.iterations": 4,
+        "pretrain.log_every": 2,
+        "pretrain.eval_every": 2,
+        "pretrain.checkpoint_every": 2,
+        "render.ray_batch": 64,
+        "render.num_samples": 8,
+        "render.num_importance": 0,
+        "pointnext.num_points": 128,
+        "fusion.sa_points": (32, 8),
+        "train.iterations": 4,
+        "train.checkpoint_every": 2,
+        "train.log_every": 2,
+        "train.batch_size": 4,
+        "eval.episodes_per_task": 1,
+        "eval.seeds": (0,),
+        "eval.validation_episodes": 1,
+        "eval.generalization": False,
+    })
+
+
+def make_config(preset: str = "tiny", **overrides: Any) -> DNActConfig:
+    """Build a preset, then apply dotted overrides (``make_config("tiny", **{"train.lr": 1e-3})``)."""
+    makers = {"tiny": tiny_config, "paper": paper_config, "smoke": smoke_config}
+    if preset not in makers:
+        raise ConfigError(f"unknown preset {preset!r}; available presets: {sorted(makers)}")
+    cfg = makers[preset]()
+    return cfg.replace(**overrides) if overrides else cfg

@@ -1,0 +1,48 @@
+"""Process environment for CPU machines, set by the project (not by the user).
+
+* ``OMP_WAIT_POLICY=PASSIVE``: torch's spinning OpenMP threads made identical forward
+  passes vary from 0.5 s to 6.8 s on 2 cores; passive waiting removes that.
+* Telemetry off: ``DO_NOT_TRACK``, ``MLFLOW_DISABLE_TELEMETRY``, ``PREFECT_SERVER_ANALYTICS_ENABLED``.
+* Vulkan: on a machine without an NVIDIA driver, point the Vulkan loader at Mesa's
+  lavapipe ICD when it is installed (scripts/setup.sh installs it), so SAPIEN finds a
+  device with no variables exported by hand.
+
+Values the user already set are kept.
+"""
+from __future__ import annotations
+
+import glob
+import os
+
+DEFAULTS = {
+    "OMP_WAIT_POLICY": "PASSIVE",
+    "DO_NOT_TRACK": "true",
+    "MLFLOW_DISABLE_TELEMETRY": "true",
+    "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
+    "TOKENIZERS_PARALLELISM": "false",
+}
+
+_LVP_GLOBS = ("/usr/share/vulkan/icd.d/lvp_icd*.json", "/etc/vulkan/icd.d/lvp_icd*.json")
+_NVIDIA_GLOBS = ("/usr/share/vulkan/icd.d/nvidia_icd*.json", "/etc/vulkan/icd.d/nvidia_icd*.json",
+                 "/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd*.json")
+
+
+def vulkan_icd_files() -> list[str]:
+    """The Vulkan ICD files to use: NVIDIA's where present, else Mesa lavapipe's."""
+    nvidia = [p for g in _NVIDIA_GLOBS for p in glob.glob(g)]
+    if nvidia:
+        return nvidia
+    return [p for g in _LVP_GLOBS for p in glob.glob(g)]
+
+
+def configure_process_env(offline: bool | None = None) -> None:
+    """Set the process-wide defaults above (idempotent, never overrides user values)."""
+    for k, v in DEFAULTS.items():
+        os.environ.setdefault(k, v)
+    if offline:
+        os.environ.setdefault("HF_HUB_OFFLINE", "1")
+        os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+    if "VK_ICD_FILENAMES" not in os.environ and "VK_DRIVER_FILES" not in os.environ:
+        icds = vulkan_icd_files()
+        if icds and not any("nvidia" in p for p in icds):
+            os.environ["VK_ICD_FILENAMES"] = os.pathsep.join(icds)

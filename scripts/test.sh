@@ -1,0 +1,9 @@
+#!/usr/bin/env bash
+# Installs what is missing (idempotent) and runs the test suite without the tests marked slow.
+# Extra arguments go to pytest, e.g. `bash scripts/test.sh -m slow` for the slow ones.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+export OMP_WAIT_POLICY=PASSIVE DO_NOT_TRACK=true MLFLOW_DISABLE_TELEMETRY=true PREFECT_SERVER_ANALYTICS_ENABLED=false HF_HUB_OFFLINE=1
+if [ "$#" -eq 0 ]; then set -- -m "not slow"; fi
+exec .venv/bin/python -m pytest -q "$@"

@@ -1,0 +1,2 @@
+"""On-disk stores: demos, feature cache, checkpoints, run paths."""
+from __future__ import annotations

@@ -1,0 +1,76 @@
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from dnact_rl.config import ConfigError, DNActConfig, make_config
+
+
+@pytest.mark.parametrize("preset", ["tiny", "paper", "smoke"])
+def test_preset_json_round_trip(preset):
+    cfg = make_config(preset)
+    again = DNActConfig.from_json(cfg.to_json())
+    assert again == cfg
+    assert again.to_json() == cfg.to_json()
+
+
+def test_paper_preset_has_paper_sizes():
+    c = make_config("paper")
+    assert c.voxel.resolution == 100 and c.voxel.in_channels == 10
+    assert c.encoder.out_channels == 64
+    assert c.pointnext.num_points == 4096 and c.pointnext.width == 32
+    assert (c.fusion.language_dim, c.fusion.proprio_dim, c.fusion.fused_dim) == (64, 32, 1024)
+    assert c.features.feature_dim == 512 and c.policy.rotation_bins == 72
+    assert c.diffusion.num_train_timesteps == 100
+    assert (c.train.batch_size, c.train.lr, c.train.weight_decay, c.train.iterations) == (32, 5e-4, 1e-6, 50000)
+    assert (c.loss.trans, c.loss.rot, c.loss.open, c.loss.collision, c.loss.diffusion) == (300, 1, 1, 1, 5)
+    assert c.render.feature_weight == 0.01 and c.render.ray_batch == 512
+
+
+def test_tiny_is_smaller_than_paper():
+    t, p = make_config("tiny"), make_config("paper")
+    assert t.voxel.resolution < p.voxel.resolution
+    assert t.pointnext.num_points < p.pointnext.num_points
+    assert t.train.iterations < p.train.iterations
+
+
+def test_negative_batch_size_names_field():
+    with pytest.raises(ConfigError, match=r"train\.batch_size.*-1"):
+        make_config("tiny", **{"train.batch_size": -1})
+
+
+def test_unknown_preset_is_rejected():
+    with pytest.raises(ConfigError, match="unknown preset 'huge'"):
+        make_config("huge")
+
+
+def test_unknown_field_is_rejected():
+    with pytest.raises(ConfigError, match="train.batch"):
+        make_config("tiny", **{"train.batch": 3})
+    data = json.loads(make_config("tiny").to_json())
+    data["train"]["bogus"] = 1
+    with pytest.raises(ConfigError, match="bogus"):
+        DNActConfig.from_dict(data)
+
+
+def test_bad_enum_value_names_field():
+    with pytest.raises(ConfigError, match="features.extractor.*'resnet'"):
+        make_config("tiny", **{"features.extractor": "resnet"})
+
+
+def test_section_hash_changes_only_with_section():
+    a = make_config("tiny")
+    b = a.replace(**{"train.lr": 1e-3})
+    assert a.section_hash("demos", "env") == b.section_hash("demos", "env")
+    assert a.section_hash("train") != b.section_hash("train")
+
+
+def test_cli_version_and_config_show():
+    out = subprocess.run([sys.executable, "-m", "dnact_rl.cli", "--version"], capture_output=True, text=True, check=True)
+    assert "dnact-rl" in out.stdout
+    out = subprocess.run([sys.executable, "-m", "dnact_rl.cli", "config", "show", "--preset", "paper"],
+                         capture_output=True, text=True, check=True)
+    assert DNActConfig.from_json(out.stdout) == make_config("paper")

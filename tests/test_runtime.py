@@ -1,0 +1,38 @@
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from dnact_rl.runtime import configure_process_env, vulkan_icd_files
+
+
+def test_process_env_defaults_are_set_without_overriding(monkeypatch):
+    monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE")
+    monkeypatch.delenv("MLFLOW_DISABLE_TELEMETRY", raising=False)
+    configure_process_env()
+    assert os.environ["OMP_WAIT_POLICY"] == "ACTIVE"  # user value kept
+    assert os.environ["MLFLOW_DISABLE_TELEMETRY"] == "true"
+
+
+def test_vulkan_driver_is_found():
+    assert vulkan_icd_files(), "no Vulkan ICD found: run scripts/setup.sh (installs Mesa lavapipe)"
+
+
+def test_sapien_renders_a_camera_image_on_cpu():
+    import sapien
+
+    scene = sapien.Scene()
+    scene.set_ambient_light([0.5, 0.5, 0.5])
+    scene.add_directional_light([0, 1, -1], [1.0, 1.0, 1.0])
+    builder = scene.create_actor_builder()
+    builder.add_box_visual(half_size=[0.1, 0.1, 0.1], material=[1.0, 0.0, 0.0])
+    builder.build_static(name="box")
+    cam = scene.add_camera("cam", 64, 64, 1.0, 0.01, 10.0)
+    cam.set_local_pose(sapien.Pose([-1.0, 0, 0]))
+    scene.update_render()
+    cam.take_picture()
+    rgba = cam.get_picture("Color")
+    assert rgba.shape == (64, 64, 4)
+    centre = np.asarray(rgba)[28:36, 28:36, :3]
+    assert centre[..., 0].mean() > 0.3 and centre[..., 1].mean() < 0.2  # the red box is in view
