@@ -1,0 +1,2 @@
+"""Pure-tensor network modules (shapes in docstrings)."""
+from __future__ import annotations

@@ -1,0 +1,2 @@
+"""TorchRL LossModules."""
+from __future__ import annotations
