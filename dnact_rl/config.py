@@ -142,11 +142,23 @@ class FeatureConfig(_Section):
     language_model_path: str | None = None
     language_dim: int = 384
     batch_size: int = 16
+    # internal layers tapped and concatenated (efficientnet: block indices, stable-diffusion:
+    # UNet up-block indices, clip/dinov2: hidden-state indices; negative = from the end);
+    # empty = the extractor's default
+    layers: tuple[int, ...] = ()
+    # short side the images are resized to before the backbone; 0 = the extractor's default
+    # (efficientnet 224, stable-diffusion 512, clip 224, dinov2 224)
+    input_size: int = 0
+    # seed of the fixed random orthogonal projection to feature_dim (dnact_rl.features.base)
+    projection_seed: int = 0
 
     def __post_init__(self) -> None:
         _check(self.extractor in FEATURE_EXTRACTORS, "features.extractor", f"must be one of {FEATURE_EXTRACTORS}", self.extractor)
         _check(self.language_encoder in LANGUAGE_ENCODERS, "features.language_encoder", f"must be one of {LANGUAGE_ENCODERS}", self.language_encoder)
         _positive(self, "feature_dim", "language_dim", "batch_size")
+        _check(all(isinstance(i, int) and not isinstance(i, bool) for i in self.layers), "features.layers", "must be a tuple of ints", self.layers)
+        _check(isinstance(self.input_size, int) and self.input_size >= 0, "features.input_size", "must be an int >= 0 (0 = extractor default)", self.input_size)
+        _check(isinstance(self.projection_seed, int) and self.projection_seed >= 0, "features.projection_seed", "must be an int >= 0", self.projection_seed)
 
 
 @dataclass
