@@ -224,9 +224,11 @@ class PretrainConfig(_Section):
     checkpoint_every: int = 5000
     holdout_fraction: float = 0.1
     seed: int = 0
+    eval_keyframes: int = 8  # held-out keyframes measured at every evaluation (PSNR before/after)
+    eval_rays: int = 1024  # fixed rays per evaluated keyframe
 
     def __post_init__(self) -> None:
-        _positive(self, "iterations", "lr", "log_every", "eval_every", "checkpoint_every")
+        _positive(self, "iterations", "lr", "log_every", "eval_every", "checkpoint_every", "eval_keyframes", "eval_rays")
         _check(0 <= self.holdout_fraction < 1, "pretrain.holdout_fraction", "must be in [0, 1)", self.holdout_fraction)
 
 
@@ -274,13 +276,16 @@ class DiffusionConfig(_Section):
     num_train_timesteps: int = 100
     num_inference_steps: int = 100
     beta_schedule: str = "squaredcos_cap_v2"
-    down_dims: tuple[int, ...] = (256, 512, 1024)
+    # widths chosen so the paper preset totals 11.1M parameters with the 4.72M 3D encoder (see README/agent.py)
+    down_dims: tuple[int, ...] = (64, 128, 256)
     kernel_size: int = 5
     n_groups: int = 8
     step_embed_dim: int = 128
+    cond_embed_dim: int = 128  # [step embedding, v_f] projected once to this size; FiLM layers read it
 
     def __post_init__(self) -> None:
-        _positive(self, "num_train_timesteps", "num_inference_steps", "kernel_size", "n_groups", "step_embed_dim")
+        _positive(self, "num_train_timesteps", "num_inference_steps", "kernel_size", "n_groups", "step_embed_dim", "cond_embed_dim")
+        _check(self.step_embed_dim % 2 == 0, "diffusion.step_embed_dim", "must be even (sinusoidal embedding)", self.step_embed_dim)
         _check(self.num_inference_steps <= self.num_train_timesteps, "diffusion.num_inference_steps",
                f"must be <= num_train_timesteps={self.num_train_timesteps}", self.num_inference_steps)
         _check(len(self.down_dims) > 0 and all(d % self.n_groups == 0 for d in self.down_dims), "diffusion.down_dims",
@@ -292,7 +297,7 @@ class PolicyConfig(_Section):
     """Q-heads: translation MLP and the shared rotation/open/collision MLP."""
 
     _section = "policy"
-    hidden_dim: int = 512
+    hidden_dim: int = 256
     rotation_bins: int = 72  # 360 / 5
 
     def __post_init__(self) -> None:
@@ -365,9 +370,21 @@ class EvalConfig(_Section):
     seed_base: int = 10_000  # evaluation env seeds = seed_base + 1000 * seed + episode (never demo seeds)
     validation_seed_base: int = 50_000
     generalization: bool = True
+    # paper protocol: each evaluation seed is a separately trained policy (train.seed = seed);
+    # False = one policy evaluated on every seed's episodes
+    train_per_seed: bool = True
+    confidence: float = 0.95  # level of the reported intervals (t over seeds, Wilson over episodes)
 
     def __post_init__(self) -> None:
         _positive(self, "episodes_per_task", "validation_episodes")
+        _check(self.episodes_per_task <= 1000 and self.validation_episodes <= 1000, "eval.episodes_per_task",
+               "and eval.validation_episodes must be <= 1000 (1000 env seeds per evaluation seed)",
+               (self.episodes_per_task, self.validation_episodes))
+        _check(all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in self.seeds), "eval.seeds",
+               "must be non-negative ints", self.seeds)
+        _check(len(set(self.seeds)) == len(self.seeds), "eval.seeds", "must not repeat a seed", self.seeds)
+        _check(isinstance(self.train_per_seed, bool), "eval.train_per_seed", "must be a bool", self.train_per_seed)
+        _check(0 < self.confidence < 1, "eval.confidence", "must be in (0, 1)", self.confidence)
         _check(len(self.seeds) > 0, "eval.seeds", "must list at least one seed", self.seeds)
         _check(self.seed_base >= 10_000, "eval.seed_base", "must be >= 10000 so evaluation never reuses demo seeds", self.seed_base)
         _check(self.validation_seed_base >= self.seed_base + 1000 * (max(self.seeds) + 1), "eval.validation_seed_base",
@@ -473,7 +490,7 @@ def tiny_config() -> DNActConfig:
         pretrain=PretrainConfig(iterations=300, log_every=20, eval_every=100, checkpoint_every=100),
         pointnext=PointNeXtConfig(num_points=512, width=16, num_stages=2, stride=4, radius=0.08, num_neighbors=8),
         fusion=FusionConfig(language_dim=32, proprio_dim=16, fused_dim=128, sa_points=(64, 16), sa_widths=(64, 128), sa_radius=(0.15, 0.3), num_neighbors=8),
-        diffusion=DiffusionConfig(down_dims=(32, 64), kernel_size=3, step_embed_dim=32, num_inference_steps=100),
+        diffusion=DiffusionConfig(down_dims=(32, 64), kernel_size=3, step_embed_dim=32, cond_embed_dim=64, num_inference_steps=100),
         policy=PolicyConfig(hidden_dim=128),
         train=TrainConfig(batch_size=16, iterations=1500, checkpoint_every=250, log_every=25, augment=False, buffer_storage="memory"),
         eval=EvalConfig(episodes_per_task=5, seeds=(0, 1), validation_episodes=2),
@@ -489,7 +506,7 @@ def smoke_config() -> DNActConfig:
         "env.camera_names": ("front", "wrist"),
         "env.max_keyframes": 4,
         "demos.demos_per_task": 1,
-        "voxel.resolution": 16,
+        "voxel.resolution": 20,  # > 16: the UNet's 1/16 level must keep > 1 voxel for BatchNorm
         "pretrain.iterations": 4,
         "pretrain.log_every": 2,
         "pretrain.eval_every": 2,
