@@ -18,8 +18,8 @@ from torch import nn
 from dnact_rl.features.base import (
     FeatureExtractor,
     concat_maps,
+    load_pretrained,
     local_or_hub,
-    model_unavailable_error,
     module_fingerprint,
     resize_for_backbone,
     resolve_layers,
@@ -45,12 +45,9 @@ def load_vision_model(cls_name: str, model: str | Path, extractor: str) -> tuple
     import transformers
 
     model_id = local_or_hub(model)
-    try:
-        return getattr(transformers, cls_name).from_pretrained(model_id), model_id
-    except (OSError, ValueError) as e:
-        if Path(model_id).is_dir():
-            raise ValueError(f"{extractor}: cannot load {cls_name} from local directory {model_id!r}: {e}") from e
-        raise model_unavailable_error(extractor, model_id, e) from e
+    loader = getattr(transformers, cls_name)
+    return load_pretrained(lambda mid, local_files_only: loader.from_pretrained(mid, local_files_only=local_files_only),
+                           model_id, extractor), model_id
 
 
 class CLIPExtractor(FeatureExtractor):

@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from dnact_rl.features.base import feature_section, local_or_hub, model_unavailable_error, module_fingerprint
+from dnact_rl.features.base import feature_section, load_pretrained, local_or_hub, module_fingerprint
 
 DEFAULT_CLIP_TEXT_MODEL = "openai/clip-vit-base-patch32"
 
@@ -117,11 +117,10 @@ def load_minilm(path: str | Path | None = None, memo_size: int = 1024) -> Senten
     from transformers import AutoModel, AutoTokenizer
 
     model_id = local_or_hub(path or minilm_model_path())
-    try:
-        tokenizer = AutoTokenizer.from_pretrained(model_id)
-        model = AutoModel.from_pretrained(model_id)
-    except (OSError, ValueError) as e:
-        raise model_unavailable_error("minilm language encoder", model_id, e, field="features.language_model_path") from e
+    tokenizer, model = load_pretrained(
+        lambda mid, local_files_only: (AutoTokenizer.from_pretrained(mid, local_files_only=local_files_only),
+                                       AutoModel.from_pretrained(mid, local_files_only=local_files_only)),
+        model_id, "minilm language encoder", field="features.language_model_path")
     max_length = 256
     sbert = Path(model_id) / "sentence_bert_config.json"
     if sbert.is_file():
@@ -135,11 +134,10 @@ def load_clip_text(path: str | Path | None = None, memo_size: int = 1024) -> Sen
     from transformers import AutoTokenizer, CLIPTextModelWithProjection
 
     model_id = local_or_hub(path or DEFAULT_CLIP_TEXT_MODEL)
-    try:
-        tokenizer = AutoTokenizer.from_pretrained(model_id)
-        model = CLIPTextModelWithProjection.from_pretrained(model_id)
-    except (OSError, ValueError) as e:
-        raise model_unavailable_error("clip language encoder", model_id, e, field="features.language_model_path") from e
+    tokenizer, model = load_pretrained(
+        lambda mid, local_files_only: (AutoTokenizer.from_pretrained(mid, local_files_only=local_files_only),
+                                       CLIPTextModelWithProjection.from_pretrained(mid, local_files_only=local_files_only)),
+        model_id, "clip language encoder", field="features.language_model_path")
     max_length = int(getattr(model.config, "max_position_embeddings", 77))
     return SentenceEncoder(model, tokenizer, pooling="clip", max_length=max_length, memo_size=memo_size,
                            model_id=model_id, name="clip")

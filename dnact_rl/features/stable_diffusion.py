@@ -21,9 +21,10 @@ from torch import nn
 
 from dnact_rl.features.base import (
     FeatureExtractor,
+    FeatureModelUnavailable,
     concat_maps,
+    load_pretrained,
     local_or_hub,
-    model_unavailable_error,
     module_fingerprint,
     resize_for_backbone,
     resolve_layers,
@@ -84,16 +85,21 @@ class StableDiffusionExtractor(FeatureExtractor):
         from transformers import AutoTokenizer, CLIPTextModel
 
         model_id = local_or_hub(model_path or DEFAULT_MODEL)
+
+        def load(mid: str, local_files_only: bool):
+            kw = {"local_files_only": local_files_only}
+            return (AutoTokenizer.from_pretrained(mid, subfolder="tokenizer", **kw),
+                    CLIPTextModel.from_pretrained(mid, subfolder="text_encoder", **kw),
+                    AutoencoderKL.from_pretrained(mid, subfolder="vae", **kw),
+                    UNet2DConditionModel.from_pretrained(mid, subfolder="unet", **kw))
+
         try:
-            tokenizer = AutoTokenizer.from_pretrained(model_id, subfolder="tokenizer")
-            text_encoder = CLIPTextModel.from_pretrained(model_id, subfolder="text_encoder")
-            vae = AutoencoderKL.from_pretrained(model_id, subfolder="vae")
-            unet = UNet2DConditionModel.from_pretrained(model_id, subfolder="unet")
-        except (OSError, ValueError) as e:
-            if Path(model_id).is_dir():
-                raise ValueError(f"stable-diffusion: {model_id!r} is not a complete diffusers snapshot "
-                                 f"(needs tokenizer/, text_encoder/, vae/, unet/): {e}") from e
-            raise model_unavailable_error("stable-diffusion", model_id, e) from e
+            tokenizer, text_encoder, vae, unet = load_pretrained(load, model_id, "stable-diffusion")
+        except ValueError as e:
+            if isinstance(e, FeatureModelUnavailable) or not Path(model_id).is_dir():
+                raise
+            raise ValueError(f"stable-diffusion: {model_id!r} is not a complete diffusers snapshot "
+                             f"(needs tokenizer/, text_encoder/, vae/, unet/): {e}") from e
         return cls(unet, vae, text_encoder, tokenizer, feature_dim=feature_dim, layers=layers, input_size=input_size,
                    projection_seed=projection_seed, model_id=model_id)
 
