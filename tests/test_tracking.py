@@ -1,0 +1,134 @@
+"""MLflowTracker: SQLite store + artifact folder, nested stage runs, flattened params, metrics with
+steps, PNG artifacts, and a registered pyfunc policy model that loads back and acts.
+
+One module-scoped MLflow store keeps the (seconds-long) SQLite schema creation to once.
+"""
+from __future__ import annotations
+
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+import torch
+
+from dnact_rl.config import make_config
+from dnact_rl.tracking import MemoryLogger, MetricLogger, MLflowTracker, flatten_params
+
+POLICY_MODULE = textwrap.dedent('''
+    """A tiny TorchRL policy saved with storage.checkpoints: the model-logging code path without training."""
+    import torch
+    from tensordict.nn import TensorDictModule
+    from storage.checkpoints import load_checkpoint, save_checkpoint
+
+    def make():
+        torch.manual_seed(0)
+        return TensorDictModule(torch.nn.Linear(18, 9), in_keys=["proprio"], out_keys=["action"])
+
+    def save(path):
+        m = make()
+        save_checkpoint(path, {"model": m.state_dict()})
+        return m
+
+    def load(path):
+        state, _ = load_checkpoint(path)
+        m = make()
+        m.load_state_dict(state["model"])
+        return m, None
+''')
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    root = tmp_path_factory.mktemp("mlflow")
+    (root / "tiny_policy_for_tracking.py").write_text(POLICY_MODULE)
+    sys.path.insert(0, str(root))
+    try:
+        yield root
+    finally:
+        sys.path.remove(str(root))
+
+
+def test_flatten_params_uses_dotted_keys():
+    flat = flatten_params({"train": {"lr": 5e-4, "seeds": (0, 1)}, "preset": "tiny", "x": {"y": None, "z": True}})
+    assert flat == {"train.lr": "0.0005", "train.seeds": "[0, 1]", "preset": "tiny", "x.y": "null", "x.z": "true"}
+    assert len(flatten_params(make_config("paper").to_dict())) > 100
+
+
+def test_trackers_follow_the_metric_logger_protocol(tmp_path):
+    assert isinstance(MemoryLogger(), MetricLogger)
+    assert isinstance(MLflowTracker(workdir=tmp_path), MetricLogger)
+    with pytest.raises(ValueError, match="workdir"):
+        MLflowTracker()
+    with pytest.raises(RuntimeError, match="parent run"):
+        MLflowTracker(workdir=tmp_path).stage_run("train").__enter__()
+
+
+def test_runs_params_metrics_artifacts_and_registered_model(store, tmp_path):
+    import mlflow
+
+    import tiny_policy_for_tracking as tiny
+    from dnact_rl.plots import save_gif
+
+    cfg = make_config("smoke")
+    uri_before = mlflow.get_tracking_uri()
+    tracker = MLflowTracker.from_config(cfg, store)
+    assert tracker.tracking_uri == f"sqlite:///{store.resolve() / 'mlflow.db'}"
+    model = tiny.save(tmp_path / "ckpt")
+    png = tmp_path / "views.png"
+    from PIL import Image
+
+    Image.fromarray(np.zeros((8, 8, 3), np.uint8)).save(png)
+    with tracker.parent_run("pipeline") as parent_id:
+        tracker.log_config(cfg)
+        with tracker.stage_run("train") as train_id:
+            for step in (10, 20):
+                tracker.log_metrics({"loss": 1.0 / step, "psnr": float(step), "skipped": float("nan")}, step=step)
+            tracker.log_artifact(png, "pictures")
+            info = tracker.log_policy_model(tmp_path / "ckpt", registered_model_name=cfg.tracking.model_name,
+                                            loader="tiny_policy_for_tracking:load",
+                                            input_example={"proprio": np.zeros((2, 18), np.float32)})
+        with tracker.stage_run("evaluate") as eval_id:
+            tracker.log_metrics({"success/mean": 0.5, "success/DNAct-SlideBlock-v0": 0.5,
+                                 "success/DNAct-SlideBlock-v0/v1": 1.0})
+    assert mlflow.get_tracking_uri() == uri_before  # the global tracking URI is left as it was
+
+    c = tracker.client
+    parent, train, ev = (c.get_run(i) for i in (parent_id, train_id, eval_id))
+    assert parent.data.params["train.batch_size"] == str(cfg.train.batch_size)
+    assert parent.data.params["env.camera_names"] == '["front", "wrist"]'
+    assert {r.info.status for r in (parent, train, ev)} == {"FINISHED"}
+    assert train.data.tags["mlflow.parentRunId"] == parent_id and ev.data.tags["mlflow.parentRunId"] == parent_id
+    assert train.data.tags["dnact.stage"] == "train"
+    assert [(m.step, m.value) for m in c.get_metric_history(train_id, "psnr")] == [(10, 10.0), (20, 20.0)]
+    assert "skipped" not in train.data.metrics
+    assert ev.data.metrics["success/DNAct-SlideBlock-v0/v1"] == 1.0
+    assert [a.path for a in c.list_artifacts(parent_id)] == ["config.json"]
+    assert [a.path for a in c.list_artifacts(train_id, "pictures")] == ["pictures/views.png"]
+    assert train.info.artifact_uri.startswith((store.resolve() / "mlartifacts").as_uri())
+
+    # the registered model loads back and acts like the module it was saved from
+    assert info.registered_model_version == "1" or str(info.registered_model_version) == "1"
+    version = tracker.latest_model_version(cfg.tracking.model_name)
+    loaded = tracker.load_model(f"models:/{cfg.tracking.model_name}/{version}")
+    x = np.random.default_rng(0).random((5, 18), dtype=np.float32)
+    out = loaded.predict({"proprio": x})
+    from tensordict import TensorDict
+
+    with torch.no_grad():
+        expected = model(TensorDict(proprio=torch.from_numpy(x), batch_size=[5]))["action"].numpy()
+    assert out.shape == (5, 9) and np.allclose(out, expected, atol=1e-6)
+    assert loaded.predict({"proprio": x[:1]}).shape == (1, 9)  # the batch size is not frozen
+    with pytest.raises(Exception, match="shape"):  # the signature checks the observation shape
+        loaded.predict({"proprio": np.zeros((2, 17), np.float32)})
+
+
+def test_failed_stage_marks_the_run_failed(store):
+    tracker = MLflowTracker(workdir=store, experiment="failures")
+    with pytest.raises(ZeroDivisionError):
+        with tracker.parent_run("pipeline") as pid:
+            with tracker.stage_run("train") as sid:
+                1 / 0
+    assert tracker.client.get_run(sid).info.status == "FAILED"
+    assert tracker.client.get_run(pid).info.status == "FAILED"
+    assert not tracker.active
