@@ -1,0 +1,277 @@
+"""PointNeXt point encoder (paper: v_p ∈ R^{4096×32}), pure PyTorch, no CUDA extensions.
+
+Building blocks shared with the fusion decoder:
+
+* :func:`farthest_point_sample` — iterative FPS (deterministic: starts at point 0),
+* :func:`ball_query` — the ``k`` nearest points inside a radius (outside → the nearest),
+  computed in chunks so the (M, N) distance matrix never exceeds ~32 MB,
+* :func:`group` — gather per-neighbour features,
+* :class:`SetAbstraction` — FPS → ball query → shared MLP on (relative xyz / r, features) → max,
+* :class:`InvResMLP` — PointNeXt's inverted-residual block (local aggregation + pointwise
+  expansion MLP, residual),
+* :class:`FeaturePropagation` — inverse-distance 3-NN interpolation back to the finer set,
+  concatenated with the skip features, then an MLP.
+
+Normalisation is ``LayerNorm`` over channels rather than PointNeXt's BatchNorm: every
+sample's output then depends on that sample only, so a batch of 1 at inference behaves as
+in training, resumed runs are exact, and DDP gradients equal single-process gradients.
+
+Dimensions: ``B`` batch (any leading shape is flattened), ``N`` points, ``M`` centroids,
+``k`` neighbours, ``C`` channels.
+"""
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from dnact_rl.config import PointNeXtConfig
+
+_CHUNK_ELEMENTS = 1 << 23  # max B*M*N distances computed at once (32 MB of float32)
+
+
+def _check_xyz(name: str, xyz: Tensor) -> None:
+    if xyz.dim() != 3 or xyz.shape[-1] != 3:
+        raise ValueError(f"expected {name} of shape (B, N, 3), got {tuple(xyz.shape)}")
+
+
+@torch.no_grad()
+def farthest_point_sample(xyz: Tensor, num_samples: int) -> Tensor:
+    """Farthest point sampling.
+
+    Args:
+        xyz: (B, N, 3) points.
+        num_samples: M ≤ N centroids to pick.
+
+    Returns:
+        (B, M) int64 indices into N; index 0 is always first, so the result is deterministic.
+    """
+    _check_xyz("xyz", xyz)
+    B, N, _ = xyz.shape
+    if not 0 < num_samples <= N:
+        raise ValueError(f"expected 0 < num_samples <= N={N}, got {num_samples}")
+    xyz = xyz.float()
+    idx = torch.zeros(B, num_samples, dtype=torch.long, device=xyz.device)
+    dist = torch.full((B, N), float("inf"), device=xyz.device)
+    farthest = torch.zeros(B, dtype=torch.long, device=xyz.device)
+    rows = torch.arange(B, device=xyz.device)
+    for i in range(num_samples):
+        idx[:, i] = farthest
+        centre = xyz[rows, farthest].unsqueeze(1)  # (B, 1, 3)
+        dist = torch.minimum(dist, (xyz - centre).square().sum(-1))
+        farthest = dist.argmax(-1)
+    return idx
+
+
+def _square_distances(a: Tensor, b: Tensor) -> Tensor:
+    """(B, M, 3), (B, N, 3) → (B, M, N) squared distances (clamped at 0)."""
+    d = a.square().sum(-1, keepdim=True) + b.square().sum(-1).unsqueeze(1) - 2.0 * a @ b.transpose(1, 2)
+    return d.clamp_min_(0.0)
+
+
+@torch.no_grad()
+def knn(xyz: Tensor, query: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """The ``k`` nearest points of ``xyz`` to every query point.
+
+    Args:
+        xyz: (B, N, 3) reference points.
+        query: (B, M, 3) query points.
+        k: neighbours (≤ N).
+
+    Returns:
+        ``(sq_dist (B, M, k), idx (B, M, k) int64)``, nearest first.
+    """
+    _check_xyz("xyz", xyz)
+    _check_xyz("query", query)
+    if xyz.shape[0] != query.shape[0]:
+        raise ValueError(f"xyz and query batch sizes differ: {xyz.shape[0]} vs {query.shape[0]}")
+    B, N, _ = xyz.shape
+    M = query.shape[1]
+    k = min(k, N)
+    chunk = max(1, _CHUNK_ELEMENTS // max(1, B * N))
+    dists, idxs = [], []
+    for s in range(0, M, chunk):
+        d = _square_distances(query[:, s:s + chunk].float(), xyz.float())
+        v, i = d.topk(k, dim=-1, largest=False, sorted=True)
+        dists.append(v)
+        idxs.append(i)
+    return torch.cat(dists, 1), torch.cat(idxs, 1)
+
+
+@torch.no_grad()
+def ball_query(xyz: Tensor, centres: Tensor, radius: float, k: int) -> Tensor:
+    """Up to ``k`` neighbours of each centre within ``radius``.
+
+    Neighbours are the ``k`` nearest points; those farther than ``radius`` are replaced by
+    the nearest point (as PointNet++ pads a ball with its first member).
+
+    Args:
+        xyz: (B, N, 3) points.
+        centres: (B, M, 3) ball centres.
+        radius: ball radius (same unit as xyz, metres).
+        k: neighbours per ball.
+
+    Returns:
+        (B, M, k') int64 indices into N, ``k' = min(k, N)``.
+    """
+    d, idx = knn(xyz, centres, k)
+    return torch.where(d > radius * radius, idx[..., :1], idx)
+
+
+def group(features: Tensor, idx: Tensor) -> Tensor:
+    """Gather neighbour features.
+
+    Args:
+        features: (B, N, C).
+        idx: (B, M, k) int64 indices into N.
+
+    Returns:
+        (B, M, k, C).
+    """
+    if features.dim() != 3 or idx.dim() != 3 or features.shape[0] != idx.shape[0]:
+        raise ValueError(f"expected features (B, N, C) and idx (B, M, k), got {tuple(features.shape)} and {tuple(idx.shape)}")
+    rows = torch.arange(features.shape[0], device=features.device).view(-1, 1, 1)
+    return features[rows, idx]
+
+
+def mlp(dims: list[int] | tuple[int, ...], last_act: bool = True) -> nn.Sequential:
+    """Linear → LayerNorm → ReLU for each consecutive pair of ``dims`` (the last without norm/act unless ``last_act``)."""
+    layers: list[nn.Module] = []
+    for i in range(len(dims) - 1):
+        layers.append(nn.Linear(dims[i], dims[i + 1]))
+        if i < len(dims) - 2 or last_act:
+            layers += [nn.LayerNorm(dims[i + 1]), nn.ReLU(inplace=True)]
+    return nn.Sequential(*layers)
+
+
+class SetAbstraction(nn.Module):
+    """PointNet++ set abstraction: FPS centroids, ball-query grouping, shared MLP, max pool.
+
+    Forward: ``xyz (B, N, 3), features (B, N, C_in) → (new_xyz (B, M, 3), new_features (B, M, C_out))``
+    with ``M = num_centroids`` (or ``N // stride`` when ``stride`` is given instead).
+    """
+
+    def __init__(self, in_dim: int, out_dim: int, radius: float, num_neighbors: int, *,
+                 num_centroids: int | None = None, stride: int | None = None, num_layers: int = 2) -> None:
+        super().__init__()
+        if (num_centroids is None) == (stride is None):
+            raise ValueError("SetAbstraction needs exactly one of num_centroids or stride")
+        self.num_centroids, self.stride = num_centroids, stride
+        self.radius, self.num_neighbors = float(radius), int(num_neighbors)
+        self.mlp = mlp([in_dim + 3] + [out_dim] * num_layers)
+
+    def forward(self, xyz: Tensor, features: Tensor) -> tuple[Tensor, Tensor]:
+        N = xyz.shape[1]
+        m = self.num_centroids if self.num_centroids is not None else max(1, N // self.stride)
+        m = min(m, N)
+        centre_idx = farthest_point_sample(xyz, m)
+        new_xyz = group(xyz, centre_idx.unsqueeze(-1)).squeeze(2)  # (B, M, 3)
+        idx = ball_query(xyz, new_xyz, self.radius, self.num_neighbors)
+        rel = (group(xyz, idx) - new_xyz.unsqueeze(2)) / self.radius
+        h = self.mlp(torch.cat([rel, group(features, idx)], dim=-1))  # (B, M, k, C_out)
+        return new_xyz, h.amax(dim=2)
+
+
+class InvResMLP(nn.Module):
+    """PointNeXt inverted-residual MLP block on a fixed point set.
+
+    ``x + pointwise(local_aggregation(x))`` then ReLU; local aggregation is a one-layer
+    shared MLP over (relative xyz / r, neighbour features) with max pooling, pointwise is
+    ``C → expansion·C → C``.
+
+    Forward: ``xyz (B, N, 3), features (B, N, C) → (B, N, C)``.
+    """
+
+    def __init__(self, dim: int, radius: float, num_neighbors: int, expansion: int = 4) -> None:
+        super().__init__()
+        self.radius, self.num_neighbors = float(radius), int(num_neighbors)
+        self.local = mlp([dim + 3, dim])
+        self.pointwise = nn.Sequential(nn.Linear(dim, dim * expansion), nn.LayerNorm(dim * expansion), nn.ReLU(inplace=True),
+                                       nn.Linear(dim * expansion, dim), nn.LayerNorm(dim))
+        self.act = nn.ReLU(inplace=True)
+
+    def forward(self, xyz: Tensor, features: Tensor) -> Tensor:
+        idx = ball_query(xyz, xyz, self.radius, self.num_neighbors)
+        rel = (group(xyz, idx) - xyz.unsqueeze(2)) / self.radius
+        h = self.local(torch.cat([rel, group(features, idx)], dim=-1)).amax(dim=2)
+        return self.act(features + self.pointwise(h))
+
+
+class FeaturePropagation(nn.Module):
+    """Interpolate coarse features onto fine points (inverse-distance 3-NN), concat skip, MLP.
+
+    Forward: ``fine_xyz (B, N, 3), fine_features (B, N, C_skip), coarse_xyz (B, M, 3),
+    coarse_features (B, M, C_coarse) → (B, N, C_out)``.
+    """
+
+    def __init__(self, coarse_dim: int, skip_dim: int, out_dim: int, k: int = 3) -> None:
+        super().__init__()
+        self.k = k
+        self.mlp = mlp([coarse_dim + skip_dim, out_dim, out_dim])
+
+    def forward(self, fine_xyz: Tensor, fine_features: Tensor, coarse_xyz: Tensor, coarse_features: Tensor) -> Tensor:
+        d, idx = knn(coarse_xyz, fine_xyz, self.k)
+        w = 1.0 / (d.sqrt() + 1e-8)
+        w = w / w.sum(-1, keepdim=True)
+        interp = (group(coarse_features, idx) * w.unsqueeze(-1).to(coarse_features.dtype)).sum(2)
+        return self.mlp(torch.cat([interp, fine_features], dim=-1))
+
+
+class PointNeXt(nn.Module):
+    """PointNeXt encoder-decoder producing per-point features v_p.
+
+    Stem MLP → ``num_stages`` × (SetAbstraction with ``stride``, width doubling, radius
+    doubling; ``blocks_per_stage`` InvResMLP blocks) → FeaturePropagation back up to all
+    ``N`` input points → ``width`` channels per point.
+
+    Args:
+        cfg: :class:`~dnact_rl.config.PointNeXtConfig` (width = D_p, radius in metres).
+        in_dim: per-point input features (default 6: RGB in [0, 1] and xyz).
+
+    Forward: ``xyz (..., N, 3), features (..., N, in_dim) → v_p (..., N, width)``.
+    """
+
+    def __init__(self, cfg: PointNeXtConfig, in_dim: int = 6) -> None:
+        super().__init__()
+        self.cfg, self.in_dim = cfg, in_dim
+        w = cfg.width
+        widths = [w * 2 ** s for s in range(cfg.num_stages + 1)]
+        self.stem = mlp([in_dim, w])
+        self.down = nn.ModuleList()
+        self.blocks = nn.ModuleList()
+        for s in range(cfg.num_stages):
+            r = cfg.radius * 2 ** s
+            self.down.append(SetAbstraction(widths[s], widths[s + 1], r, cfg.num_neighbors, stride=cfg.stride, num_layers=1))
+            self.blocks.append(nn.ModuleList(InvResMLP(widths[s + 1], r * 2, cfg.num_neighbors) for _ in range(cfg.blocks_per_stage)))
+        self.up = nn.ModuleList(FeaturePropagation(widths[s + 1], widths[s], widths[s]) for s in reversed(range(cfg.num_stages)))
+        self.head = nn.Linear(w, w)
+
+    def forward(self, xyz: Tensor, features: Tensor) -> Tensor:
+        if xyz.shape[-1] != 3 or xyz.dim() < 2:
+            raise ValueError(f"expected xyz of shape (..., N, 3), got {tuple(xyz.shape)}")
+        if features.shape[:-1] != xyz.shape[:-1] or features.shape[-1] != self.in_dim:
+            raise ValueError(f"expected features of shape {(*xyz.shape[:-1], self.in_dim)}, got {tuple(features.shape)}")
+        lead = xyz.shape[:-2]
+        N = xyz.shape[-2]
+        xyz = xyz.reshape(-1, N, 3)
+        h = self.stem(features.reshape(-1, N, self.in_dim))
+        levels = [(xyz, h)]
+        for sa, blocks in zip(self.down, self.blocks):
+            p, f = levels[-1]
+            p, f = sa(p, f)
+            for block in blocks:
+                f = block(p, f)
+            levels.append((p, f))
+        p, f = levels[-1]
+        for fp, (fine_p, fine_f) in zip(self.up, reversed(levels[:-1])):
+            f = fp(fine_p, fine_f, p, f)
+            p = fine_p
+        return self.head(f).reshape(*lead, N, -1)
+
+
+def num_parameters(module: nn.Module, trainable_only: bool = False) -> int:
+    """Number of parameters of ``module`` (optionally only those with ``requires_grad``)."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
+
+
+__all__ = ["PointNeXt", "SetAbstraction", "InvResMLP", "FeaturePropagation", "farthest_point_sample", "knn",
+           "ball_query", "group", "mlp", "num_parameters"]

@@ -1,0 +1,105 @@
+"""PointNeXt and its pure-PyTorch point operations (FPS, ball query, grouping, SA, FP)."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from dnact_rl.config import PointNeXtConfig
+from dnact_rl.modules.pointnext import (FeaturePropagation, InvResMLP, PointNeXt, SetAbstraction, ball_query,
+                                        farthest_point_sample, group, knn)
+
+
+def _brute_fps(xyz: torch.Tensor, m: int) -> list[int]:
+    chosen = [0]
+    d = ((xyz - xyz[0]) ** 2).sum(-1)
+    for _ in range(m - 1):
+        i = int(d.argmax())
+        chosen.append(i)
+        d = torch.minimum(d, ((xyz - xyz[i]) ** 2).sum(-1))
+    return chosen
+
+
+def test_fps_matches_brute_force_and_spreads_points():
+    g = torch.Generator().manual_seed(0)
+    xyz = torch.rand(2, 200, 3, generator=g)
+    idx = farthest_point_sample(xyz, 20)
+    assert idx.shape == (2, 20) and idx.dtype == torch.int64
+    for b in range(2):
+        assert idx[b].tolist() == _brute_fps(xyz[b], 20)
+        assert len(set(idx[b].tolist())) == 20
+    # FPS centroids are farther apart than a random subset of the same size
+    sel = xyz[0, idx[0]]
+    rnd = xyz[0, :20]
+    assert torch.pdist(sel).min() > torch.pdist(rnd).min()
+
+
+def test_knn_and_ball_query_agree_with_brute_force():
+    g = torch.Generator().manual_seed(1)
+    xyz = torch.rand(1, 100, 3, generator=g)
+    q = torch.rand(1, 7, 3, generator=g)
+    d, idx = knn(xyz, q, 5)
+    ref = torch.cdist(q, xyz) ** 2
+    ref_v, ref_i = ref.topk(5, largest=False)
+    assert torch.equal(idx, ref_i)
+    assert torch.allclose(d, ref_v, atol=1e-5)
+    r = 0.2
+    ball = ball_query(xyz, q, r, 5)
+    for m in range(7):
+        for j in range(5):
+            i = int(ball[0, m, j])
+            inside = float(ref[0, m, i]) <= r * r + 1e-6
+            assert inside or i == int(ref_i[0, m, 0]), "out-of-ball neighbours must be replaced by the nearest point"
+
+
+def test_ball_query_chunks_give_same_result(monkeypatch):
+    import dnact_rl.modules.pointnext as pn
+
+    xyz = torch.rand(2, 300, 3, generator=torch.Generator().manual_seed(2))
+    full = ball_query(xyz, xyz[:, :50], 0.15, 8)
+    monkeypatch.setattr(pn, "_CHUNK_ELEMENTS", 600)  # forces chunks of one row
+    assert torch.equal(ball_query(xyz, xyz[:, :50], 0.15, 8), full)
+
+
+def test_group_gathers_neighbour_features():
+    f = torch.arange(2 * 5 * 2, dtype=torch.float32).view(2, 5, 2)
+    idx = torch.tensor([[[4, 0]], [[1, 1]]])
+    out = group(f, idx)
+    assert out.shape == (2, 1, 2, 2)
+    assert torch.equal(out[0, 0, 0], f[0, 4]) and torch.equal(out[1, 0, 1], f[1, 1])
+
+
+def test_set_abstraction_and_feature_propagation_shapes():
+    xyz, f = torch.rand(3, 64, 3), torch.randn(3, 64, 8)
+    sa = SetAbstraction(8, 16, 0.3, 8, stride=4)
+    p, h = sa(xyz, f)
+    assert p.shape == (3, 16, 3) and h.shape == (3, 16, 16)
+    # centroids are input points
+    assert all(any(torch.allclose(c, x) for x in xyz[0]) for c in p[0])
+    assert InvResMLP(16, 0.3, 8)(p, h).shape == (3, 16, 16)
+    fp = FeaturePropagation(16, 8, 12)
+    assert fp(xyz, f, p, h).shape == (3, 64, 12)
+
+
+def test_pointnext_output_shape_any_leading_batch_and_per_sample_independence():
+    cfg = PointNeXtConfig(num_points=128, width=8, num_stages=2, stride=4, radius=0.1, num_neighbors=8)
+    net = PointNeXt(cfg, in_dim=6)
+    xyz, f = torch.rand(2, 3, 128, 3), torch.rand(2, 3, 128, 6)
+    out = net(xyz, f)
+    assert out.shape == (2, 3, 128, 8)
+    # unbatched input and each sample alone give the same result as the batch (LayerNorm, no batch statistics)
+    assert torch.allclose(net(xyz[1, 2], f[1, 2]), out[1, 2], atol=1e-5)
+
+
+def test_pointnext_gradients_reach_every_parameter():
+    cfg = PointNeXtConfig(num_points=64, width=8, num_stages=2, stride=4, radius=0.2, num_neighbors=8)
+    net = PointNeXt(cfg)
+    net(torch.rand(2, 64, 3), torch.rand(2, 64, 6)).square().mean().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in net.parameters())
+
+
+def test_pointnext_rejects_bad_shapes():
+    net = PointNeXt(PointNeXtConfig(num_points=64, width=8, num_stages=1))
+    with pytest.raises(ValueError, match=r"expected features of shape"):
+        net(torch.rand(2, 64, 3), torch.rand(2, 64, 5))
+    with pytest.raises(ValueError, match=r"expected xyz of shape \(B, N, 3\)"):
+        farthest_point_sample(torch.rand(64, 6), 4)
