@@ -137,7 +137,9 @@ class TrayGeometry:
 
     slot_half: (hx, hy) inner half extents of one compartment; floor: plate thickness;
     wall_height: wall height above the floor plate; wall: wall thickness. Slot 0 is at the most
-    negative local y (the robot's right when the tray is not rotated).
+    negative local y (the robot's right when the tray is not rotated). ``notch_half`` > 0 cuts a
+    gap of that half width (centred at x = 0) into the two outer side walls, where fingers
+    holding an object across its width can reach below the wall tops (a phone cradle).
     """
 
     slot_half: tuple[float, float]
@@ -145,6 +147,7 @@ class TrayGeometry:
     wall_height: float
     wall: float
     num_slots: int = 1
+    notch_half: float = 0.0
 
     @property
     def outer_half(self) -> tuple[float, float]:
@@ -189,7 +192,12 @@ def build_tray(env: Any, name: str, geometry: TrayGeometry, rgba: Sequence[float
     pitch = 2.0 * g.slot_half[1] + g.wall
     for k in range(g.num_slots + 1):
         y = -oy + g.wall / 2.0 + k * pitch
-        _add_box(builder, phys, [0.0, y, zc], [ox, g.wall / 2.0, hz], mat)
+        if g.notch_half > 0 and k in (0, g.num_slots):
+            half_len = (ox - g.notch_half) / 2.0
+            for sx in (-1.0, 1.0):
+                _add_box(builder, phys, [sx * (g.notch_half + half_len), y, zc], [half_len, g.wall / 2.0, hz], mat)
+        else:
+            _add_box(builder, phys, [0.0, y, zc], [ox, g.wall / 2.0, hz], mat)
     return _finish(env, builder, name, body_type)
 
 
