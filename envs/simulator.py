@@ -11,7 +11,7 @@ asks). One keyframe action ``(x, y, z, qw, qx, qy, qz, open, ignore_collisions)`
 3. hold the final target until the arm is settled (every arm joint speed below
    ``SETTLE_VELOCITY`` for ``SETTLE_STEPS`` consecutive control steps), so keyframe extraction on
    recorded demos finds the stop;
-4. if the action changes the gripper state, command it and step until the fingers stop,
+4. if the action changes the gripper state, command it and step until the fingers stop moving,
    then settle the arm again.
 
 Failures (IK, planning, a path longer than the step budget, bad action values) come back in
@@ -38,8 +38,9 @@ log = logging.getLogger(__name__)
 SETTLE_VELOCITY = 0.02
 #: Consecutive settled control steps required.
 SETTLE_STEPS = 3
-#: Finger joint speed (m/s) under which the gripper counts as stopped.
-GRIPPER_STOP_VELOCITY = 0.002
+#: Finger travel (m per control step) under which the gripper counts as stopped. (Finger
+#: velocities are no use here: at the closed limit PhysX keeps reporting the driven speed.)
+GRIPPER_STOP_TRAVEL = 1e-4
 #: Minimum / maximum control steps spent actuating the gripper.
 GRIPPER_MIN_STEPS, GRIPPER_MAX_STEPS = 3, 40
 #: Tolerance for ``KeyframeResult.reached``.
@@ -217,11 +218,14 @@ class KeyframeSimulator:
 
     def _actuate_gripper(self, q_arm: np.ndarray, budget: int, record: bool, steps: list) -> int:
         n = 0
+        fingers = _numpy(self.unwrapped.agent.robot.get_qpos())[0, ARM_DOF:]
         while n < min(budget, GRIPPER_MAX_STEPS):
             self._step(q_arm, record, steps)
             n += 1
-            finger_vel = _numpy(self.unwrapped.agent.robot.get_qvel())[0, ARM_DOF:]
-            if n >= GRIPPER_MIN_STEPS and float(np.max(np.abs(finger_vel))) < GRIPPER_STOP_VELOCITY:
+            now = _numpy(self.unwrapped.agent.robot.get_qpos())[0, ARM_DOF:]
+            travel = float(np.max(np.abs(now - fingers)))
+            fingers = now
+            if n >= GRIPPER_MIN_STEPS and travel < GRIPPER_STOP_TRAVEL:
                 break
         return n
 

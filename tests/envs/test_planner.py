@@ -1,0 +1,188 @@
+"""Motion planner: kinematics agree with the simulator, RRT-Connect avoids obstacles, the collision flag, failures."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from dnact_rl.config import EnvConfig
+from envs.base import DNActTaskEnv, keyframe, top_down_quat
+from envs.planner import ARM_DOF, rotation_angle, slerp, trapezoidal_samples
+from envs.spec import TaskSpec
+
+DOWN = top_down_quat(0.0)
+
+
+class PlannerSceneEnv(DNActTaskEnv):
+    """Test scene: a kinematic wall (always an obstacle) and a dynamic box (an obstacle unless collisions are ignored)."""
+
+    SPEC = TaskSpec(env_id="DNAct-PlannerScene-v0", name="planner_scene", variation_type="placement", num_variations=1,
+                    language_template="move around the wall", description="planner test scene", expected_keyframes=1)
+    wall_center = (0.12, 0.0, 0.13)
+    wall_half = (0.05, 0.01, 0.13)
+    box_center = (-0.12, -0.12, 0.03)
+    box_half = 0.03
+
+    @classmethod
+    def variation_words(cls, variation: int) -> dict[str, str]:
+        cls.SPEC.check_variation(variation)
+        return {}
+
+    def _load_task(self, options: dict) -> None:
+        self.wall = self._build_box("wall", self.wall_half, "gray", body_type="kinematic")
+        self.box = self._build_box("box", self.box_half, "red")
+
+    def _init_task(self, rng: np.random.Generator, variation: int) -> None:
+        self.set_actor_pose(self.wall, self.wall_center)
+        self.set_actor_pose(self.box, self.box_center)
+
+    def evaluate(self) -> dict:
+        return {"success": torch.zeros(1, dtype=torch.bool)}
+
+    def expert_keyframes(self):
+        yield from ()
+
+
+@pytest.fixture(scope="module")
+def sim():
+    from envs.simulator import KeyframeSimulator
+
+    s = KeyframeSimulator(PlannerSceneEnv, EnvConfig(camera_names=("front",), image_size=32), render=False)
+    yield s
+    s.close()
+
+
+def _robot_contacts(env, other: str) -> int:
+    n = 0
+    for c in env.scene.get_contacts():
+        names = [b.entity.name for b in c.bodies]  # ManiSkill prefixes "scene-0-"
+        if any(nm.endswith(other) for nm in names) and any("panda" in nm for nm in names) and any(
+                np.linalg.norm(p.impulse) > 0 or p.separation < 0 for p in c.points):
+            n += 1
+    return n
+
+
+def _count_contacts_during(sim, other: str, fn):
+    env = sim.unwrapped
+    original = env.step
+    hits = [0]
+
+    def step(action):
+        out = original(action)
+        hits[0] += _robot_contacts(env, other)
+        return out
+
+    env.step = step
+    try:
+        result = fn()
+    finally:
+        del env.step
+    return result, hits[0]
+
+
+def test_trapezoidal_samples_respect_speed_and_end_on_goal():
+    path = np.array([[0.0, 0.0], [1.0, 0.5], [1.0, 2.0]])
+    dt, v, a = 0.05, 1.0, 2.0
+    traj = trapezoidal_samples(path, dt, v, a)
+    np.testing.assert_allclose(traj[-1], path[-1])
+    steps = np.abs(np.diff(np.vstack([path[:1], traj]), axis=0))
+    assert steps.max() <= v * dt + 1e-9
+    speeds = steps.max(axis=1) / dt
+    assert np.all(np.diff(speeds[:5]) > -1e-9)  # accelerating at the start
+    # total duration close to the trapezoid's: L / v + v / a
+    length = 1.0 + 1.5
+    assert abs(len(traj) * dt - (length / v + v / a)) <= dt + 1e-9
+    assert trapezoidal_samples(path[:1], dt, v, a).shape == (1, 2)
+    with pytest.raises(ValueError, match=r"\(M, D\)"):
+        trapezoidal_samples(np.zeros(3), dt, v, a)
+
+
+def test_slerp_endpoints_and_halfway():
+    q1, q2 = np.array([1.0, 0, 0, 0]), np.array([math.cos(0.5), 0, 0, math.sin(0.5)])
+    np.testing.assert_allclose(slerp(q1, q2, 0.0), q1, atol=1e-12)
+    np.testing.assert_allclose(slerp(q1, q2, 1.0), q2, atol=1e-12)
+    assert rotation_angle(slerp(q1, q2, 0.5), q1) == pytest.approx(0.5, abs=1e-9)
+
+
+@pytest.mark.sim
+def test_forward_kinematics_matches_simulator_tcp(sim):
+    sim.reset(seed=0)
+    planner = sim.planner
+    planner.sync()
+    rng = np.random.default_rng(0)
+    robot = sim.unwrapped.agent.robot
+    for _ in range(3):
+        q = rng.uniform(planner.lower, planner.upper)
+        full = np.concatenate([q, [0.04, 0.04]])
+        robot.set_qpos(torch.as_tensor(full, dtype=torch.float32)[None])
+        tcp = sim.unwrapped.agent.tcp.pose.raw_pose[0].numpy().astype(np.float64)
+        fk = planner.forward_kinematics(q, np.array([0.04, 0.04]))
+        assert np.linalg.norm(fk[:3] - tcp[:3]) < 1e-4
+        assert rotation_angle(fk[3:], tcp[3:]) < 1e-3
+    sim.reset(seed=0)
+
+
+@pytest.mark.sim
+def test_rrt_connect_goes_around_wall_without_touching_it(sim):
+    sim.reset(seed=0)
+    x, _, _ = PlannerSceneEnv.wall_center
+    a = keyframe([x, 0.2, 0.08], DOWN, 1, 0)
+    b = keyframe([x, -0.2, 0.08], DOWN, 1, 0)
+    r = sim.execute_keyframe(a)
+    assert r.reached and not r.planner_failed, r.error
+    r, hits = _count_contacts_during(sim, "wall", lambda: sim.execute_keyframe(b, record=True))
+    assert not r.planner_failed, r.error
+    assert r.method == "rrt_connect"  # the straight line crosses the wall
+    assert hits == 0, f"the arm touched the wall in {hits} control steps"
+    assert r.position_error < 0.01 and r.rotation_error < math.radians(5)
+    # the recorded path rose above the wall top to get across
+    z = np.array([s["tcp_pose"][2] for s in r.steps])
+    assert z.max() > PlannerSceneEnv.wall_center[2] + PlannerSceneEnv.wall_half[2]
+
+
+@pytest.mark.sim
+def test_collision_flag_decides_whether_movable_objects_are_obstacles(sim):
+    sim.reset(seed=0)
+    bx, by, _ = PlannerSceneEnv.box_center
+    start = keyframe([bx, by + 0.15, 0.035], DOWN, 1, 0)
+    r = sim.execute_keyframe(start)
+    assert r.reached, r.error
+    goal = np.array([bx, by - 0.15, 0.035, *DOWN])
+    state = sim.get_state()
+    avoid = sim.planner.plan(goal, ignore_collisions=False)
+    sim.set_state(state)
+    allow = sim.planner.plan(goal, ignore_collisions=True)
+    assert avoid.ok and allow.ok, (avoid.error, allow.error)
+    assert allow.method == "linear"  # straight through the box is allowed
+    assert avoid.method == "rrt_connect"  # the box blocks the straight line
+    # the kinematic wall stays an obstacle even when collisions are ignored
+    sim.planner.sync()
+    assert sim.planner._obstacles["wall"].environment and not sim.planner._obstacles["box"].environment
+
+
+@pytest.mark.sim
+def test_unreachable_pose_is_reported_not_raised(sim):
+    sim.reset(seed=0)
+    q0 = sim.robot_state()["qpos"].copy()
+    for target in ([1.3, 0.0, 0.3], [0.0, 0.0, -0.05]):  # out of reach; inside the table
+        r = sim.execute_keyframe(keyframe(target, DOWN, 1, 0), record=True)
+        assert r.planner_failed and not r.reached
+        assert "IK failed" in r.error
+        assert r.steps == [] and r.control_steps == 0
+    np.testing.assert_allclose(sim.robot_state()["qpos"], q0, atol=1e-4)
+    bad = sim.execute_keyframe(np.zeros(5))
+    assert bad.planner_failed and "shape (9,)" in bad.error
+    nan = sim.execute_keyframe(np.full(9, np.nan))
+    assert nan.planner_failed
+
+
+@pytest.mark.sim
+def test_planned_configurations_are_inside_joint_limits(sim):
+    sim.reset(seed=0)
+    plan = sim.planner.plan(np.array([0.1, 0.25, 0.3, *DOWN]), ignore_collisions=False)
+    assert plan.ok, plan.error
+    assert plan.path.shape[1] == ARM_DOF
+    assert np.all(plan.path >= sim.planner.lower - 1e-6) and np.all(plan.path <= sim.planner.upper + 1e-6)
+    np.testing.assert_allclose(plan.path[0], sim.robot_state()["qpos"][:ARM_DOF], atol=1e-5)
