@@ -312,11 +312,35 @@ class DNActTaskEnv(BaseEnv):
         actor.set_pose(sapien.Pose(p=[float(v) for v in position], q=[float(v) for v in quat]))
 
     def grasp_keyframes(self, position, quat, pre_height: float = PRE_GRASP_HEIGHT, lift_height: float | None = None) -> Iterator[np.ndarray]:
-        """Pre-grasp above (collision-checked), descend (open), close, lift."""
+        """Top-down pick: pre-grasp above (collision-checked, open), grasp (close at the end), lift.
+
+        A keyframe's gripper state is applied once its pose is reached (RLBench semantics), so
+        the grasp keyframe moves with the gripper open and closes it on arrival.
+        """
         p = np.asarray(position, dtype=float)
-        up = np.array([0.0, 0.0, pre_height])
-        yield keyframe(p + up, quat, 1, 0)
-        yield keyframe(p, quat, 1, 1)
+        yield keyframe(p + np.array([0.0, 0.0, pre_height]), quat, 1, 0)
         yield keyframe(p, quat, 0, 1)
         lift = pre_height if lift_height is None else lift_height
         yield keyframe(p + np.array([0.0, 0.0, lift]), quat, 0, 1)
+
+
+def axes_quat(approach, closing) -> np.ndarray:
+    """wxyz quaternion of the TCP frame whose z axis is ``approach`` and y axis is ``closing``.
+
+    (The Panda TCP frame: z points out of the hand between the fingers, y is the finger
+    closing direction, x completes a right-handed frame.) ``closing`` is orthogonalised
+    against ``approach``.
+    """
+    from transforms3d.quaternions import mat2quat
+
+    z = np.asarray(approach, dtype=float)
+    z = z / np.linalg.norm(z)
+    y = np.asarray(closing, dtype=float)
+    y = y - z * (y @ z)
+    n = np.linalg.norm(y)
+    if n < 1e-6:
+        raise ValueError(f"closing direction {closing} is parallel to the approach direction {approach}")
+    y = y / n
+    x = np.cross(y, z)
+    q = mat2quat(np.stack([x, y, z], axis=1))
+    return q if q[0] >= 0 else -q
