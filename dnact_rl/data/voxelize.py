@@ -1,0 +1,122 @@
+"""Point cloud → voxel grid: the input of the 3D encoder (paper: 100³ × 10).
+
+Channel layout of the grid returned by :func:`voxelize` (``VOXEL_CHANNELS``), following
+PerAct / GNFactor:
+
+====  =====================================================================
+0-2   mean world xyz (metres) of the points that fall in the voxel
+3-5   mean RGB in [0, 1] of those points
+6     occupancy: 1 where at least one point fell in the voxel, else 0
+7-9   normalised voxel-centre coordinates ``(i + 0.5) / R`` along x, y, z, in (0, 1)
+====  =====================================================================
+
+Empty voxels are 0 in channels 0-6; channels 7-9 are filled everywhere. The spatial axes
+are ordered ``(X, Y, Z)``: ``grid[b, c, i, j, k]`` is the voxel whose lower corner is
+``lower + (i, j, k) * voxel_size``. :func:`dnact_rl.modules.nerf.sample_volume` reads
+volumes with that same layout.
+
+Voxel ``i`` along an axis covers ``[lower + i·s, lower + (i+1)·s)`` with
+``s = (upper - lower) / R``; a point exactly on the upper face goes to the last voxel.
+Points outside the bounds or with ``mask == False`` are ignored. Everything is one
+``scatter_add`` over all points of the batch (no python loop over points).
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import Tensor
+
+#: Names of the 10 voxel channels, in order.
+VOXEL_CHANNELS = ("mean_x", "mean_y", "mean_z", "mean_r", "mean_g", "mean_b", "occupancy", "index_x", "index_y", "index_z")
+
+BoundsLike = Tensor | Sequence[Sequence[float]]
+
+
+def as_bounds(bounds: BoundsLike, device: torch.device | None = None, dtype: torch.dtype = torch.float32) -> Tensor:
+    """``((x0, y0, z0), (x1, y1, z1))`` (or a (2, 3) tensor) → (2, 3) tensor, checked lower < upper."""
+    b = torch.as_tensor(bounds, dtype=dtype, device=device)
+    if b.shape != (2, 3):
+        raise ValueError(f"expected bounds of shape (2, 3) ((x0,y0,z0),(x1,y1,z1)), got {tuple(b.shape)}")
+    if not bool((b[0] < b[1]).all()):
+        raise ValueError(f"expected bounds with lower < upper on every axis, got {b.tolist()}")
+    return b
+
+
+def voxelize(points: Tensor, rgb: Tensor, mask: Tensor | None, bounds: BoundsLike, resolution: int) -> Tensor:
+    """Average points and colours into a ``resolution³`` grid with 10 channels.
+
+    Args:
+        points: (B, N, 3) float world xyz.
+        rgb: (B, N, 3) float colours in [0, 1] (uint8 0-255 is accepted and rescaled).
+        mask: (B, N) bool, True for valid points; ``None`` = all valid.
+        bounds: workspace ``((x0, y0, z0), (x1, y1, z1))`` in metres (``cfg.env.bounds``).
+        resolution: R voxels per axis (``cfg.voxel.resolution``).
+
+    Returns:
+        (B, 10, R, R, R) float32 grid, channel layout in the module docstring.
+    """
+    if points.dim() != 3 or points.shape[-1] != 3:
+        raise ValueError(f"expected points of shape (B, N, 3), got {tuple(points.shape)}")
+    if rgb.shape != points.shape:
+        raise ValueError(f"expected rgb of shape {tuple(points.shape)} (like points), got {tuple(rgb.shape)}")
+    if mask is None:
+        mask = torch.ones(points.shape[:2], dtype=torch.bool, device=points.device)
+    if mask.shape != points.shape[:2]:
+        raise ValueError(f"expected mask of shape {tuple(points.shape[:2])} (B, N), got {tuple(mask.shape)}")
+    if not isinstance(resolution, int) or isinstance(resolution, bool) or resolution <= 0:
+        raise ValueError(f"expected a positive int resolution, got {resolution!r}")
+    B, N, _ = points.shape
+    R = resolution
+    device = points.device
+    b = as_bounds(bounds, device=device)
+    lower, upper = b[0], b[1]
+    points = points.to(torch.float32)
+    colours = rgb.to(torch.float32) / 255.0 if rgb.dtype == torch.uint8 else rgb.to(torch.float32)
+
+    inside = mask.to(torch.bool) & ((points >= lower) & (points <= upper)).all(-1) & torch.isfinite(points).all(-1)
+    idx = ((points - lower) / (upper - lower) * R).floor().long().clamp_(0, R - 1)  # (B, N, 3)
+    flat = ((idx[..., 0] * R + idx[..., 1]) * R + idx[..., 2])  # (B, N)
+    flat = flat + torch.arange(B, device=device).unsqueeze(1) * (R ** 3)
+    values = torch.cat([points, colours, torch.ones(B, N, 1, device=device)], dim=-1)  # (B, N, 7)
+    values = values * inside.unsqueeze(-1)
+    flat = torch.where(inside, flat, torch.zeros_like(flat))  # masked points add zeros to voxel 0
+
+    sums = torch.zeros(B * R ** 3, 7, device=device)
+    sums.index_add_(0, flat.reshape(-1), values.reshape(-1, 7))
+    sums = sums.view(B, R, R, R, 7)
+    count = sums[..., 6:7]
+    occupied = (count > 0).to(torch.float32)
+    means = sums[..., :6] / count.clamp_min(1.0)
+
+    centres = (torch.arange(R, device=device, dtype=torch.float32) + 0.5) / R
+    cx, cy, cz = torch.meshgrid(centres, centres, centres, indexing="ij")
+    coords = torch.stack([cx, cy, cz], dim=-1).expand(B, R, R, R, 3)
+    grid = torch.cat([means, occupied, coords], dim=-1)  # (B, R, R, R, 10)
+    return grid.permute(0, 4, 1, 2, 3).contiguous()
+
+
+def voxelize_observation(point_map: Tensor, point_mask: Tensor, rgb: Tensor, bounds: BoundsLike, resolution: int) -> Tensor:
+    """Voxelise every valid pixel of all cameras of a keyframe observation.
+
+    Args:
+        point_map: (..., C, H, W, 3) world xyz per pixel (``keys.POINT_MAP``).
+        point_mask: (..., C, H, W) bool (``keys.POINT_MASK``).
+        rgb: (..., C, H, W, 3) uint8 or float in [0, 1] (``keys.RGB``).
+        bounds, resolution: as :func:`voxelize`.
+
+    Returns:
+        (..., 10, R, R, R) grid (the leading shape of the inputs, without C, H, W).
+    """
+    if point_map.dim() < 4 or point_map.shape[-1] != 3:
+        raise ValueError(f"expected point_map of shape (..., C, H, W, 3), got {tuple(point_map.shape)}")
+    if point_mask.shape != point_map.shape[:-1]:
+        raise ValueError(f"expected point_mask of shape {tuple(point_map.shape[:-1])}, got {tuple(point_mask.shape)}")
+    if rgb.shape != point_map.shape:
+        raise ValueError(f"expected rgb of shape {tuple(point_map.shape)} (like point_map), got {tuple(rgb.shape)}")
+    lead = point_map.shape[:-4]
+    pts = point_map.reshape(-1, point_map.shape[-4:-1].numel(), 3)
+    cols = rgb.reshape(pts.shape)
+    msk = point_mask.reshape(pts.shape[:2])
+    grid = voxelize(pts, cols, msk, bounds, resolution)
+    return grid.reshape(*lead, *grid.shape[1:])

@@ -1,0 +1,118 @@
+"""The 3D UNet voxel encoder of the paper's Appendix ("3D Encoder"): voxels → volume feature v.
+
+Layer by layer, with the paper preset (widths ``w = (8, 16, 32, 64, 128, 256)``) and a
+100³ input; every ``convN`` is Conv3d (3×3×3) → BatchNorm3d → LeakyReLU:
+
+==========  ==================================  ===================
+layer       operation                           output
+==========  ==================================  ===================
+conv0       conv 10 → w0, stride 1              100³ × 8
+conv1/2     conv w0 → w1 stride 2; w1 → w1       50³ × 16
+conv3/4     conv w1 → w2 stride 2; w2 → w2       25³ × 32
+conv5/6     conv w2 → w3 stride 2; w3 → w3       13³ × 64
+conv7/8     conv w3 → w4 stride 2; w4 → w4        7³ × 128
+conv9/10    conv w4 → w5; w5 → w5 (stride 1)      7³ × 256
+conv11      conv w5 → w4 (stride 1), + conv8      7³ × 128
+conv13      transposed conv w4 → w3, + conv6     13³ × 64
+conv15      transposed conv w3 → w2, + conv4     25³ × 32
+conv17      transposed conv w2 → w1, + conv2     50³ × 16
+conv19      transposed conv w1 → w0, + conv0    100³ × 8
+conv_out    1×1×1 conv w0 → out_channels        100³ × 64
+==========  ==================================  ===================
+
+Skips are additive, as in the pseudo-code. ``conv_out`` is a plain 1×1×1 projection (no
+norm or activation, so the volume feature is unbounded); with it the paper preset has
+4,720,464 parameters, the paper's "4.72M". The numbering (no conv12/14/16/18) is the
+paper's. The transposed convs are given the skip's spatial size as ``output_size``, so any
+resolution works (odd sizes: 100 → 50 → 25 → 13 → 7 and back).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from dnact_rl.config import EncoderConfig
+
+
+class ConvBlock3d(nn.Module):
+    """Conv3d (or ConvTranspose3d) → BatchNorm3d → LeakyReLU. (B, C_in, X, Y, Z) → (B, C_out, X', Y', Z')."""
+
+    def __init__(self, in_channels: int, out_channels: int, stride: int = 1, transposed: bool = False, negative_slope: float = 0.01) -> None:
+        super().__init__()
+        cls = nn.ConvTranspose3d if transposed else nn.Conv3d
+        self.transposed = transposed
+        self.conv = cls(in_channels, out_channels, kernel_size=3, stride=stride, padding=1)
+        self.norm = nn.BatchNorm3d(out_channels)
+        self.act = nn.LeakyReLU(negative_slope)
+
+    def forward(self, x: Tensor, output_size: tuple[int, ...] | None = None) -> Tensor:
+        if self.transposed:
+            x = self.conv(x, output_size=output_size)
+        else:
+            x = self.conv(x)
+        return self.act(self.norm(x))
+
+
+class VoxelUNet3D(nn.Module):
+    """3D UNet voxel encoder (paper Appendix): (B, 10, R, R, R) voxels → (B, out_channels, R, R, R).
+
+    ``R`` may be any size ≥ 1 (the paper uses 100, the tiny preset 32); the three spatial
+    sizes need not be equal. Output channels ``cfg.out_channels`` (paper: 64) form the
+    volume feature ``v`` from which :func:`dnact_rl.modules.nerf.sample_volume` reads
+    ``v_x``.
+    """
+
+    def __init__(self, cfg: EncoderConfig, in_channels: int = 10) -> None:
+        super().__init__()
+        if not isinstance(cfg, EncoderConfig):
+            raise TypeError(f"expected an EncoderConfig, got {type(cfg).__name__}")
+        if in_channels <= 0:
+            raise ValueError(f"expected in_channels > 0, got {in_channels}")
+        w0, w1, w2, w3, w4, w5 = cfg.widths
+        s = cfg.negative_slope
+        self.in_channels = in_channels
+        self.out_channels = cfg.out_channels
+        self.conv0 = ConvBlock3d(in_channels, w0, negative_slope=s)
+        self.conv1 = ConvBlock3d(w0, w1, stride=2, negative_slope=s)
+        self.conv2 = ConvBlock3d(w1, w1, negative_slope=s)
+        self.conv3 = ConvBlock3d(w1, w2, stride=2, negative_slope=s)
+        self.conv4 = ConvBlock3d(w2, w2, negative_slope=s)
+        self.conv5 = ConvBlock3d(w2, w3, stride=2, negative_slope=s)
+        self.conv6 = ConvBlock3d(w3, w3, negative_slope=s)
+        self.conv7 = ConvBlock3d(w3, w4, stride=2, negative_slope=s)
+        self.conv8 = ConvBlock3d(w4, w4, negative_slope=s)
+        self.conv9 = ConvBlock3d(w4, w5, negative_slope=s)
+        self.conv10 = ConvBlock3d(w5, w5, negative_slope=s)
+        self.conv11 = ConvBlock3d(w5, w4, negative_slope=s)
+        self.conv13 = ConvBlock3d(w4, w3, stride=2, transposed=True, negative_slope=s)
+        self.conv15 = ConvBlock3d(w3, w2, stride=2, transposed=True, negative_slope=s)
+        self.conv17 = ConvBlock3d(w2, w1, stride=2, transposed=True, negative_slope=s)
+        self.conv19 = ConvBlock3d(w1, w0, stride=2, transposed=True, negative_slope=s)
+        self.conv_out = nn.Conv3d(w0, cfg.out_channels, kernel_size=1)
+
+    def forward(self, voxels: Tensor) -> Tensor:
+        """voxels (B, C_in, X, Y, Z) → volume feature (B, out_channels, X, Y, Z)."""
+        if voxels.dim() != 5 or voxels.shape[1] != self.in_channels:
+            raise ValueError(f"expected voxels of shape (B, {self.in_channels}, X, Y, Z), got {tuple(voxels.shape)}")
+        conv0 = self.conv0(voxels)
+        conv2 = self.conv2(self.conv1(conv0))
+        conv4 = self.conv4(self.conv3(conv2))
+        conv6 = self.conv6(self.conv5(conv4))
+        if self.training and conv6.shape[0] * math.prod((n + 1) // 2 for n in conv6.shape[2:]) == 1:
+            raise ValueError(f"voxels of shape {tuple(voxels.shape)} leave one value per channel at the 1/16 level, which "
+                             "BatchNorm cannot normalise in training: use a batch > 1 or a resolution > 16")
+        conv8 = self.conv8(self.conv7(conv6))
+        x = self.conv10(self.conv9(conv8))
+        x = conv8 + self.conv11(x)
+        x = conv6 + self.conv13(x, output_size=conv6.shape[2:])
+        x = conv4 + self.conv15(x, output_size=conv4.shape[2:])
+        x = conv2 + self.conv17(x, output_size=conv2.shape[2:])
+        x = conv0 + self.conv19(x, output_size=conv0.shape[2:])
+        return self.conv_out(x)
+
+
+def count_parameters(module: nn.Module) -> int:
+    """Number of trainable + frozen parameters (BatchNorm running statistics are buffers, not counted)."""
+    return sum(p.numel() for p in module.parameters())

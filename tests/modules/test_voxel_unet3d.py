@@ -1,0 +1,67 @@
+"""The Appendix's 3D UNet: parameter count, shapes, resolution handling, gradients."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from dnact_rl.config import EncoderConfig, paper_config, tiny_config
+from dnact_rl.modules.voxel_unet3d import VoxelUNet3D, count_parameters
+
+PAPER_PARAMETERS = 4.72e6
+
+
+def test_paper_preset_has_paper_parameter_count():
+    n = count_parameters(VoxelUNet3D(paper_config().encoder))
+    assert abs(n - PAPER_PARAMETERS) / PAPER_PARAMETERS < 0.03
+    assert n == 4_720_464  # 3×3×3 convs with bias + BatchNorm affine, 1×1×1 conv_out
+
+
+def test_paper_preset_maps_100_cubed_voxels_to_64_channels_with_paper_level_sizes():
+    torch.manual_seed(0)
+    net = VoxelUNet3D(paper_config().encoder).eval()
+    sizes = {}
+    for name in ("conv0", "conv2", "conv4", "conv6", "conv8", "conv10", "conv13", "conv19"):
+        getattr(net, name).register_forward_hook(lambda m, i, o, name=name: sizes.__setitem__(name, tuple(o.shape[1:])))
+    with torch.no_grad():
+        out = net(torch.randn(1, 10, 100, 100, 100))
+    assert out.shape == (1, 64, 100, 100, 100)
+    assert sizes == {"conv0": (8, 100, 100, 100), "conv2": (16, 50, 50, 50), "conv4": (32, 25, 25, 25),
+                     "conv6": (64, 13, 13, 13), "conv8": (128, 7, 7, 7), "conv10": (256, 7, 7, 7),
+                     "conv13": (64, 13, 13, 13), "conv19": (8, 100, 100, 100)}
+    assert torch.isfinite(out).all()
+
+
+@pytest.mark.parametrize("shape", [(7, 7, 7), (13, 13, 13), (25, 24, 23), (33, 20, 18)])
+def test_any_resolution_keeps_its_spatial_shape(shape):
+    net = VoxelUNet3D(tiny_config().encoder)
+    out = net(torch.randn(2, 10, *shape))
+    assert out.shape == (2, tiny_config().encoder.out_channels, *shape)
+
+
+def test_gradients_reach_every_layer():
+    net = VoxelUNet3D(EncoderConfig(widths=(2, 2, 4, 4, 8, 8), out_channels=3))
+    net(torch.randn(2, 10, 12, 12, 12)).square().mean().backward()
+    missing = [n for n, p in net.named_parameters() if p.grad is None or not torch.any(p.grad != 0)]
+    assert not missing
+
+
+def test_skip_connections_carry_fine_detail():
+    """Changing one input voxel changes the output there more than far away (the 100³-level skip)."""
+    torch.manual_seed(0)
+    net = VoxelUNet3D(EncoderConfig(widths=(4, 4, 8, 8, 16, 16), out_channels=4)).eval()
+    x = torch.randn(1, 10, 16, 16, 16)
+    y = x.clone()
+    y[0, :, 3, 3, 3] += 5.0
+    with torch.no_grad():
+        d = (net(y) - net(x)).abs().sum(1)[0]
+    assert d[3, 3, 3] > 0 and d[3, 3, 3] > d[12, 12, 12]
+
+
+def test_wrong_input_channels_raise():
+    with pytest.raises(ValueError, match=r"expected voxels of shape \(B, 10, X, Y, Z\)"):
+        VoxelUNet3D(tiny_config().encoder)(torch.randn(1, 9, 8, 8, 8))
+
+
+def test_single_bottleneck_voxel_in_training_raises_clear_error():
+    with pytest.raises(ValueError, match="resolution > 16"):
+        VoxelUNet3D(tiny_config().encoder).train()(torch.randn(1, 10, 16, 16, 16))
