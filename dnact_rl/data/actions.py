@@ -6,8 +6,12 @@ A keyframe action is ``(x, y, z, qw, qx, qy, qz, open, ignore_collisions)`` (see
 * the translation to ``[-1, 1]`` by the workspace bounds (``cfg.env.bounds``):
   ``2 (p - lo) / (hi - lo) - 1``; positions outside the bounds map outside ``[-1, 1]``
   (never clipped, so the mapping is exactly invertible);
-* the quaternion to its canonical unit form (``w ≥ 0``; ``q`` and ``−q`` are one rotation, and
-  a regression target must not flip sign between two samples of the same pose);
+* the quaternion to unit norm, its sign chosen in the hemisphere of :data:`QUAT_REFERENCE`
+  (the gripper pointing straight down, wxyz ``(0, 1, 0, 0)``): ``q`` and ``−q`` are one
+  rotation, and a regression target must not flip sign between two samples of nearly the same
+  pose. The storage convention ``w ≥ 0`` would flip exactly there — a top-down grasp has
+  ``w ≈ 0`` — whereas the boundary of the reference hemisphere lies 180° away from top-down
+  (gripper pointing up), which no task uses;
 * open and ignore_collisions from ``{0, 1}`` to ``{-1, 1}``: ``2 a - 1``.
 
 :func:`action_sequences` builds the diffusion target ``ACTION_SEQ`` of every keyframe sample:
@@ -24,12 +28,21 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from dnact_rl.data.rotation import canonical_quaternion
+from dnact_rl.data.rotation import canonical_quaternion, normalize_quaternion
 
-__all__ = ["ACTION_DIM", "action_sequences", "as_bounds", "denormalize_action", "normalize_action"]
+__all__ = ["ACTION_DIM", "QUAT_REFERENCE", "action_sequences", "as_bounds", "denormalize_action", "normalize_action"]
 
 #: size of a keyframe action (translation 3, quaternion 4, open 1, ignore_collisions 1)
 ACTION_DIM = 9
+#: wxyz reference rotation whose hemisphere normalised quaternions are put in (gripper pointing down)
+QUAT_REFERENCE = (0.0, 1.0, 0.0, 0.0)
+
+
+def _reference_hemisphere(q: torch.Tensor) -> torch.Tensor:
+    q = normalize_quaternion(q)
+    ref = torch.tensor(QUAT_REFERENCE, dtype=q.dtype)
+    sign = torch.where((q * ref).sum(-1, keepdim=True) < 0, -torch.ones((), dtype=q.dtype), torch.ones((), dtype=q.dtype))
+    return q * sign
 
 
 
@@ -62,7 +75,7 @@ def normalize_action(action: torch.Tensor | np.ndarray, bounds) -> torch.Tensor 
     b = as_bounds(bounds, a.dtype)
     lo, hi = b[0], b[1]
     trans = 2 * (a[..., :3] - lo) / (hi - lo) - 1
-    quat = canonical_quaternion(a[..., 3:7])
+    quat = _reference_hemisphere(a[..., 3:7])
     flags = 2 * a[..., 7:9] - 1
     out = torch.cat([trans, quat.to(a.dtype), flags], -1)
     return out.numpy() if is_np else out

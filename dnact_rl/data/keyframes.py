@@ -11,16 +11,22 @@ Given per-frame joint velocities ``qvel (S, J)`` and gripper open states ``gripp
 
 1. **still** frames: ``max_j |qvel[i, j]| < velocity_threshold``. Runs of still frames
    separated by at most ``stopped_buffer`` moving frames are merged into one *still stretch*
-   (velocity noise around the threshold does not split a stop).
+   ``[a, b]`` (velocity noise around the threshold does not split a stop).
 2. **gripper change**: every frame ``i ≥ 1`` with ``gripper_open[i] != gripper_open[i-1]`` is
    a keyframe.
-3. **stop**: the first frame of every still stretch is a keyframe, unless the stretch starts at
-   frame 0 (the robot resting at reset), or a gripper change lies within ``stopped_buffer``
-   frames of it (the change is the keyframe of that stop: "arrive and close" is one keyframe).
+3. **stop**: every still stretch gives one keyframe, at its *stillest* frame (smallest
+   ``max_j |qvel|``, the earliest on ties) — the first still frame is still decelerating and
+   the last one already accelerating towards the next target, both a few millimetres off the
+   settled pose — unless
+   * the stretch starts at frame 0 (the robot resting at reset), or
+   * a gripper change lies in ``[a - stopped_buffer, b + stopped_buffer]``: the arm stopped to
+     actuate the gripper, and the change is that stop's keyframe ("arrive and close" is one
+     keyframe, however long the arm settles first), or
+   * the stretch reaches the last frame (that stop is the last frame).
 4. **last frame** ``S - 1`` is a keyframe.
-5. Keyframes made redundant by the last frame are dropped: every keyframe after which the arm
-   stays still until the end and the gripper no longer changes (the last frame has the same
-   pose and gripper state), and a keyframe at ``S - 2`` (PerAct: "if the last two keyframes are
+5. Keyframes made redundant by the last frame are dropped: a gripper change after which the
+   arm stays still until the end with no further change (the last frame has the same pose and
+   gripper state), and a keyframe at ``S - 2`` (PerAct: "if the last two keyframes are
    adjacent, the earlier is dropped").
 
 Frame 0 is never a keyframe: it is the initial observation whose target is the first keyframe.
@@ -97,13 +103,14 @@ def extract_keyframes(
     stretches = still_stretches(v, velocity_threshold, stopped_buffer)
     change_arr = np.asarray(changes, dtype=np.int64)
 
+    speed = np.abs(v).max(axis=1) if v.shape[1] else np.zeros(S)
     keyframes = set(changes)
-    for start, _end in stretches:
-        if start == 0:
+    for start, end in stretches:
+        if start == 0 or end == S - 1:
             continue
-        if change_arr.size and np.any(np.abs(change_arr - start) <= stopped_buffer):
+        if change_arr.size and np.any((change_arr >= start - stopped_buffer) & (change_arr <= end + stopped_buffer)):
             continue
-        keyframes.add(start)
+        keyframes.add(start + int(np.argmin(speed[start: end + 1])))
     keyframes.add(S - 1)
 
     # rule 5: drop keyframes made redundant by the last frame

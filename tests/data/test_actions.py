@@ -15,7 +15,7 @@ def _actions(n: int, seed: int = 0) -> torch.Tensor:
     lo, hi = torch.tensor(BOUNDS[0]), torch.tensor(BOUNDS[1])
     trans = lo + (hi - lo) * torch.rand(n, 3, generator=g)
     q = torch.nn.functional.normalize(torch.randn(n, 4, generator=g), dim=-1)
-    q = q * torch.sign(q[:, :1])  # w >= 0
+    q = q * torch.sign(q[:, 1:2])  # the reference hemisphere: x >= 0
     flags = torch.randint(0, 2, (n, 2), generator=g).float()
     return torch.cat([trans, q, flags], -1)
 
@@ -39,6 +39,17 @@ def test_normalize_fixes_quaternion_sign():
     flipped = a.clone()
     flipped[:, 3:7] *= -1
     assert torch.allclose(normalize_action(flipped, BOUNDS), normalize_action(a, BOUNDS), atol=1e-6)
+
+
+def test_near_top_down_quaternions_do_not_flip_sign():
+    # gripper pointing down, tilted by +-0.01 rad about y: w ~ 0 changes sign between the two
+    c, sn = np.cos(0.005), np.sin(0.005)
+    a = torch.zeros(2, 9)
+    a[0, 3:7] = torch.tensor([sn * 1e-3, c, 0.0, sn])
+    a[1, 3:7] = torch.tensor([-sn * 1e-3, c, 0.0, -sn])
+    a[1, 3:7] *= -1 if a[1, 3] < 0 else 1  # stored convention w >= 0
+    n = normalize_action(a, BOUNDS)
+    assert (n[0, 3:7] - n[1, 3:7]).norm() < 0.02
 
 
 def test_denormalize_binarize_thresholds_flags():
