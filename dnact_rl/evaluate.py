@@ -48,8 +48,8 @@ from dnact_rl.config import DNActConfig
 log = logging.getLogger(__name__)
 
 SPLITS = ("test", "validation")
-#: A factory for one evaluation episode's env: ``(task, variation, env_seed) -> EnvBase``.
-EnvFactory = Callable[[str, int, int], Any]
+#: A factory for one task's evaluation env: ``task -> EnvBase`` (reset reads ``"seed"`` and ``VARIATION``).
+EnvFactory = Callable[[str], Any]
 
 
 class EvaluationError(RuntimeError):
@@ -339,13 +339,12 @@ def generalization_tasks() -> list[str]:
 
 def task_num_variations(task: str) -> int:
     """Number of variations of a suite (or generalization) task, from its ``SPEC``."""
-    from envs import tasks as suite
+    import envs
 
-    for registry in (suite.TASKS, getattr(suite, "GENERALIZATION", {})):
-        if task in registry:
-            return int(registry[task].SPEC.num_variations)
-    known = sorted(suite.TASKS) + sorted(getattr(suite, "GENERALIZATION", {}))
-    raise EvaluationError(f"unknown task {task!r}; known tasks: {known}")
+    try:
+        return int(envs.task_spec(task).num_variations)
+    except KeyError as e:
+        raise EvaluationError(f"unknown task {task!r}: {e}") from e
 
 
 def check_seed_separation(cfg: DNActConfig, seeds: Sequence[int] | None = None) -> None:
@@ -404,7 +403,7 @@ def _find_task_env(env: Any) -> Any:
         seen.add(id(obj))
         if callable(getattr(obj, "expert_keyframes", None)):
             return obj
-        for name in ("unwrapped", "simulator", "sim", "base_env", "env", "_env"):
+        for name in ("unwrapped", "_sim", "simulator", "sim", "base_env", "env", "_env"):
             try:
                 stack.append(getattr(obj, name, None))
             except Exception:  # noqa: BLE001 - properties of half-built envs may raise
@@ -449,6 +448,8 @@ class OraclePolicy(TensorDictModuleBase):
         index = int(tensordict.get(keys.KEYFRAME_INDEX).reshape(-1)[0]) if keys.KEYFRAME_INDEX in tensordict.keys() else None
         if index == 0 and self._last_index not in (None, 0):
             self._expert = None  # a new episode in the same env
+            self._task_env = _find_task_env(self._env)
+            self._last_action = None
         if self._last_action is None or index is None or index != self._last_index:
             if self._expert is None:
                 self._expert = iter(self._task_env.expert_keyframes())
@@ -494,6 +495,80 @@ class RandomKeyframePolicy(TensorDictModuleBase):
 
 
 # ============================================================================ rollout
+#: Observation key added by :class:`EpisodeScheduleTransform`: index of the episode in the schedule.
+EVAL_EPISODE = "eval_episode"
+#: Reset-TensorDict key the suite env reads the episode seed from (``envs.torchrl_env.SEED_KEY``).
+RESET_SEED_KEY = "seed"
+
+
+def _episode_schedule_transform_class() -> type:
+    from torchrl.data import Unbounded
+    from torchrl.envs.transforms import Transform
+
+    class EpisodeScheduleTransform(Transform):
+        """Plays a fixed list of episodes: each reset asks the env for the next (seed, variation).
+
+        Writes ``"seed"`` and ``VARIATION`` into the reset TensorDict (read by the suite env,
+        see ``envs.torchrl_env``) and stamps every observation with ``EVAL_EPISODE``, the
+        index of the episode being played, so trajectories map to their schedule entries
+        exactly. Resets past the end of the schedule replay its last episode.
+        """
+
+        def __init__(self, specs: Sequence[EpisodeSpec]) -> None:
+            super().__init__(in_keys=[], out_keys=[EVAL_EPISODE])
+            if not specs:
+                raise EvaluationError("an episode schedule needs at least one episode")
+            self.specs = list(specs)
+            self.resets = 0
+            self.current = 0
+
+        def _reset_env_preprocess(self, tensordict):
+            self.current = min(self.resets, len(self.specs) - 1)
+            self.resets += 1
+            spec = self.specs[self.current]
+            td = tensordict.copy() if tensordict is not None else TensorDict({}, batch_size=[])
+            td.set(RESET_SEED_KEY, torch.tensor(spec.env_seed, dtype=torch.int64))
+            td.set(keys.VARIATION, torch.tensor(spec.variation, dtype=torch.int64))
+            return td
+
+        def _stamp(self, td):
+            td.set(EVAL_EPISODE, torch.tensor(self.current, dtype=torch.int64))
+            return td
+
+        def _reset(self, tensordict, tensordict_reset):
+            return self._stamp(tensordict_reset)
+
+        def _step(self, tensordict, next_tensordict):
+            return self._stamp(next_tensordict)
+
+        def transform_observation_spec(self, observation_spec):
+            observation_spec[EVAL_EPISODE] = Unbounded(shape=(), dtype=torch.int64)
+            return observation_spec
+
+    return EpisodeScheduleTransform
+
+
+class _SeededPolicy(TensorDictModuleBase):
+    """Seeds the global torch RNG with the episode's env seed before the policy's first call in it.
+
+    Every call at ``KEYFRAME_INDEX == 0`` reseeds (the collector may probe the policy once on the
+    first reset), so an episode's policy randomness depends on its env seed only.
+    """
+
+    def __init__(self, policy: TensorDictModuleBase, specs: Sequence[EpisodeSpec]) -> None:
+        super().__init__()
+        self.policy = policy
+        self.in_keys = list(dict.fromkeys([*getattr(policy, "in_keys", []), EVAL_EPISODE, keys.KEYFRAME_INDEX]))
+        self.out_keys = list(getattr(policy, "out_keys", [keys.ACTION]))
+        self.seeds = [s.env_seed for s in specs]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if EVAL_EPISODE in tensordict.keys() and keys.KEYFRAME_INDEX in tensordict.keys():
+            if int(tensordict.get(keys.KEYFRAME_INDEX).reshape(-1)[0]) == 0:
+                torch.manual_seed(self.seeds[int(tensordict.get(EVAL_EPISODE).reshape(-1)[0])])
+        return self.policy(tensordict)
+
+
 class _CachedLanguageEncoder:
     """Wraps a language encoder so each instruction is encoded once per evaluation."""
 
@@ -511,17 +586,27 @@ class _CachedLanguageEncoder:
 
 
 def make_env_factory(cfg: DNActConfig, language_encoder: Callable[[list[str]], torch.Tensor] | None = None) -> EnvFactory:
-    """The suite env for one episode: ``envs.make_env(task, variation, seed, cfg.env, encoder)``."""
+    """The suite env of one task: ``envs.make_env(task, config=cfg.env, language_encoder=...)``.
+
+    The language encoder defaults to ``make_language_encoder(cfg.features)`` (the policy's),
+    created once and shared by every env the factory makes.
+    """
     import envs
 
-    if language_encoder is None:
-        from dnact_rl.features.language import make_language_encoder
+    holder: dict[str, Callable[[list[str]], torch.Tensor]] = {}
 
-        language_encoder = make_language_encoder(cfg.features)
-    encoder = _CachedLanguageEncoder(language_encoder)
+    def encoder(texts: list[str]) -> torch.Tensor:
+        if "enc" not in holder:
+            if language_encoder is not None:
+                holder["enc"] = _CachedLanguageEncoder(language_encoder)
+            else:
+                from dnact_rl.features.language import make_language_encoder
 
-    def factory(task: str, variation: int, env_seed: int):
-        return envs.make_env(task, variation=variation, seed=env_seed, config=cfg.env, language_encoder=encoder)
+                holder["enc"] = _CachedLanguageEncoder(make_language_encoder(cfg.features))
+        return holder["enc"](texts)
+
+    def factory(task: str):
+        return envs.make_env(task, config=cfg.env, language_encoder=encoder)
 
     return factory
 
@@ -542,44 +627,60 @@ def _flag(traj: TensorDictBase, key: tuple[str, str]) -> torch.Tensor:
     return torch.zeros(traj.shape[0], dtype=torch.bool)
 
 
-def run_episode(policy: TensorDictModuleBase, env: Any, spec: EpisodeSpec, max_keyframes: int,
-                keep_frames: bool = False) -> tuple[EpisodeOutcome, list[np.ndarray]]:
-    """Play one episode of ``env`` (already seeded for ``spec``) with ``policy`` through a Collector.
+def run_episodes(policy: TensorDictModuleBase, env: Any, specs: Sequence[EpisodeSpec], max_keyframes: int,
+                 keep_frames: Callable[[EpisodeSpec], bool] | None = None
+                 ) -> Iterable[tuple[EpisodeOutcome, list[np.ndarray]]]:
+    """Play ``specs`` (episodes of one task) in ``env`` with ``policy`` through one ``Collector``.
 
-    The collector yields exactly one complete trajectory (``trajs_per_batch=1``) of at most
-    ``max_keyframes`` steps; the policy's randomness is seeded with ``spec.env_seed`` (and the
-    global RNG restored afterwards). The env is closed at the end.
+    The env is wrapped in :class:`EpisodeScheduleTransform`; the collector yields one complete
+    trajectory per batch (``trajs_per_batch=1``) of at most ``max_keyframes`` keyframe actions.
+    Yields ``(outcome, frames)`` per episode in schedule order (frames: first camera's RGB per
+    keyframe, when ``keep_frames(spec)``). The global RNG is restored and the env closed after.
     """
     from torchrl.collectors import Collector
+    from torchrl.envs import TransformedEnv
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+    specs = list(specs)
     if hasattr(policy, "bind_env"):
         policy.bind_env(env)
-    t0 = time.perf_counter()
+    wrapped_env = TransformedEnv(env, _episode_schedule_transform_class()(specs))
+    seeded = _SeededPolicy(policy, specs)
     collector = None
     with torch.random.fork_rng(devices=[]), set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-        torch.manual_seed(spec.env_seed)
         try:
-            collector = Collector(env, policy, frames_per_batch=1, total_frames=-1, trajs_per_batch=1, traj_format="cat",
-                                  max_frames_per_traj=max_keyframes, exploration_type=ExplorationType.DETERMINISTIC,
-                                  auto_register_policy_transforms=False)
-            traj = next(iter(collector))
+            collector = Collector(wrapped_env, seeded, frames_per_batch=1, total_frames=-1, trajs_per_batch=1,
+                                  traj_format="cat", max_frames_per_traj=max_keyframes,
+                                  exploration_type=ExplorationType.DETERMINISTIC, auto_register_policy_transforms=False)
+            t0 = time.perf_counter()
+            done: set[int] = set()
+            for traj in collector:
+                traj = traj.reshape(-1)
+                index = int(traj.get(EVAL_EPISODE)[0])
+                if index in done or index != len(done):
+                    raise EvaluationError(f"collector returned episode {index} out of order (played: {sorted(done)})")
+                done.add(index)
+                spec = specs[index]
+                now = time.perf_counter()
+                yield _outcome(traj, spec, now - t0), (_first_camera_frames(traj) if keep_frames and keep_frames(spec) else [])
+                t0 = time.perf_counter()
+                if len(done) == len(specs):
+                    break
         finally:
             if collector is not None:
                 collector.shutdown(close_env=True, raise_on_error=False)
-    traj = traj.reshape(-1)
-    success = bool(_flag(traj, ("next", keys.SUCCESS)).any())
-    planner_failures = int(_flag(traj, ("next", keys.PLANNER_FAILED)).sum())
-    truncated = bool(_flag(traj, ("next", keys.TRUNCATED))[-1]) and not success
-    variation = spec.variation
+
+
+def _outcome(traj: TensorDictBase, spec: EpisodeSpec, wall_s: float) -> EpisodeOutcome:
     if keys.VARIATION in traj.keys():
         reported = int(traj.get(keys.VARIATION).reshape(-1)[0])
         if reported != spec.variation:
             raise EvaluationError(f"env for {spec.task} reports variation {reported}, expected {spec.variation}")
-    outcome = EpisodeOutcome(task=spec.task, variation=variation, seed=spec.seed, episode=spec.episode, env_seed=spec.env_seed,
-                             success=success, keyframes=int(traj.shape[0]), planner_failures=planner_failures,
-                             truncated=truncated, wall_s=time.perf_counter() - t0)
-    return outcome, (_first_camera_frames(traj) if keep_frames else [])
+    success = bool(_flag(traj, ("next", keys.SUCCESS)).any())
+    return EpisodeOutcome(task=spec.task, variation=spec.variation, seed=spec.seed, episode=spec.episode,
+                          env_seed=spec.env_seed, success=success, keyframes=int(traj.shape[0]),
+                          planner_failures=int(_flag(traj, ("next", keys.PLANNER_FAILED)).sum()),
+                          truncated=bool(_flag(traj, ("next", keys.TRUNCATED))[-1]) and not success, wall_s=wall_s)
 
 
 def evaluate_policy(actor: TensorDictModuleBase, cfg: DNActConfig, tasks: Sequence[str] | None = None,
@@ -593,11 +694,13 @@ def evaluate_policy(actor: TensorDictModuleBase, cfg: DNActConfig, tasks: Sequen
 
     Args:
         actor: TorchRL policy (observation TensorDict → ``ACTION`` (9,)); a ``bind_env(env)``
-            method, if present, is called with each episode's env (see :class:`OraclePolicy`).
+            method, if present, is called with each task's env (see :class:`OraclePolicy`).
         tasks: env ids (default :func:`default_tasks`).
         split: ``"test"`` (``eval.seed_base``) or ``"validation"`` (``eval.validation_seed_base``).
         seeds / episodes: override ``cfg.eval.seeds`` / the split's episodes per task.
-        env_factory: ``(task, variation, env_seed) -> EnvBase`` (default :func:`make_env_factory`).
+        env_factory: ``task -> EnvBase`` whose reset reads ``"seed"`` and ``VARIATION`` from the
+            reset TensorDict (default :func:`make_env_factory`: the suite env).
+        num_variations: variations per task (default: the task's ``SPEC``).
         logger: a ``MetricLogger``; receives :meth:`EvalResult.metrics` (with ``metric_prefix``) at ``step``
             and, with ``frames_dir``, the PNG/GIF of the first episode of each task.
         frames_dir: where to write ``<task>.png`` (frame strip) and ``<task>.gif`` of each task's first episode.
@@ -605,6 +708,8 @@ def evaluate_policy(actor: TensorDictModuleBase, cfg: DNActConfig, tasks: Sequen
     tasks = list(default_tasks(cfg) if tasks is None else tasks)
     if not tasks:
         raise EvaluationError("no tasks to evaluate")
+    if len(set(tasks)) != len(tasks):
+        raise EvaluationError(f"task listed twice in {tasks}")
     schedule = episode_schedule(cfg, tasks, split, seeds, episodes, num_variations)
     if env_factory is None:
         env_factory = make_env_factory(cfg, language_encoder)
@@ -613,29 +718,36 @@ def evaluate_policy(actor: TensorDictModuleBase, cfg: DNActConfig, tasks: Sequen
         actor.eval()
     outcomes: list[EpisodeOutcome] = []
     frames_written: list[Path] = []
-    iterator: Iterable[EpisodeSpec] = schedule
+    bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        iterator = tqdm(schedule, desc=f"evaluate ({split})", unit="episode")
+        bar = tqdm(total=len(schedule), desc=f"evaluate ({split})", unit="episode")
+    first = schedule[0].seed
     t0 = time.perf_counter()
     try:
-        for spec in iterator:
-            keep = frames_dir is not None and spec.seed == schedule[0].seed and spec.episode == 0
-            env = env_factory(spec.task, spec.variation, spec.env_seed)
-            outcome, frames = run_episode(actor, env, spec, cfg.env.max_keyframes, keep_frames=keep)
-            outcomes.append(outcome)
-            log.debug("%s seed %d episode %d (v%d): success=%s keyframes=%d planner_failures=%d",
-                      spec.task, spec.seed, spec.episode, spec.variation, outcome.success, outcome.keyframes,
-                      outcome.planner_failures)
-            if keep and frames:
-                from dnact_rl.plots import save_frame_strip, save_gif
+        for task in tasks:
+            specs = [s for s in schedule if s.task == task]
+            env = env_factory(task)
+            keep = (lambda sp: sp.seed == first and sp.episode == 0) if frames_dir is not None else None
+            for outcome, frames in run_episodes(actor, env, specs, cfg.env.max_keyframes, keep):
+                outcomes.append(outcome)
+                if bar is not None:
+                    bar.update(1)
+                log.debug("%s seed %d episode %d (v%d, env seed %d): success=%s keyframes=%d planner_failures=%d",
+                          task, outcome.seed, outcome.episode, outcome.variation, outcome.env_seed, outcome.success,
+                          outcome.keyframes, outcome.planner_failures)
+                if frames:
+                    from dnact_rl.plots import save_frame_strip, save_gif
 
-                frames_written.append(save_frame_strip(frames, Path(frames_dir) / f"{spec.task}.png",
-                                                       title=f"{spec.task} v{spec.variation} seed {spec.env_seed}: "
-                                                             f"{'success' if outcome.success else 'failure'}"))
-                frames_written.append(save_gif(frames, Path(frames_dir) / f"{spec.task}.gif"))
+                    verdict = "success" if outcome.success else "failure"
+                    frames_written.append(save_frame_strip(
+                        frames, Path(frames_dir) / f"{task}.png",
+                        title=f"{task} v{outcome.variation} env seed {outcome.env_seed}: {verdict}"))
+                    frames_written.append(save_gif(frames, Path(frames_dir) / f"{task}.gif"))
     finally:
+        if bar is not None:
+            bar.close()
         if was_training and hasattr(actor, "train"):
             actor.train()
     wall = time.perf_counter() - t0

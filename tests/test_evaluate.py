@@ -67,10 +67,13 @@ class ToyTask:
 
 
 class ToyReachEnv(EnvBase):
-    def __init__(self, task: str, variation: int, seed: int) -> None:
+    """One task; each reset reads the episode's ``"seed"`` and ``VARIATION`` from the reset TensorDict."""
+
+    def __init__(self, task: str) -> None:
         super().__init__(batch_size=torch.Size([]))
-        self.task, self.variation, self.scene_seed = task, variation, seed
+        self.task = task
         self.simulator: ToyTask | None = None
+        self.resets: list[tuple[int, int]] = []
         self.observation_spec = Composite({
             keys.KEYFRAME_INDEX: Unbounded((), dtype=torch.int64), keys.VARIATION: Unbounded((), dtype=torch.int64),
             keys.TASK_ID: Unbounded((), dtype=torch.int64), keys.PROPRIO: Unbounded((18,)),
@@ -90,7 +93,9 @@ class ToyReachEnv(EnvBase):
                 keys.PLANNER_FAILED: torch.tensor([failed])}
 
     def _reset(self, tensordict=None, **kwargs):
-        self.simulator = ToyTask(self.task, self.variation, self.scene_seed)
+        seed, self.variation = int(tensordict["seed"]), int(tensordict[keys.VARIATION])
+        self.resets.append((seed, self.variation))
+        self.simulator = ToyTask(self.task, self.variation, seed)
         self.k = 0
         f = torch.zeros(1, dtype=torch.bool)
         return TensorDict({**self._obs(0, False), keys.DONE: f, keys.TERMINATED: f.clone(), keys.TRUNCATED: f.clone(),
@@ -109,12 +114,18 @@ class ToyReachEnv(EnvBase):
 
 
 class RecordingFactory:
-    def __init__(self) -> None:
-        self.calls: list[tuple[str, int, int]] = []
+    """Makes one env per task and remembers every (task, seed, variation) reset."""
 
-    def __call__(self, task: str, variation: int, env_seed: int) -> ToyReachEnv:
-        self.calls.append((task, variation, env_seed))
-        return ToyReachEnv(task, variation, env_seed)
+    def __init__(self) -> None:
+        self.envs: list[ToyReachEnv] = []
+
+    def __call__(self, task: str) -> ToyReachEnv:
+        self.envs.append(ToyReachEnv(task))
+        return self.envs[-1]
+
+    @property
+    def calls(self) -> list[tuple[str, int, int]]:
+        return [(e.task, v, s) for e in self.envs for s, v in e.resets]
 
 
 def _cfg(**over):
@@ -207,7 +218,10 @@ def test_env_receives_the_scheduled_seed_and_variation():
     factory = RecordingFactory()
     res = _evaluate(OraclePolicy(), env_factory=factory, split="validation")
     cfg = _cfg()
-    assert [c[2] for c in factory.calls] == [e.env_seed for e in res.episodes]
+    for env in factory.envs:  # one env per task, reset once per scheduled episode (+ the collector's final auto-reset)
+        played = [s for s, _ in env.resets]
+        expected = [e.env_seed for e in res.episodes if e.task == env.task]
+        assert played[:len(expected)] == expected and set(played[len(expected):]) <= {expected[-1]}
     assert min(c[2] for c in factory.calls) >= cfg.eval.validation_seed_base
     assert {(e.task, e.variation) for e in res.episodes} == {("Toy-ReachA-v0", 0), ("Toy-ReachA-v0", 1),
                                                              ("Toy-ReachB-v0", 0), ("Toy-ReachB-v0", 1)}
@@ -277,9 +291,10 @@ def test_best_checkpoint_is_chosen_on_validation_and_reported_on_test(tmp_path):
     assert run.best_checkpoint == ckpts[1] and run.final_checkpoint == ckpts[2]
     assert run.best.overall().mean == 1.0 and run.final.overall().mean == 0.0
     assert [s for s, _ in logger.series("val/success/mean")] == [2, 4, 6]
-    val_seeds = {c[2] for c in factory.calls[: 3 * 2 * 2 * 2]}
+    val_seeds = {e.env_seed for r in run.selection.validation.values() for e in r.episodes}
     test_seeds = {e.env_seed for e in run.final.episodes}
     assert min(val_seeds) >= cfg.eval.validation_seed_base and not val_seeds & test_seeds
+    assert {c[2] for c in factory.calls} == val_seeds | test_seeds
     assert logger.series("best/success/mean") == [(None, 1.0)] and logger.series("success/mean") == [(None, 0.0)]
     sel = select_best_checkpoint(ckpts[:1], cfg, list(TOY_TASKS), load_fn=load_fn, env_factory=factory,
                                  num_variations=TOY_VARIATIONS)
@@ -325,3 +340,23 @@ def test_corrupt_result_file_is_reported(tmp_path):
         EvalResult.load(p)
     r = _synthetic({0: [True]})
     assert EvalResult.load(r.save(tmp_path / "ok.json")).overall().mean == 1.0
+
+
+# ============================================================================ the suite env
+@pytest.mark.slow
+@pytest.mark.sim
+def test_oracle_and_random_on_suite_tasks(tmp_path):
+    """The same collector path in ManiSkill: the scripted expert succeeds, random keyframes do not."""
+    import envs
+
+    tasks = [t for t in ("DNAct-SlideBlock-v0", "DNAct-LiftCylinder-v0") if t in envs.list_tasks()]
+    assert tasks, f"expected SlideBlock/LiftCylinder in the suite {envs.list_tasks()}"
+    cfg = make_config("smoke", **{"eval.episodes_per_task": 2, "env.max_keyframes": 12})
+    oracle = evaluate_policy(OraclePolicy(), cfg, tasks, frames_dir=tmp_path)
+    rand = evaluate_policy(RandomKeyframePolicy(cfg.env.bounds), cfg, tasks)
+    assert oracle.overall().mean == 1.0, [(e.task, e.env_seed, e.keyframes, e.planner_failures) for e in oracle.episodes]
+    assert rand.overall().mean == 0.0
+    assert {e.variation for e in oracle.episodes} == {0, 1}
+    assert (tmp_path / f"{tasks[0]}.png").exists()
+    again = evaluate_policy(OraclePolicy(), cfg, tasks[:1])
+    assert [e.keyframes for e in again.episodes] == [e.keyframes for e in oracle.episodes if e.task == tasks[0]]
