@@ -34,8 +34,9 @@ from envs.planner import ARM_DOF, PandaPlanner, rotation_angle
 
 log = logging.getLogger(__name__)
 
-#: Arm joint speed (rad/s) under which the arm counts as settled (keyframe extraction uses 0.1).
-SETTLE_VELOCITY = 0.02
+#: Arm joint speed (rad/s) under which the arm counts as settled (half the keyframe-extraction
+#: threshold of 0.1; in contact, e.g. holding a door handle, PhysX reports a few hundredths).
+SETTLE_VELOCITY = 0.05
 #: Consecutive settled control steps required.
 SETTLE_STEPS = 3
 #: Finger travel (m per control step) under which the gripper counts as stopped. (Finger

@@ -113,3 +113,19 @@ def test_unknown_task_and_variation_errors_list_what_exists():
         make_env("DNAct-Nope-v0", config=CONFIG, language_encoder=hashing_encoder)
     with pytest.raises(ValueError, match=r"variation\(s\): 0\.\.3"):
         make_env(SLIDE_BLOCK, variation=9, config=CONFIG, language_encoder=hashing_encoder)
+
+
+def test_tasks_cli_lists_every_task_with_its_template(capsys):
+    from dnact_rl.cli import main
+    from envs import list_generalization_tasks, list_tasks, task_spec
+
+    assert main(["tasks"]) == 0
+    out = capsys.readouterr().out
+    for task in list_tasks() + list_generalization_tasks():
+        spec = task_spec(task)
+        line = next(ln for ln in out.splitlines() if ln.startswith(task))
+        assert spec.variation_type in line and f'"{spec.language_template}"' in line
+        assert (" *" in line) == (spec.generalization_of is not None)
+    assert f"{len(list_tasks())} training task(s)" in out
+    with pytest.raises(KeyError, match=SLIDE_BLOCK):
+        task_spec("DNAct-Nope-v0")
