@@ -483,7 +483,7 @@ def tiny_config() -> DNActConfig:
         preset="tiny",
         env=EnvConfig(image_size=64, max_keyframes=12),
         demos=DemoConfig(demos_per_task=10, action_seq_len=4),
-        features=FeatureConfig(feature_dim=64, batch_size=8),
+        features=FeatureConfig(feature_dim=64, batch_size=8, input_size=128),
         voxel=VoxelConfig(resolution=32),
         encoder=EncoderConfig(widths=(4, 8, 16, 32, 32, 64), out_channels=16),
         render=RenderConfig(hidden_dim=64, num_layers=2, ray_batch=256, num_samples=24, num_importance=8, pos_freqs=4, dir_freqs=2),
