@@ -268,6 +268,24 @@ class FeatureCache:
         native = self.load_native(episode_id, keyframe, camera)
         return upsample_features(native, tuple(self.entry(episode_id)["image_size"]))
 
+    def sample(self, episode_id: str, keyframe: int, camera: int | str, pixels: torch.Tensor) -> torch.Tensor:
+        """Features at image pixels ``pixels (..., 2)`` = (row, col) in image pixel units → ``(..., D)`` float32.
+
+        Bilinear from the stored native map; at integer pixels it equals ``load(...)[:, row, col]``
+        (up to float16 rounding of the upsampled map), without materialising the ``(D, H, W)`` map —
+        what ray-based pretraining needs (e.g. 512 rays per step).
+        """
+        import torch.nn.functional as F
+
+        if pixels.shape[-1] != 2:
+            raise ValueError(f"expected pixels of shape (..., 2) as (row, col), got {tuple(pixels.shape)}")
+        native = self.load_native(episode_id, keyframe, camera).to(torch.float32)  # (D, h, w)
+        h, w = self.entry(episode_id)["image_size"]
+        flat = pixels.reshape(-1, 2).to(torch.float32)
+        grid = torch.stack([2 * (flat[:, 1] + 0.5) / w - 1, 2 * (flat[:, 0] + 0.5) / h - 1], dim=-1)  # (N, 2) as (x, y)
+        out = F.grid_sample(native[None], grid[None, None], mode="bilinear", padding_mode="border", align_corners=False)
+        return out[0, :, 0].T.reshape(*pixels.shape[:-1], native.shape[0])
+
     def verify(self) -> list[str]:
         """Episode ids whose files are missing or whose sha256 does not match the manifest."""
         bad = []

@@ -55,6 +55,19 @@ def test_cache_round_trips_features(tmp_path, extractor):
     assert native.shape == (2, 2, 16, 8, 8) and native.dtype == torch.float16
 
 
+def test_sampling_pixels_matches_the_upsampled_map(tmp_path, extractor):
+    eps = _episodes(1, size=40)
+    cache, _ = build_from_episodes(eps, tmp_path, extractor)
+    full = cache.load(eps[0].episode_id, 1, 0).float()  # (16, 40, 40)
+    g = torch.Generator().manual_seed(1)
+    pix = torch.randint(0, 40, (50, 2), generator=g)
+    got = cache.sample(eps[0].episode_id, 1, 0, pix)
+    assert got.shape == (50, 16)
+    want = full[:, pix[:, 0], pix[:, 1]].T
+    torch.testing.assert_close(got, want, atol=1e-2 * full.abs().max().item(), rtol=1e-2)
+    assert cache.sample(eps[0].episode_id, 1, 0, pix.reshape(5, 10, 2)).shape == (5, 10, 16)
+
+
 def test_second_build_reuses_without_recompute(tmp_path, extractor):
     eps = _episodes()
     build_from_episodes(eps, tmp_path, extractor)
@@ -168,3 +181,31 @@ def test_demo_checksum_covers_images_and_instruction():
     rgb2 = rgb.clone()
     rgb2[0, 0, 0, 0, 0] = 1
     assert demo_checksum(rgb2, "a") != base
+
+
+def test_build_feature_cache_reads_the_demo_store(tmp_path):
+    """End to end through storage.demo_store.DemoStore: every keyframe × camera cached, reused on the second call."""
+    from synthetic_demos import synthetic_episode
+
+    from dnact_rl import keys
+    from storage.demo_store import DemoStore
+    from storage.feature_cache import build_feature_cache
+
+    store = DemoStore(tmp_path / "demos")
+    for seed in range(2):
+        store.write_episode(**synthetic_episode(seed=seed, num_keyframes=3, size=16))
+    cfg = make_config("tiny", **{"features.input_size": 64, "features.feature_dim": 16})
+    root = build_feature_cache(tmp_path / "demos", tmp_path / "features", cfg, progress=False)
+    cache = FeatureCache.for_config(root, cfg)
+    assert cache.episode_ids() == sorted(store.episode_ids())
+    eid = cache.episode_ids()[0]
+    ep = store.load_episode(eid)
+    rgb = ep.keyframes[keys.RGB]
+    cache.assert_fresh(eid, rgb, ep.meta["instruction"])
+    k, c = rgb.shape[:2]
+    assert cache.entry(eid)["shape"][:3] == [k, c, 16] and cache.entry(eid)["camera_names"] == ["front", "wrist"]
+    assert cache.load(eid, k - 1, "wrist").shape == (16, 16, 16)
+    assert cache.manifest["last_build"]["computed"] == 2
+    build_feature_cache(tmp_path / "demos", tmp_path / "features", cfg, progress=False)
+    second = FeatureCache.for_config(root, cfg).manifest["last_build"]
+    assert (second["computed"], second["reused"], second["images"]) == (0, 2, 0)
