@@ -1,0 +1,296 @@
+"""Policy training: overfitting, exact resume, SIGKILL safety, v_s cache, checkpoints, augmentation."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from dnact_rl import keys as K
+from dnact_rl.agent import DNActModel, SemanticFeatures, make_network
+from dnact_rl.config import make_config
+from dnact_rl.data.actions import action_sequences
+from dnact_rl.data.points import sample_points
+from dnact_rl.data.rotation import bins_to_quaternion, quaternion_angle, quaternion_to_bins
+from dnact_rl.modules.voxel_unet3d import VoxelUNet3D
+from dnact_rl.objectives.dnact_loss import DNActLoss
+from dnact_rl.tracking import MemoryLogger
+from dnact_rl.train import augment_batch, compute_semantic_features, load_policy, train_policy
+from storage.checkpoints import load_checkpoint
+
+TESTS = Path(__file__).resolve().parent
+ROOT = TESTS.parent
+
+
+def synthetic_dataset(cfg, num_tasks: int = 2, episodes_per_task: int = 2, keyframes: int = 3, seed: int = 0,
+                      cameras: int = 2, image: int = 8) -> TensorDict:
+    """Keyframe samples with every documented key, built with the demos part's point sampling and
+    action-sequence functions; scenes are random points in the workspace, targets random poses."""
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = torch.tensor(cfg.env.bounds)
+    n, T = cfg.pointnext.num_points, cfg.demos.action_seq_len
+    rows = []
+    for task in range(num_tasks):
+        lang = torch.randn(cfg.features.language_dim, generator=g)
+        for ep in range(episodes_per_task):
+            bins = torch.randint(18, 54, (keyframes, 3), generator=g)
+            quat = bins_to_quaternion(bins, 72)
+            trans = lo + (hi - lo) * (0.2 + 0.6 * torch.rand(keyframes, 3, generator=g))
+            flags = torch.randint(0, 2, (keyframes, 2), generator=g).float()
+            actions = torch.cat([trans, quat, flags], -1)
+            seq = action_sequences(actions, T, cfg.env.bounds)
+            for j in range(keyframes):
+                pm = lo + (hi - lo) * torch.rand(cameras, image, image, 3, generator=g)
+                mask = torch.rand(cameras, image, image, generator=g) > 0.1
+                rgb = torch.randint(0, 256, (cameras, image, image, 3), generator=g, dtype=torch.uint8)
+                pts, cols = sample_points(pm, mask, rgb, n, torch.Generator().manual_seed(seed * 1000 + task * 100 + ep * 10 + j))
+                prop = torch.randn(18, generator=g)
+                prop[3:7] = bins_to_quaternion(torch.randint(18, 54, (3,), generator=g), 72)
+                rows.append(TensorDict({
+                    K.POINT_MAP: pm, K.POINT_MASK: mask, K.RGB: rgb, K.POINTS: pts, K.POINT_RGB: cols,
+                    K.PROPRIO: prop, K.LANG_EMB: lang, K.TASK_ID: torch.tensor(task), K.VARIATION: torch.tensor(0),
+                    K.KEYFRAME_INDEX: torch.tensor(j), K.ACTION: actions[j], K.TARGET_TRANS: trans[j], K.TARGET_ROT: bins[j],
+                    K.TARGET_OPEN: flags[j, 0].long(), K.TARGET_COLLISION: flags[j, 1].long(), K.ACTION_SEQ: seq[j],
+                }, batch_size=[]))
+    return torch.stack(rows)
+
+
+def smoke_cfg(**over):
+    base = {"train.buffer_storage": "memory", "train.log_every": 2}
+    return make_config("smoke", **(base | over))
+
+
+def _params(model_state: dict) -> dict:
+    return {k: v for k, v in model_state.items()}
+
+
+# ----------------------------------------------------------------------------- learning
+def test_network_overfits_one_small_batch():
+    """BC loss (trans + rot + open + collision) falls ≥ 8× in 120 Adam steps on one batch of 4 (tiny preset sizes)."""
+    cfg = make_config("tiny")
+    data = synthetic_dataset(cfg, num_tasks=2, episodes_per_task=1, keyframes=2, cameras=1, image=24)
+    torch.manual_seed(0)
+    model = DNActModel(cfg)
+    batch = data.exclude(K.POINT_MAP, K.POINT_MASK, K.RGB)
+    batch[K.SEMANTIC_FEATURES] = torch.randn(*batch[K.POINTS].shape[:-1], cfg.encoder.out_channels)
+    loss = DNActLoss(make_network(cfg, model), model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+
+    def bc(out):
+        return sum(out[k] for k in ("loss_trans", "loss_rot", "loss_open", "loss_collision"))
+
+    first = None
+    for _ in range(120):
+        out = loss(batch)
+        if first is None:
+            first = float(bc(out).detach())
+        opt.zero_grad()
+        sum(out.values()).backward()
+        opt.step()
+    with torch.no_grad():
+        last = float(bc(loss(batch)))
+    assert last * 8 <= first, f"BC loss fell only from {first:.3f} to {last:.3f}"
+
+
+# ----------------------------------------------------------------------------- resume
+def test_training_n_then_resuming_n_equals_2n_straight(tmp_path):
+    data = synthetic_dataset(smoke_cfg())
+    enc = VoxelUNet3D(smoke_cfg().encoder)
+    n = 3
+    cfg_n = smoke_cfg(**{"train.iterations": n, "train.checkpoint_every": 100})
+    cfg_2n = smoke_cfg(**{"train.iterations": 2 * n, "train.checkpoint_every": 100})
+    first = train_policy(cfg_n, data, tmp_path / "a", encoder=enc, progress=False)
+    assert first.checkpoint.name == f"step_{n:06d}" and first.resumed_from is None
+    resumed = train_policy(cfg_2n, data, tmp_path / "a", encoder=enc, progress=False)
+    assert resumed.resumed_from == first.checkpoint
+    straight = train_policy(cfg_2n, data, tmp_path / "b", encoder=enc, progress=False)
+    a, _ = load_checkpoint(resumed.checkpoint)
+    b, _ = load_checkpoint(straight.checkpoint)
+    assert a["step"] == b["step"] == 2 * n
+    for k in b["model"]:
+        assert torch.allclose(a["model"][k], b["model"][k], atol=1e-6, rtol=0), k
+    for k, v in b["optimizer"]["state"].items():
+        assert torch.allclose(a["optimizer"]["state"][k]["exp_avg"], v["exp_avg"], atol=1e-7)
+    assert resumed.metrics["loss"] == pytest.approx(straight.metrics["loss"], rel=1e-5)
+
+
+def test_resume_refuses_a_different_architecture(tmp_path):
+    data = synthetic_dataset(smoke_cfg())
+    enc = VoxelUNet3D(smoke_cfg().encoder)
+    train_policy(smoke_cfg(**{"train.iterations": 1}), data, tmp_path, encoder=enc, progress=False)
+    with pytest.raises(ValueError, match=r"differs in section\(s\) \['policy'\]"):
+        train_policy(smoke_cfg(**{"train.iterations": 2, "policy.hidden_dim": 64}), data, tmp_path, encoder=enc, progress=False)
+
+
+_KILL_SCRIPT = """
+import sys
+sys.path[:0] = [{tests!r}, {root!r}]
+import torch
+from test_train import synthetic_dataset, smoke_cfg
+from dnact_rl.modules.voxel_unet3d import VoxelUNet3D
+from dnact_rl.train import train_policy
+cfg = smoke_cfg(**{{"train.iterations": 100000, "train.checkpoint_every": 2}})
+torch.manual_seed(0)
+enc = VoxelUNet3D(cfg.encoder)
+torch.save(enc.state_dict(), {enc_path!r})
+train_policy(cfg, synthetic_dataset(cfg), {out!r}, encoder=enc, progress=False)
+"""
+
+
+def test_sigkilled_training_resumes_from_its_last_complete_checkpoint(tmp_path):
+    out = tmp_path / "run"
+    script = tmp_path / "train.py"
+    script.write_text(_KILL_SCRIPT.format(tests=str(TESTS), root=str(ROOT), out=str(out), enc_path=str(tmp_path / "enc.pt")))
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    ckpts = out / "checkpoints"
+    deadline = time.time() + 120
+    try:
+        while time.time() < deadline and proc.poll() is None:
+            done = [p for p in ckpts.glob("step_*")] if ckpts.is_dir() else []
+            if len(done) >= 3:
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, f"training ended early: {proc.stderr.read().decode()[-2000:]}"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    steps = []
+    for p in sorted(ckpts.glob("step_*")):
+        state, meta = load_checkpoint(p)  # never half-written: every visible checkpoint loads
+        assert state["step"] == meta["step"] == int(p.name[5:])
+        steps.append(state["step"])
+    last = max(steps)
+    cfg = smoke_cfg(**{"train.iterations": last + 2, "train.checkpoint_every": 2})
+    enc = VoxelUNet3D(cfg.encoder)
+    enc.load_state_dict(torch.load(tmp_path / "enc.pt"))
+    data = synthetic_dataset(cfg)
+    resumed = train_policy(cfg, data, out, encoder=enc, progress=False)
+    assert resumed.resumed_from == ckpts / f"step_{last:06d}"
+    straight = train_policy(cfg, data, tmp_path / "straight", encoder=enc, progress=False)
+    a, _ = load_checkpoint(resumed.checkpoint)
+    b, _ = load_checkpoint(straight.checkpoint)
+    for k in b["model"]:
+        assert torch.allclose(a["model"][k], b["model"][k], atol=1e-6, rtol=0), k
+
+
+# ----------------------------------------------------------------------------- v_s cache
+def test_cached_and_recomputed_semantic_features_agree():
+    cfg = smoke_cfg()
+    data = synthetic_dataset(cfg)
+    torch.manual_seed(1)
+    enc = VoxelUNet3D(cfg.encoder)
+    with torch.no_grad():  # non-trivial BatchNorm statistics, so eval mode matters
+        for m in enc.modules():
+            if isinstance(m, torch.nn.BatchNorm3d):
+                m.running_mean.uniform_(-0.1, 0.1)
+                m.running_var.uniform_(0.5, 1.5)
+    cache = compute_semantic_features(data, enc, cfg, batch_size=5)
+    assert cache[K.SEMANTIC_FEATURES].shape == (len(data), cfg.pointnext.num_points, cfg.encoder.out_channels)
+    recompute = SemanticFeatures(enc, cfg.env.bounds, cfg.voxel.resolution, chunk=1)
+    recompute.train()  # the training-mode call must not switch the frozen encoder to batch statistics
+    rows = torch.tensor([7, 0, 3])
+    b = data[rows]
+    live = recompute(b[K.POINT_MAP], b[K.POINT_MASK], b[K.RGB], b[K.POINTS])
+    assert torch.allclose(live, cache[K.SEMANTIC_FEATURES][rows], atol=1e-5)
+    assert live.abs().mean() > 1e-3
+    # the whole training network gives the same v_f either way
+    model = DNActModel(cfg)
+    cached_td = b.exclude(K.POINT_MAP, K.POINT_MASK, K.RGB)
+    cached_td[K.SEMANTIC_FEATURES] = cache[K.SEMANTIC_FEATURES][rows]
+    with torch.no_grad():
+        f1 = make_network(cfg, model)(cached_td)[K.FUSED_FEATURE]
+        f2 = make_network(cfg, model, recompute)(b.clone())[K.FUSED_FEATURE]
+    assert torch.allclose(f1, f2, atol=1e-4)
+
+
+def test_semantic_cache_needs_the_observation_keys():
+    cfg = smoke_cfg()
+    data = synthetic_dataset(cfg, num_tasks=1, episodes_per_task=1, keyframes=1).exclude(K.POINT_MAP)
+    with pytest.raises(KeyError, match="point_map"):
+        compute_semantic_features(data, VoxelUNet3D(cfg.encoder), cfg)
+
+
+# ----------------------------------------------------------------------------- results, loading
+def test_train_policy_logs_counts_writes_checkpoints_and_loads_back_as_an_actor(tmp_path):
+    cfg = smoke_cfg(**{"train.iterations": 4, "train.checkpoint_every": 2})
+    data = synthetic_dataset(cfg)
+    enc = VoxelUNet3D(cfg.encoder)
+    logger = MemoryLogger()
+    res = train_policy(cfg, data, tmp_path, encoder=enc, logger=logger, progress=False)
+    assert [p.name for p in res.checkpoints] == ["step_000002", "step_000004"]
+    assert res.checkpoint == res.checkpoints[-1]
+    assert set(res.parameter_counts) >= {"encoder_3d", "pointnext", "fusion", "noise_predictor", "policy_mlp", "total"}
+    assert logger.params["params/total"] == res.parameter_counts["total"]
+    assert [s for s, _ in logger.series("loss_diffusion")] == [2, 4]
+    assert not any(p.name.startswith(".") for p in (tmp_path / "checkpoints").iterdir()), "temporary folders left"
+    actor, cfg2 = load_policy(res.checkpoint)
+    assert cfg2.to_dict() == cfg.to_dict()
+    obs = data[:2].select(K.POINT_MAP, K.POINT_MASK, K.RGB, K.PROPRIO, K.LANG_EMB)
+    with torch.no_grad():
+        act = actor(obs)[K.ACTION]
+    assert act.shape == (2, 9)
+    state, _ = load_checkpoint(res.checkpoint)
+    loaded = dict(actor.named_parameters())
+    name = next(k for k in loaded if k.endswith("module.translation.mlp.0.weight"))
+    assert torch.equal(loaded[name], state["model"]["heads.translation.mlp.0.weight"])
+
+
+def test_learning_from_scratch_trains_without_an_encoder(tmp_path):
+    cfg = smoke_cfg(**{"train.iterations": 2, "variant.use_pretrained_encoder": False, "variant.use_diffusion": False})
+    res = train_policy(cfg, synthetic_dataset(cfg), tmp_path, progress=False)
+    assert res.parameter_counts["encoder_3d"] == 0 and res.parameter_counts["noise_predictor"] == 0
+    assert "loss_diffusion" not in res.metrics
+    actor, _ = load_policy(res.checkpoint)
+    assert K.SEMANTIC_FEATURES not in actor.out_keys
+
+
+def test_pretrained_variant_without_encoder_or_cache_is_an_error(tmp_path):
+    cfg = smoke_cfg(**{"train.iterations": 1})
+    with pytest.raises(ValueError, match="needs the frozen 3D encoder"):
+        train_policy(cfg, synthetic_dataset(cfg, num_tasks=1, episodes_per_task=1), tmp_path, progress=False)
+
+
+# ----------------------------------------------------------------------------- augmentation
+def test_augmentation_moves_scene_and_targets_rigidly():
+    cfg = smoke_cfg(**{"train.augment": True})
+    data = synthetic_dataset(cfg, num_tasks=1, episodes_per_task=2, keyframes=2)
+    torch.manual_seed(3)
+    aug = augment_batch(data, cfg)
+    lo, hi = torch.tensor(cfg.env.bounds)
+    assert not torch.allclose(aug[K.POINTS], data[K.POINTS])
+    # distances between the target and the scene points are preserved (rigid motion)
+    d0 = (data[K.POINTS] - data[K.TARGET_TRANS].unsqueeze(1)).norm(dim=-1)
+    d1 = (aug[K.POINTS] - aug[K.TARGET_TRANS].unsqueeze(1)).norm(dim=-1)
+    assert torch.allclose(d0, d1, atol=1e-4)
+    pm0 = (data[K.POINT_MAP] - data[K.TARGET_TRANS][:, None, None, None]).norm(dim=-1)
+    pm1 = (aug[K.POINT_MAP] - aug[K.TARGET_TRANS][:, None, None, None]).norm(dim=-1)
+    assert torch.allclose(pm0, pm1, atol=1e-4)
+    assert ((aug[K.TARGET_TRANS] >= lo) & (aug[K.TARGET_TRANS] <= hi)).all()
+    # the relative rotation gripper → target is preserved up to the 5° bins
+    q0 = quaternion_angle(data[K.PROPRIO][:, 3:7], bins_to_quaternion(data[K.TARGET_ROT], 72))
+    q1 = quaternion_angle(aug[K.PROPRIO][:, 3:7], bins_to_quaternion(aug[K.TARGET_ROT], 72))
+    assert (q0 - q1).abs().max() < 5.0
+    # the first step of the action sequence is the (moved) target
+    from dnact_rl.data.actions import denormalize_action
+
+    first = denormalize_action(aug[K.ACTION_SEQ][:, 0], cfg.env.bounds)
+    assert torch.allclose(first[:, :3], aug[K.TARGET_TRANS], atol=1e-5)
+    assert (quaternion_angle(first[:, 3:7], bins_to_quaternion(aug[K.TARGET_ROT], 72)) < 5.0).all()
+    assert torch.equal(quaternion_to_bins(bins_to_quaternion(aug[K.TARGET_ROT], 72), 72), aug[K.TARGET_ROT])
+
+
+def test_training_with_augmentation_recomputes_semantic_features(tmp_path):
+    cfg = smoke_cfg(**{"train.iterations": 2, "train.augment": True})
+    res = train_policy(cfg, synthetic_dataset(cfg), tmp_path, encoder=VoxelUNet3D(cfg.encoder), progress=False)
+    assert res.metrics["loss"] > 0
