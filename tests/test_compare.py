@@ -1,0 +1,95 @@
+"""One protocol for every method: the registry, shared stages, and the comparison end to end."""
+from __future__ import annotations
+
+import pytest
+
+from dnact_rl.compare import METHODS, CompareError, compare_methods, method_config, method_stage_keys, resolve_methods
+from dnact_rl.config import make_config
+
+SUITE = ("DNAct-SlideBlock-v0", "DNAct-LiftCylinder-v0", "DNAct-PutInBowl-v0")
+
+
+def test_every_method_makes_a_valid_config_of_every_preset():
+    for preset in ("smoke", "tiny", "paper"):
+        cfg = make_config(preset)
+        for spec in METHODS.values():
+            train_cfg, eval_cfg = method_config(cfg, spec, tasks=SUITE[:1], suite=SUITE)
+            for k, v in {**spec.overrides, **spec.inference_overrides}.items():
+                section, field = k.split(".")
+                assert getattr(getattr(eval_cfg, section), field) == v
+    assert set(METHODS) == {"dnact", "lfs", "no-diffusion", "dinov2", "clip", "task-agnostic", "diffusion-actions"}
+    assert METHODS["dnact"].paper_success == 59.6 and METHODS["diffusion-actions"].paper_success == 14.2
+
+
+def test_task_agnostic_pretraining_uses_only_other_tasks():
+    cfg = make_config("smoke")
+    train_cfg, _ = method_config(cfg, METHODS["task-agnostic"], tasks=SUITE[:1], suite=SUITE)
+    assert train_cfg.pretrain.tasks == SUITE[1:]
+    with pytest.raises(CompareError, match="strict subset"):
+        method_config(cfg, METHODS["task-agnostic"], tasks=SUITE, suite=SUITE)
+
+
+def test_resolve_methods_rejects_unknown_names():
+    assert [m.name for m in resolve_methods("dnact, lfs")] == ["dnact", "lfs"]
+    assert len(resolve_methods(None)) == len(METHODS)
+    with pytest.raises(CompareError, match="unknown method"):
+        resolve_methods(["dnact", "perfect"])
+    with pytest.raises(CompareError, match="twice"):
+        resolve_methods("lfs,lfs")
+
+
+def test_methods_share_exactly_the_stages_their_configs_share():
+    cfg = make_config("smoke")
+    k = {m: method_stage_keys(cfg, m, tasks=SUITE[:1], suite=SUITE) for m in METHODS}
+    assert len({v["collect"] for v in k.values()}) == 1  # the same demos for every method
+    # training flags only: the pretrained encoder is shared, training is not
+    assert k["no-diffusion"]["pretrain"] == k["dnact"]["pretrain"] and k["no-diffusion"]["train"] != k["dnact"]["train"]
+    # an inference-time switch shares the trained weights too
+    assert k["diffusion-actions"]["train"] == k["dnact"]["train"]
+    # another feature extractor: new features and encoder, same demos
+    assert k["dinov2"]["features"] != k["dnact"]["features"] and k["dinov2"]["pretrain"] != k["dnact"]["pretrain"]
+    # learning from scratch skips pretraining; task-agnostic pretrains on its own demos
+    assert k["lfs"]["pretrain"] is None
+    assert k["task-agnostic"]["pretrain_collect"] != k["dnact"]["collect"]
+    # one policy per evaluation seed
+    assert method_stage_keys(cfg, "dnact", SUITE[:1], SUITE, seed=1)["train"] != method_stage_keys(cfg, "dnact", SUITE[:1], SUITE, seed=0)["train"]
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_comparison_at_the_smoke_preset_gives_one_run_per_method_with_matching_metrics(tmp_path):
+    """collect → features → pretrain → train → evaluate for three methods (~2-3 min on 2 cores)."""
+    from dnact_rl.tracking import MLflowTracker
+
+    cfg = make_config("smoke", **{"eval.generalization": False})
+    tasks = ["DNAct-SlideBlock-v0"]
+    res = compare_methods(cfg, "dnact,lfs,diffusion-actions", tmp_path, tasks=tasks)
+    assert set(res.methods) == {"dnact", "lfs", "diffusion-actions"}
+    ran = [s for s, _ in res.stages_ran]
+    assert ran.count("collect") == 1 and ran.count("pretrain") == 1 and ran.count("train") == 2  # shared stages ran once
+    for sub in ("", "best/"):
+        for ext in ("md", "csv", "json"):
+            assert (tmp_path / "eval" / "compare" / sub / f"results.{ext}").is_file()
+    assert "| DNAct-SlideBlock-v0 |" in res.markdown and (tmp_path / "eval" / "compare" / "success_final.png").is_file()
+    for m in res.methods.values():
+        assert len(m.final.episodes) == cfg.eval.episodes_per_task * len(cfg.eval.seeds)
+
+    tracker = MLflowTracker.from_config(cfg, tmp_path)
+    runs = tracker.client.search_runs([tracker.experiment_id], filter_string="tags.`dnact.kind` = 'method'")
+    assert sorted(r.info.run_name for r in runs) == ["diffusion-actions", "dnact", "lfs"]
+    names = [{k for k in r.data.metrics if k.startswith(("success/", "best/success/"))} for r in runs]
+    assert names[0] == names[1] == names[2] and "success/mean" in names[0] and "success/DNAct-SlideBlock-v0" in names[0]
+    assert all(r.data.tags["mlflow.parentRunId"] == res.mlflow_run_id for r in runs)
+    assert {r.data.params["variant.actions_from_diffusion"] for r in runs} == {"true", "false"}
+    # registered policies load back and act on an observation of the suite env
+    assert tracker.latest_model_version(f"{cfg.tracking.model_name}-lfs") == "1"
+    model = tracker.load_model(f"models:/{cfg.tracking.model_name}/{tracker.latest_model_version(cfg.tracking.model_name)}")
+    import envs
+    from dnact_rl import keys
+
+    env = envs.make_env(tasks[0], config=cfg.env)
+    obs = env.reset()
+    arrays = {k: obs.get(k).unsqueeze(0).numpy() for k in (keys.POINT_MAP, keys.POINT_MASK, keys.RGB, keys.PROPRIO, keys.LANG_EMB)}
+    env.close()
+    action = model.predict(arrays)
+    assert action.shape == (1, 9) and abs(float((action[0, 3:7] ** 2).sum()) - 1.0) < 1e-3  # a unit quaternion
