@@ -57,7 +57,7 @@ def _run(args: argparse.Namespace) -> int:
             for cam in range(rgb.shape[1]):
                 name = cache.entry(eid).get("camera_names") or [str(c) for c in range(rgb.shape[1])]
                 path = root / "pca" / f"{Path(cache.entry(eid)['file']).stem}_k0_{name[cam]}.png"
-                pngs.append(feature_pca_png(rgb[0, cam], cache.load_native(eid, 0, cam), path, scale=2))
+                pngs.append(feature_pca_png(rgb[0, cam], cache.load_native(eid, 0, cam), path, scale=max(1, 256 // rgb.shape[2])))
     sys.stdout.write(
         f"feature cache {root}: extractor {cache.extractor_name} (config hash {cache.config_hash}), "
         f"{len(cache.episode_ids())} episodes; this run computed {info.get('computed', 0)} episodes "

@@ -27,7 +27,7 @@ def test_extract_features_cli_builds_reuses_and_draws(tmp_path, capsys):
     assert "computed 1 episodes" in out and "reused 0" in out
     pngs = sorted((tmp_path / "feat" / "pca").glob("*.png"))
     assert len(pngs) == 2  # one per camera
-    assert Image.open(pngs[0]).size == (2 * (16 * 2 + 2), 2 * 16)
+    assert Image.open(pngs[0]).size == (16 * (16 * 2 + 2), 16 * 16)  # image | PCA, enlarged to 256 px high
     assert main(args) == 0
     assert "computed 0 episodes" in capsys.readouterr().out
 
