@@ -283,6 +283,19 @@ class MLflowTracker:
             self._stack.pop()
             self.client.set_terminated(run.info.run_id, status=status)
 
+    @contextlib.contextmanager
+    def attach(self, run_id: str) -> Iterator[str]:
+        """Make an existing run (e.g. a pipeline's parent, opened in another process) the current one.
+
+        Runs opened inside nest under it; it is neither created nor terminated here.
+        """
+        run = self.client.get_run(run_id)
+        self._stack.append(_Run(run.info.run_id, run.info.run_name or run_id))
+        try:
+            yield run.info.run_id
+        finally:
+            self._stack.pop()
+
     def parent_run(self, name: str, tags: Mapping[str, str] | None = None) -> contextlib.AbstractContextManager[str]:
         """Open the pipeline's top-level run (or a nested one if a run is already open); yields its id."""
         return self._run(name, {"dnact.kind": "pipeline", **(tags or {})})
