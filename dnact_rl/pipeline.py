@@ -1,0 +1,381 @@
+"""Pipeline stages as library functions: keys, output folders, manifests, and the stage runners.
+
+The Prefect flows (``flows/``) and :mod:`dnact_rl.compare` both drive the pipeline through
+the ``*_stage`` functions here, so there is one way to run a stage and one notion of a
+stage being done.
+
+Each stage's cache key is a hash of the config sections it reads plus the key of the
+stage before it, so a changed config re-runs exactly the stages it affects (a new
+``train.lr`` re-runs train and evaluate, a new ``features.extractor`` re-runs features,
+pretrain, train and evaluate). Each stage writes into ``<workdir>/<stage>/<name>-<key>/``
+and finishes by writing ``stage.json`` (atomically) listing its outputs with sizes and
+checksums. A stage counts as done only when that manifest exists, names the same key
+and every listed output is present and unchanged; otherwise it runs again. The Prefect
+tasks use the same key as their ``cache_key_fn`` with persisted results, and the flows
+pass ``refresh_cache=True`` when a manifest is invalid, so Prefect's cache can never hand
+back a path whose files are gone or corrupt.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from dnact_rl.config import DNActConfig
+from storage.atomic import atomic_write_text, sha256_file
+
+MANIFEST = "stage.json"
+
+#: Config sections each stage reads (beyond what its upstream stage already hashed).
+STAGE_SECTIONS: dict[str, tuple[str, ...]] = {
+    "collect": ("env", "demos"),
+    "features": ("features",),
+    "pretrain": ("voxel", "encoder", "render", "pretrain"),
+    "train": ("pointnext", "fusion", "diffusion", "policy", "loss", "variant", "train"),
+    "evaluate": ("eval",),
+}
+UPSTREAM: dict[str, str | None] = {
+    "collect": None,
+    "features": "collect",
+    "pretrain": "features",
+    "train": "pretrain",
+    "evaluate": "train",
+}
+STAGES = tuple(STAGE_SECTIONS)
+
+
+class StageError(RuntimeError):
+    """A stage's output is missing or inconsistent; the message names the path."""
+
+
+def stage_key(cfg: DNActConfig, stage: str) -> str:
+    """Hash of ``stage``'s config sections chained with its upstream stages' keys."""
+    if stage not in STAGE_SECTIONS:
+        raise StageError(f"unknown stage {stage!r}; stages: {list(STAGES)}")
+    up = UPSTREAM[stage]
+    parts = {"stage": stage, "sections": cfg.section_hash(*STAGE_SECTIONS[stage]), "upstream": stage_key(cfg, up) if up else None}
+    if stage == "pretrain":  # which demos the encoder is pretrained on
+        parts["pretrain_tasks"] = list(cfg.pretrain.tasks)
+    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def stage_dir(workdir: str | Path, cfg: DNActConfig, stage: str, name: str | None = None) -> Path:
+    """``<workdir>/<stage>/<name>-<key>`` (name defaults to the preset)."""
+    return Path(workdir) / stage / f"{name or cfg.preset}-{stage_key(cfg, stage)}"
+
+
+@dataclass
+class Manifest:
+    stage: str
+    key: str
+    outputs: dict[str, dict[str, Any]]  # name -> {"path", "bytes", "sha256"}
+    info: dict[str, Any]
+    created: float
+    upstream: dict[str, str]  # upstream stage folder -> sha256 of its manifest
+
+    def path(self, name: str) -> Path:
+        return Path(self.outputs[name]["path"])
+
+
+def _describe(path: Path) -> dict[str, Any]:
+    if path.is_dir():
+        files = sorted(p for p in path.rglob("*") if p.is_file())
+        h = hashlib.sha256()
+        total = 0
+        for f in files:
+            st = f.stat()
+            total += st.st_size
+            h.update(f"{f.relative_to(path)}:{st.st_size}".encode())
+        return {"path": str(path), "bytes": total, "sha256": h.hexdigest(), "kind": "dir"}
+    return {"path": str(path), "bytes": path.stat().st_size, "sha256": sha256_file(path), "kind": "file"}
+
+
+def write_manifest(out_dir: str | Path, stage: str, key: str, outputs: dict[str, str | Path], info: dict[str, Any] | None = None,
+                   upstream: Sequence[str | Path] = ()) -> Path:
+    """Record that ``stage`` finished in ``out_dir`` with these outputs (files or folders).
+
+    ``upstream`` lists the stage folders this one read; their manifests' checksums are
+    recorded, so re-running an upstream stage invalidates this one.
+    """
+    out_dir = Path(out_dir)
+    described = {}
+    for name, p in outputs.items():
+        p = Path(p)
+        if not p.exists():
+            raise StageError(f"stage {stage}: output {name!r} does not exist at {p}")
+        described[name] = _describe(p)
+    ups = {str(Path(u)): sha256_file(Path(u) / MANIFEST) for u in upstream if u is not None}
+    doc = {"stage": stage, "key": key, "outputs": described, "upstream": ups, "info": info or {}, "created": time.time()}
+    path = out_dir / MANIFEST
+    atomic_write_text(path, json.dumps(doc, indent=1, default=str))
+    return path
+
+
+def read_manifest(out_dir: str | Path) -> Manifest:
+    path = Path(out_dir) / MANIFEST
+    try:
+        doc = json.loads(path.read_text())
+        return Manifest(doc["stage"], doc["key"], doc["outputs"], doc.get("info", {}), doc["created"], doc.get("upstream", {}))
+    except FileNotFoundError as e:
+        raise StageError(f"no stage manifest at {path}") from e
+    except (json.JSONDecodeError, KeyError) as e:
+        raise StageError(f"stage manifest {path} is corrupt: {e}") from e
+
+
+def manifest_valid(out_dir: str | Path, key: str) -> bool:
+    """True when ``out_dir`` holds a finished stage with this key and unchanged outputs."""
+    try:
+        m = read_manifest(out_dir)
+    except StageError:
+        return False
+    if m.key != key:
+        return False
+    for desc in m.outputs.values():
+        p = Path(desc["path"])
+        if not p.exists():
+            return False
+        try:
+            now = _describe(p)
+        except OSError:
+            return False
+        if now["bytes"] != desc["bytes"] or now["sha256"] != desc["sha256"]:
+            return False
+    for up, sha in m.upstream.items():
+        f = Path(up) / MANIFEST
+        if not f.is_file() or sha256_file(f) != sha:
+            return False
+    return True
+
+
+def cache_key_from_params(context: Any, parameters: dict[str, Any]) -> str:
+    """Prefect ``cache_key_fn``: the stage key passed to every stage task."""
+    return f"dnact-{parameters['stage']}-{parameters['key']}"
+
+
+RunUnits = Callable[[list[dict[str, Any]]], list[Any]]
+
+
+def run_units_locally(fn: Callable[[dict[str, Any]], Any]) -> RunUnits:
+    """A ``run_units`` that calls ``fn`` on each unit in turn."""
+    return lambda units: [fn(u) for u in units]
+
+
+def _log(logger: Any, **metrics: float) -> None:
+    if logger is not None:
+        logger.log_metrics(metrics)
+
+
+# ----------------------------------------------------------------------------- collect
+def collect_tasks(cfg: DNActConfig) -> list[str]:
+    """Every task whose demos a pipeline needs: the training tasks plus the pretraining tasks."""
+    import envs
+
+    tasks = list(cfg.demos.tasks) or envs.list_tasks()
+    return list(dict.fromkeys([*tasks, *cfg.pretrain.tasks]))
+
+
+def collect_unit(unit: dict[str, Any]) -> dict[str, Any]:
+    """Collect one task's demos into the store ``unit["store"]`` (resumes what is there)."""
+    from dnact_rl.data.collect import collect_demos
+
+    cfg = DNActConfig.from_json(unit["config_json"])
+    return collect_demos(cfg, unit["store"], tasks=[unit["task"]], progress=unit.get("progress", True)).to_dict()
+
+
+def collect_stage(cfg: DNActConfig, workdir: str | Path, run_units: RunUnits | None = None) -> Path:
+    """Expert demos of :func:`collect_tasks` into ``<stage dir>/store``; returns the stage folder."""
+    key, out = stage_key(cfg, "collect"), stage_dir(workdir, cfg, "collect")
+    if manifest_valid(out, key):
+        return out
+    units = [{"config_json": cfg.to_json(), "store": str(out / "store"), "task": t} for t in collect_tasks(cfg)]
+    reports = (run_units or run_units_locally(collect_unit))(units)
+    write_manifest(out, "collect", key, {"store": out / "store"}, info={"reports": reports})
+    return out
+
+
+# ----------------------------------------------------------------------------- features
+def features_stage(cfg: DNActConfig, workdir: str | Path, demos_dir: str | Path, progress: bool = True) -> Path:
+    """2D features of every stored keyframe view into ``<stage dir>/cache``."""
+    from storage.feature_cache import build_feature_cache
+
+    key, out = stage_key(cfg, "features"), stage_dir(workdir, cfg, "features")
+    if manifest_valid(out, key):
+        return out
+    cache = build_feature_cache(Path(demos_dir) / "store", out / "cache", cfg, progress=progress)
+    write_manifest(out, "features", key, {"cache": cache}, info={"extractor": cfg.features.extractor}, upstream=[demos_dir])
+    return out
+
+
+# ----------------------------------------------------------------------------- pretrain
+def pretrain_stage(cfg: DNActConfig, workdir: str | Path, demos_dir: str | Path, features_dir: str | Path,
+                   logger: Any = None, progress: bool = True) -> Path:
+    """The 3D encoder pre-trained by neural rendering; manifest output ``checkpoint``."""
+    from dnact_rl.pretrain import pretrain_encoder
+
+    key, out = stage_key(cfg, "pretrain"), stage_dir(workdir, cfg, "pretrain")
+    if manifest_valid(out, key):
+        return out
+    result = pretrain_encoder(cfg, Path(demos_dir) / "store", Path(features_dir) / "cache", out / "run",
+                              logger=logger, progress=progress)
+    write_manifest(out, "pretrain", key, {"checkpoint": result.checkpoint}, info={"metrics": result.metrics},
+                   upstream=[demos_dir, features_dir])
+    return out
+
+
+# ----------------------------------------------------------------------------- train
+def train_stage(cfg: DNActConfig, workdir: str | Path, demos_dir: str | Path, pretrain_dir: str | Path | None,
+                name: str = "dnact", logger: Any = None, progress: bool = True) -> Path:
+    """The policy trained on the keyframe replay buffer; manifest outputs ``checkpoint`` and ``run``."""
+    from dnact_rl.data.replay import build_keyframe_dataset
+    from dnact_rl.features.language import make_language_encoder
+    from dnact_rl.train import train_policy
+
+    key, out = stage_key(cfg, "train"), stage_dir(workdir, cfg, "train", name)
+    if manifest_valid(out, key):
+        return out
+    encoder = None
+    if cfg.variant.use_pretrained_encoder:
+        if pretrain_dir is None:
+            raise StageError("train: the config uses the pretrained encoder but no pretrain stage folder was given")
+        from dnact_rl.pretrain import load_encoder
+
+        encoder = load_encoder(read_manifest(pretrain_dir).path("checkpoint"))
+    dataset = build_keyframe_dataset(Path(demos_dir) / "store", cfg, make_language_encoder(cfg.features), progress=progress)
+    result = train_policy(cfg, dataset, out / "run", encoder=encoder, logger=logger, resume=True, progress=progress)
+    write_manifest(out, "train", key, {"checkpoint": result.checkpoint},
+                   info={"metrics": result.metrics, "checkpoints": [str(p) for p in result.checkpoints],
+                         "parameter_counts": result.parameter_counts},
+                   upstream=[demos_dir] + ([pretrain_dir] if encoder is not None else []))
+    return out
+
+
+def train_checkpoints(train_dir: str | Path) -> list[Path]:
+    """The checkpoints a finished train stage wrote, oldest first (the last is the final one)."""
+    m = read_manifest(train_dir)
+    cks = [Path(p) for p in m.info.get("checkpoints", [])] or [m.path("checkpoint")]
+    missing = [p for p in cks if not p.exists()]
+    if missing:
+        raise StageError(f"train stage {train_dir}: checkpoints missing on disk: {[str(p) for p in missing]}")
+    return cks
+
+
+# ----------------------------------------------------------------------------- evaluate
+def eval_unit(unit: dict[str, Any]) -> str:
+    """Evaluate one checkpoint on one task, split and seed set; writes and returns an EvalResult JSON path."""
+    from dnact_rl.evaluate import evaluate_policy
+    from dnact_rl.train import load_policy
+
+    out = Path(unit["out"])
+    if out.exists():
+        return str(out)  # units are deterministic; a finished one is reused
+    cfg = DNActConfig.from_json(unit["config_json"])
+    actor, _ = load_policy(unit["checkpoint"])
+    res = evaluate_policy(actor, cfg, [unit["task"]], unit["split"], seeds=unit.get("seeds"), checkpoint=unit["checkpoint"],
+                          frames_dir=unit.get("frames_dir"), progress=unit.get("progress", False))
+    res.save(out)
+    return str(out)
+
+
+def _units(cfg: DNActConfig, checkpoint: Path, tasks: Sequence[str], split: str, seeds: Sequence[int], folder: Path,
+           frames_dir: Path | None = None) -> list[dict[str, Any]]:
+    from dnact_rl.evaluate import checkpoint_step
+
+    step = checkpoint_step(checkpoint)
+    tag = f"step{step}" if step is not None else checkpoint.name
+    return [{"config_json": cfg.to_json(), "checkpoint": str(checkpoint), "task": t, "split": split, "seeds": [s],
+             "out": str(folder / f"{split}-{tag}-{t}-seed{s}.json"),
+             "frames_dir": str(frames_dir) if frames_dir and s == seeds[0] else None}
+            for t in tasks for s in seeds]
+
+
+def _reset_units_if_stale(units_dir: Path, train_dir: str | Path) -> None:
+    """Finished evaluation units are reused on resume, but only for the same trained checkpoints."""
+    import shutil
+
+    stamp = units_dir / "train_manifest.sha256"
+    sha = sha256_file(Path(train_dir) / MANIFEST)
+    if units_dir.exists() and (not stamp.is_file() or stamp.read_text() != sha):
+        shutil.rmtree(units_dir)
+    units_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(stamp, sha)
+
+
+def evaluate_stage(cfg: DNActConfig, workdir: str | Path, train_dir: str | Path, name: str = "dnact", logger: Any = None,
+                   run_units: RunUnits | None = None) -> Path:
+    """The paper's protocol for one trained method, fanned out over checkpoints × tasks × seeds.
+
+    1. every checkpoint on the validation seeds → the best checkpoint (highest mean; ties: later);
+    2. the final and the best checkpoint on the test seeds, reported separately;
+    3. the final checkpoint on the generalization variants (``eval.generalization``).
+    Writes ``results.{md,csv,json}`` (final / best / generalization) and ``evaluation.json``.
+    """
+    import envs
+    from dnact_rl.evaluate import EvalResult, checkpoint_step, write_results
+
+    key, out = stage_key(cfg, "evaluate"), stage_dir(workdir, cfg, "evaluate", name)
+    if manifest_valid(out, key):
+        return out
+    run = run_units or run_units_locally(eval_unit)
+    units_dir = out / "units"
+    _reset_units_if_stale(units_dir, train_dir)
+    tasks = list(cfg.demos.tasks) or envs.list_tasks()
+    cks = train_checkpoints(train_dir)
+    final_ck = cks[-1]
+    val_seeds, test_seeds = list(cfg.eval.seeds), list(cfg.eval.seeds)
+
+    # 1. validation of every checkpoint (skipped when there is only one)
+    best_ck, curve = final_ck, []
+    if len(cks) > 1:
+        val_units = [u for ck in cks for u in _units(cfg, ck, tasks, "validation", val_seeds, units_dir)]
+        paths = run(val_units)
+        by_ck: dict[str, list[EvalResult]] = {}
+        for u, p in zip(val_units, paths):
+            by_ck.setdefault(u["checkpoint"], []).append(EvalResult.load(p))
+        best_score = None
+        for i, ck in enumerate(cks):
+            res = EvalResult.merge(by_ck[str(ck)])
+            mean = res.overall().mean
+            step = checkpoint_step(ck)
+            curve.append((step, mean))
+            if logger is not None:
+                logger.log_metrics(res.metrics("val/"), step=step if step is not None else i)
+            if best_score is None or (mean, i) >= best_score:
+                best_score, best_ck = (mean, i), ck
+
+    # 2. test split: final and best; 3. generalization of the final checkpoint
+    frames = out / "frames"
+    final_units = _units(cfg, final_ck, tasks, "test", test_seeds, units_dir, frames)
+    best_units = _units(cfg, best_ck, tasks, "test", test_seeds, units_dir) if best_ck != final_ck else []
+    gen_tasks = envs.list_generalization_tasks() if cfg.eval.generalization else []
+    gen_units = _units(cfg, final_ck, gen_tasks, "test", test_seeds, units_dir) if gen_tasks else []
+    paths = run(final_units + best_units + gen_units)
+    n1, n2 = len(final_units), len(final_units) + len(best_units)
+    final = EvalResult.merge([EvalResult.load(p) for p in paths[:n1]])
+    best = EvalResult.merge([EvalResult.load(p) for p in paths[n1:n2]]) if best_units else final
+    results = {name: final, f"{name} (best)": best}
+    extra: dict[str, Any] = {"final_checkpoint": str(final_ck), "best_checkpoint": str(best_ck), "validation_curve": curve}
+    if gen_units:
+        gen = EvalResult.merge([EvalResult.load(p) for p in paths[n2:]])
+        results[f"{name} (generalization)"] = gen
+    files = write_results({name: final}, out / "final", title=f"{name}: final checkpoint", extra=extra)
+    write_results({f"{name} (best)": best}, out / "best", title=f"{name}: best checkpoint on validation", extra=extra)
+    if gen_units:
+        write_results({f"{name} (generalization)": results[f"{name} (generalization)"]}, out / "generalization",
+                      title=f"{name}: generalization (final checkpoint)", extra=extra)
+    if logger is not None:
+        logger.log_metrics(final.metrics())
+        logger.log_metrics(best.metrics("best/"))
+        if gen_units:
+            logger.log_metrics(results[f"{name} (generalization)"].metrics("generalization/"))
+    summary = {"final": final.to_dict(), "best": best.to_dict(), **extra}
+    from storage.atomic import atomic_write_text
+
+    atomic_write_text(out / "evaluation.json", json.dumps(summary, indent=1, default=str))
+    write_manifest(out, "evaluate", key, {"results": files["json"], "evaluation": out / "evaluation.json"},
+                   info={"final_checkpoint": str(final_ck), "best_checkpoint": str(best_ck),
+                         "success_mean": final.overall().mean, "best_success_mean": best.overall().mean},
+                   upstream=[train_dir])
+    return out

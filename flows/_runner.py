@@ -1,0 +1,103 @@
+"""Shared wiring for the stage flows: configs, task runners, MLflow runs, Prefect-mapped units."""
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+from pathlib import Path
+from typing import Any, Iterator
+
+from dnact_rl.config import DNActConfig, make_config
+from dnact_rl.pipeline import stage_dir, stage_key
+
+log = logging.getLogger(__name__)
+
+
+def resolve_config(config_json: str | None, preset: str, overrides: dict[str, Any] | None = None) -> DNActConfig:
+    """A config from JSON (what flows pass around) or from a preset plus dotted overrides."""
+    cfg = DNActConfig.from_json(config_json) if config_json else make_config(preset)
+    return cfg.replace(**overrides) if overrides else cfg
+
+
+def call_stage(task, cfg: DNActConfig, workdir: str | Path, stage: str, name: str | None = None, **params: Any) -> str:
+    """Call a stage ``task`` with its cache key; Prefect's cache is refreshed when the stage's manifest is invalid.
+
+    The task receives ``config_json``, ``workdir``, ``stage``, ``key`` and ``params`` (paths of
+    upstream outputs, tracking ids) and returns the stage folder. Its body calls the library
+    stage function, which itself skips work whose manifest is valid.
+    """
+    from dnact_rl.pipeline import manifest_valid
+
+    key = stage_key(cfg, stage)
+    valid = manifest_valid(stage_dir(workdir, cfg, stage, name), key)
+    log.info("stage %s: %s", stage, "cached" if valid else "runs")
+    return task.with_options(refresh_cache=not valid)(config_json=cfg.to_json(), workdir=str(workdir), stage=stage, key=key,
+                                                       **params)
+
+
+def mapped(task):
+    """A ``run_units`` for :mod:`dnact_rl.pipeline` that maps a Prefect task over the units."""
+    def run(units: list[dict[str, Any]]) -> list[Any]:
+        if not units:
+            return []
+        return [f.result() for f in task.map(units)]
+    return run
+
+
+def task_runner_for(kind: str | None = None, max_workers: int | None = None):
+    """Prefect task runner for fan-out: ``threads`` (default) or ``processes`` on one machine;
+    ``dask`` / ``ray`` across machines when ``prefect-dask`` / ``prefect-ray`` are installed.
+
+    ``DNACT_TASK_RUNNER`` and ``DNACT_MAX_WORKERS`` choose them without code changes."""
+    from prefect.task_runners import ProcessPoolTaskRunner, ThreadPoolTaskRunner
+
+    kind = kind or os.environ.get("DNACT_TASK_RUNNER", "threads")
+    workers = max_workers or int(os.environ.get("DNACT_MAX_WORKERS", "0")) or max(1, min(4, os.cpu_count() or 1))
+    if kind == "threads":
+        return ThreadPoolTaskRunner(max_workers=workers)
+    if kind == "processes":
+        return ProcessPoolTaskRunner(max_workers=workers)
+    if kind == "dask":
+        from prefect_dask import DaskTaskRunner  # optional: pip install prefect-dask
+
+        return DaskTaskRunner(address=os.environ.get("DNACT_DASK_ADDRESS"))
+    if kind == "ray":
+        from prefect_ray import RayTaskRunner  # optional: pip install prefect-ray
+
+        return RayTaskRunner(address=os.environ.get("DNACT_RAY_ADDRESS"))
+    raise ValueError(f"unknown task runner {kind!r}; expected threads, processes, dask or ray")
+
+
+# ----------------------------------------------------------------------------- MLflow
+def _tracker(tracking: dict[str, Any]):
+    from dnact_rl.tracking import MLflowTracker
+
+    return MLflowTracker(workdir=tracking["workdir"], tracking_uri=tracking["tracking_uri"], experiment=tracking["experiment"])
+
+
+@contextlib.contextmanager
+def parent_tracking(cfg: DNActConfig, workdir: str | Path, tracking_uri: str | None, run_name: str) -> Iterator[dict[str, Any]]:
+    """Open the pipeline's parent MLflow run; yields the ids stage tasks need to nest under it."""
+    tracker = _tracker({"workdir": str(workdir), "tracking_uri": tracking_uri or cfg.tracking.tracking_uri,
+                        "experiment": cfg.tracking.experiment})
+    with tracker.parent_run(run_name, tags={"dnact.preset": cfg.preset}) as run_id:
+        tracker.log_config(cfg)
+        yield {"workdir": str(workdir), "tracking_uri": tracker.tracking_uri, "experiment": cfg.tracking.experiment,
+               "parent_run_id": run_id, "tracker": tracker}
+
+
+@contextlib.contextmanager
+def stage_logger(tracking: dict[str, Any] | None, stage: str, cfg: DNActConfig) -> Iterator[Any]:
+    """A nested MLflow run for one stage under the pipeline's parent run (None when untracked)."""
+    if not tracking:
+        yield None
+        return
+    tracker = _tracker(tracking)
+    with tracker.attach(tracking["parent_run_id"]), tracker.stage_run(stage):
+        tracker.log_config(cfg)
+        yield tracker
+
+
+def tracking_ids(tracking: dict[str, Any] | None) -> dict[str, Any] | None:
+    """What a task may receive: ids and URIs only, never the tracker object."""
+    return None if tracking is None else {k: v for k, v in tracking.items() if k != "tracker"}

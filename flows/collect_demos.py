@@ -1,0 +1,30 @@
+"""Flow ``collect_demos``: expert demonstrations into the demo store, fanned out over tasks."""
+from __future__ import annotations
+
+from prefect import flow, task
+
+from dnact_rl import pipeline
+from dnact_rl.pipeline import cache_key_from_params
+from flows._runner import call_stage, mapped, resolve_config, task_runner_for
+
+
+@task(name="collect-task-demos", retries=2, retry_delay_seconds=2)
+def collect_task_demos(unit: dict) -> dict:
+    """One task's demos (resumes what the store already has, so a retry continues, never duplicates)."""
+    return pipeline.collect_unit(unit)
+
+
+@task(name="collect-demos", cache_key_fn=cache_key_from_params, persist_result=True)
+def collect_stage_task(config_json: str, workdir: str, stage: str, key: str) -> str:
+    cfg = resolve_config(config_json, "tiny")
+    return str(pipeline.collect_stage(cfg, workdir, run_units=mapped(collect_task_demos)))
+
+
+def collect(cfg, workdir) -> str:
+    return call_stage(collect_stage_task, cfg, workdir, "collect")
+
+
+@flow(name="collect_demos", task_runner=task_runner_for())
+def collect_demos_flow(config_json: str | None = None, preset: str = "tiny", workdir: str = "runs/tiny") -> str:
+    """Collect expert demos; returns the stage folder (its ``store/`` is the demo store)."""
+    return collect(resolve_config(config_json, preset), workdir)

@@ -1,0 +1,82 @@
+"""Flow ``evaluate``: the one protocol (validation → best, final and best on test, generalization),
+fanned out over checkpoints × tasks × seeds."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from prefect import flow, task
+from prefect.artifacts import create_markdown_artifact
+
+from dnact_rl import pipeline
+from dnact_rl.pipeline import cache_key_from_params, read_manifest
+from flows._runner import call_stage, mapped, resolve_config, stage_logger, task_runner_for, tracking_ids
+
+
+@task(name="evaluate-unit", retries=1, retry_delay_seconds=2)
+def evaluate_unit(unit: dict) -> str:
+    """One checkpoint × task × seed; returns the EvalResult JSON path."""
+    return pipeline.eval_unit(unit)
+
+
+@task(name="evaluate-policy", cache_key_fn=cache_key_from_params, persist_result=True)
+def evaluate_stage_task(config_json: str, workdir: str, stage: str, key: str, train_dir: str, name: str = "dnact",
+                        tracking: dict | None = None) -> str:
+    cfg = resolve_config(config_json, "tiny")
+    with stage_logger(tracking, "evaluate", cfg) as logger:
+        out = pipeline.evaluate_stage(cfg, workdir, train_dir, name=name, logger=logger, run_units=mapped(evaluate_unit))
+        if logger is not None:
+            _log_evaluation(logger, cfg, out, train_dir)
+    return str(out)
+
+
+def _log_evaluation(tracker, cfg, out: Path, train_dir: str) -> None:
+    """Artifacts of the evaluate stage: tables, bar chart, rollout frames, and the registered policy."""
+    from dnact_rl.evaluate import EvalResult
+    from dnact_rl.plots import success_bar_chart
+
+    out = Path(out)
+    results = {}
+    for sub in ("final", "best", "generalization"):
+        folder = out / sub
+        if (folder / "results.json").is_file():
+            for f in ("results.md", "results.csv", "results.json"):
+                tracker.log_artifact(folder / f, f"results/{sub}")
+            import json
+
+            doc = json.loads((folder / "results.json").read_text())
+            results.update({m: EvalResult.from_dict(r) for m, r in doc["results"].items()})
+    if results:
+        png = success_bar_chart(results, out / "success.png", title="success rate per task")
+        tracker.log_artifact(png, "plots")
+    frames = out / "frames"
+    if frames.is_dir():
+        for f in sorted(frames.iterdir()):
+            tracker.log_artifact(f, "rollouts")
+    if cfg.tracking.register_model:
+        tracker.log_policy_model(read_manifest(train_dir).path("checkpoint"), registered_model_name=cfg.tracking.model_name)
+
+
+def evaluate(cfg, workdir, train_dir: str, name: str = "dnact", tracking: dict | None = None) -> dict:
+    """Run (or reuse) the evaluate stage; returns the results folder and the Markdown table."""
+    out = call_stage(evaluate_stage_task, cfg, workdir, "evaluate", name=name, train_dir=train_dir,
+                     tracking=tracking_ids(tracking))
+    table = "\n".join((Path(out) / sub / "results.md").read_text() for sub in ("final", "best", "generalization")
+                      if (Path(out) / sub / "results.md").is_file())
+    create_markdown_artifact(markdown=table + _links(tracking), key=f"success-{name}".replace("_", "-").lower()[:60],
+                             description=f"success rates of {name}")
+    return {"results_dir": out, "table": table}
+
+
+def _links(tracking: dict | None) -> str:
+    if not tracking:
+        return ""
+    return (f"\n\nMLflow: parent run `{tracking['parent_run_id']}` in `{tracking['tracking_uri']}` "
+            f"(open with `mlflow ui --backend-store-uri {tracking['tracking_uri']}`).\n")
+
+
+@flow(name="evaluate", task_runner=task_runner_for())
+def evaluate_flow(train_dir: str, config_json: str | None = None, preset: str = "tiny", workdir: str = "runs/tiny",
+                  name: str = "dnact") -> dict:
+    """Evaluate the checkpoints of ``train_dir`` (a train stage folder) by the one protocol."""
+    res = evaluate(resolve_config(config_json, preset), workdir, train_dir, name=name)
+    return {"results_dir": str(res["results_dir"]), "table": res["table"]}

@@ -1,0 +1,28 @@
+"""Flow ``pretrain``: the 3D voxel encoder pre-trained by neural feature rendering."""
+from __future__ import annotations
+
+from prefect import flow, task
+
+from dnact_rl import pipeline
+from dnact_rl.pipeline import cache_key_from_params
+from flows._runner import call_stage, resolve_config, stage_logger, tracking_ids
+
+
+@task(name="pretrain-encoder", cache_key_fn=cache_key_from_params, persist_result=True)
+def pretrain_stage_task(config_json: str, workdir: str, stage: str, key: str, demos_dir: str, features_dir: str,
+                        tracking: dict | None = None) -> str:
+    cfg = resolve_config(config_json, "tiny")
+    with stage_logger(tracking, "pretrain", cfg) as logger:
+        return str(pipeline.pretrain_stage(cfg, workdir, demos_dir, features_dir, logger=logger))
+
+
+def pretrain(cfg, workdir, demos_dir: str, features_dir: str, tracking: dict | None = None) -> str:
+    return call_stage(pretrain_stage_task, cfg, workdir, "pretrain", demos_dir=demos_dir, features_dir=features_dir,
+                      tracking=tracking_ids(tracking))
+
+
+@flow(name="pretrain")
+def pretrain_flow(demos_dir: str, features_dir: str, config_json: str | None = None, preset: str = "tiny",
+                  workdir: str = "runs/tiny") -> str:
+    """Pretrain the 3D encoder on the stored demos and their cached 2D features."""
+    return pretrain(resolve_config(config_json, preset), workdir, demos_dir, features_dir)

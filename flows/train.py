@@ -1,0 +1,28 @@
+"""Flow ``train``: the DNAct policy (or an ablation) on the keyframe replay buffer."""
+from __future__ import annotations
+
+from prefect import flow, task
+
+from dnact_rl import pipeline
+from dnact_rl.pipeline import cache_key_from_params
+from flows._runner import call_stage, resolve_config, stage_logger, tracking_ids
+
+
+@task(name="train-policy", cache_key_fn=cache_key_from_params, persist_result=True)
+def train_stage_task(config_json: str, workdir: str, stage: str, key: str, demos_dir: str, pretrain_dir: str | None,
+                     name: str = "dnact", tracking: dict | None = None) -> str:
+    cfg = resolve_config(config_json, "tiny")
+    with stage_logger(tracking, "train", cfg) as logger:
+        return str(pipeline.train_stage(cfg, workdir, demos_dir, pretrain_dir, name=name, logger=logger))
+
+
+def train(cfg, workdir, demos_dir: str, pretrain_dir: str | None, name: str = "dnact", tracking: dict | None = None) -> str:
+    return call_stage(train_stage_task, cfg, workdir, "train", name=name, demos_dir=demos_dir, pretrain_dir=pretrain_dir,
+                      tracking=tracking_ids(tracking))
+
+
+@flow(name="train")
+def train_flow(demos_dir: str, pretrain_dir: str | None = None, config_json: str | None = None, preset: str = "tiny",
+               workdir: str = "runs/tiny", name: str = "dnact") -> str:
+    """Train a policy on the demos of ``demos_dir`` with the encoder of ``pretrain_dir``."""
+    return train(resolve_config(config_json, preset), workdir, demos_dir, pretrain_dir, name=name)
