@@ -6,7 +6,8 @@ variation ``i % num_variations`` (so demos are spread evenly over the variations
 1. **physics only** (``KeyframeSimulator(render=False)``): reset, then pull the task's
    ``expert_keyframes()`` generator one action at a time (each computed from the current
    state) and execute it with ``execute_keyframe(record=True)``, at most
-   ``cfg.env.max_keyframes`` actions. Every control step is recorded: joint positions and
+   ``max(cfg.env.max_keyframes, 2 * SPEC.expected_keyframes)`` actions (a small evaluation
+   budget such as the smoke preset's must not starve the expert). Every control step is recorded: joint positions and
    velocities, commanded gripper state, TCP pose, the ``pd_joint_pos`` command sent, the flat
    sim state and the executed 9-d keyframe action. Frame 0 is the state after reset.
 2. keep the episode only if ``success()``; otherwise record a failed-attempt marker (so a
@@ -20,7 +21,7 @@ variation ``i % num_variations`` (so demos are spread evenly over the variations
 5. write the episode atomically to the :class:`storage.demo_store.DemoStore`.
 
 A target action is ``(TCP pose at the keyframe (wxyz, w ≥ 0), commanded gripper state at the
-keyframe, ignore_collisions of the executed keyframe action that arrived there)``.
+keyframe, ignore_collisions of the executed keyframe action that brought the arm there)``.
 ``PROPRIO`` of sample ``j`` is built from the recorded step with keyframe index ``j``
 (``envs.observation.proprio_vector``), as the TorchRL env builds it after ``j`` keyframe actions.
 
@@ -40,7 +41,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from dnact_rl import keys
-from dnact_rl.data.keyframes import extract_keyframes
+from dnact_rl.data.keyframes import arrival_frames, extract_keyframes
 
 log = logging.getLogger(__name__)
 
@@ -152,16 +153,20 @@ def keyframe_targets(steps: dict[str, np.ndarray], velocity_threshold: float = 0
 
     Samples are frame 0 and every keyframe but the last; sample ``j``'s target is keyframe
     ``j``: the TCP pose there (quaternion sign fixed to ``w ≥ 0``), the commanded gripper state
-    there and the ignore_collisions flag of the keyframe action being executed at that step.
+    there and the ignore_collisions flag of the keyframe action that brought the arm there
+    (read at the keyframe's arrival frame: the stillest frame of a stop may already be a step
+    of the next action).
     """
     from dnact_rl.data.rotation import canonical_quaternion
 
-    kfs = extract_keyframes(steps["qvel"][:, :ARM_JOINTS], steps["gripper_open"], velocity_threshold, stopped_buffer)
+    arm_qvel = steps["qvel"][:, :ARM_JOINTS]
+    kfs = extract_keyframes(arm_qvel, steps["gripper_open"], velocity_threshold, stopped_buffer)
+    arrived = arrival_frames(arm_qvel, kfs, velocity_threshold, stopped_buffer)
     samples = [0] + kfs[:-1]
     tcp = steps["tcp_pose"][kfs].astype(np.float32)
     quat = canonical_quaternion(tcp[:, 3:7].astype(np.float64)).astype(np.float32)
     grip = (steps["gripper_open"][kfs] > 0.5).astype(np.float32)
-    ignore = (steps["keyframe_action"][kfs, 8] > 0.5).astype(np.float32)
+    ignore = (steps["keyframe_action"][arrived, 8] > 0.5).astype(np.float32)
     targets = np.concatenate([tcp[:, :3], quat, grip[:, None], ignore[:, None]], axis=1)
     return samples, kfs, targets
 
@@ -224,6 +229,7 @@ def collect_demos(cfg: Any, out_dir: str | Path, tasks: Sequence[str] | None = N
         task_id = suite.index(base) if base in suite else -1
         stats = TaskCollectStats(env_id)
         report.tasks[env_id] = stats
+        expert_budget = max(int(cfg.env.max_keyframes), 2 * int(spec.expected_keyframes))
         t_task = time.perf_counter()
         sim = None
         bar = None
@@ -248,7 +254,7 @@ def collect_demos(cfg: Any, out_dir: str | Path, tasks: Sequence[str] | None = N
                     continue
                 if sim is None:
                     sim = KeyframeSimulator(env_id, cfg.env, render=False)
-                run = run_expert_episode(sim, seed, variation, cfg.env.max_keyframes)
+                run = run_expert_episode(sim, seed, variation, expert_budget)
                 stats.physics_seconds += run.seconds
                 if not run.success:
                     stats.failed += 1

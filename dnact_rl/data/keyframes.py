@@ -37,7 +37,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["extract_keyframes", "still_stretches"]
+__all__ = ["arrival_frames", "extract_keyframes", "still_stretches"]
 
 
 def _as_numpy(x: np.ndarray | torch.Tensor, name: str) -> np.ndarray:
@@ -124,4 +124,19 @@ def extract_keyframes(
             out.append(k)
     if len(out) > 1 and out[-2] == S - 2:
         out.pop(-2)
+    return out
+
+
+def arrival_frames(qvel: np.ndarray | torch.Tensor, keyframes: list[int], velocity_threshold: float = 0.1, stopped_buffer: int = 4) -> list[int]:
+    """For each keyframe, the frame at which the arm arrived there: the first frame of the still
+    stretch containing it, or the keyframe itself when the arm was moving.
+
+    The stillest frame of a stop may already belong to the *next* motion's first control steps;
+    what the motion *to* a keyframe was (e.g. its ignore_collisions flag) is read at its arrival.
+    """
+    stretches = still_stretches(qvel, velocity_threshold, stopped_buffer)
+    out = []
+    for k in keyframes:
+        a = next((start for start, end in stretches if start <= k <= end), k)
+        out.append(int(a))
     return out

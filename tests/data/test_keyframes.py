@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from dnact_rl.data.keyframes import extract_keyframes, still_stretches
+from dnact_rl.data.keyframes import arrival_frames, extract_keyframes, still_stretches
 
 MOVING = 0.5
 
@@ -114,6 +114,16 @@ def test_still_stretches_merge_short_gaps():
     v = _trajectory(30, [(5, 8), (15, 25)])
     assert still_stretches(v, 0.1, 4) == [(0, 14), (25, 29)]
     assert still_stretches(v, 0.1, 2) == [(0, 4), (8, 14), (25, 29)]
+
+
+def test_arrival_frames_are_stretch_starts():
+    S = 80
+    v = _trajectory(S, [(0, 30), (40, 80)], settled=(38,))
+    g = np.ones(S)
+    g[55:] = 0
+    kfs = extract_keyframes(v, g)
+    assert kfs == [38, 55, 79]
+    assert arrival_frames(v, kfs) == [30, 55, 79]
 
 
 def test_bad_inputs_are_named():
