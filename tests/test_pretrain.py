@@ -1,10 +1,7 @@
 """Pretraining by neural rendering: it learns (held-out PSNR up), checkpoints resume exactly, the encoder loads frozen."""
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
-from pathlib import Path
+import argparse
 
 import pytest
 import torch
@@ -128,12 +125,16 @@ def test_load_encoder_rejects_other_checkpoints(tmp_path):
         load_encoder(tmp_path / "ck")
 
 
-def test_cli_reports_missing_folders(tmp_path):
-    env = dict(os.environ)
-    proc = subprocess.run([sys.executable, "-m", "dnact_rl.cli", "pretrain", "--demos", str(tmp_path / "none"),
-                           "--features", str(tmp_path), "--out", str(tmp_path / "out")], capture_output=True, text=True, env=env,
-                          cwd=Path(__file__).resolve().parents[1], timeout=120)
-    assert proc.returncode == 2 and "--demos folder" in proc.stderr
+def test_cli_reports_missing_folders(tmp_path, capsys):
+    from dnact_rl.pretrain_cli import _config, register
+
+    parser = argparse.ArgumentParser(prog="dnact")
+    register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["pretrain", "--demos", str(tmp_path / "none"), "--features", str(tmp_path), "--out", str(tmp_path / "out"),
+                              "--tasks", "DNAct-SlideBlock-v0", "--iterations", "3"])
+    assert args.func(args) == 2 and "--demos folder" in capsys.readouterr().err
+    cfg = _config(args)
+    assert cfg.pretrain.tasks == ("DNAct-SlideBlock-v0",) and cfg.pretrain.iterations == 3 and cfg.preset == "tiny"
 
 
 @pytest.mark.slow
