@@ -235,7 +235,7 @@ class ShelfGeometry:
 
     def compartment_center(self, shelf: int) -> np.ndarray:
         """Local (x, y, z) of the centre of the floor of compartment ``shelf``."""
-        return np.array([-self.board / 4.0, 0.0, self.shelf_floor(shelf)])
+        return np.array([-self.board / 2.0, 0.0, self.shelf_floor(shelf)])
 
     def inside(self, local_point: Sequence[float], shelf: int) -> bool:
         """Whether a local point lies inside compartment ``shelf`` (behind the front opening)."""
