@@ -65,7 +65,7 @@ def bench_physics(task: str, steps: int) -> dict[str, float]:
     for qq in qs:
         planner.is_valid(qq)
     check = (time.perf_counter() - t) / len(qs)
-    plans: dict[str, list[float]] = {"linear": [], "rrt_connect": []}
+    plans: dict[str, list[float]] = {"linear": [], "joint_interpolation": [], "rrt_connect": []}
     ik: list[float] = []
     for seed in range(3):
         sim.reset(seed=seed)

@@ -9,16 +9,21 @@ DNAct (RLBench's ``EndEffectorPoseViaPlanning``):
    articulations. ``ignore_collisions = 0`` plans against both, ``ignore_collisions = 1``
    (contact with scene objects allowed, RLBench's ``ignore_collisions``) against the
    environment only. The robot's self-collision is always checked. Objects the arm already
-   touches at the start (a grasped block, a pushed button) and movable objects it must touch
-   at the goal are left out of that motion's obstacles — touching them is what the keyframe
-   asks for. Contacts of ``panda_link0`` (bolted to the table) are ignored.
+   touches at the start (a pushed button, the table under the fingers) may be touched only
+   while the arm stays within ``NEAR_START`` rad of its start configuration; movable objects
+   it must touch at the goal are left out of that motion's obstacles — touching them is what
+   the keyframe asks for. The root link of a fixed-base articulation (a cabinet's body) is
+   environment, its other links (doors, drawers) are movable. Contacts of ``panda_link0`` (bolted to the table) are ignored. An object the
+   gripper holds (ManiSkill's ``is_grasping``) is attached to the TCP: it is no obstacle but
+   is itself checked against the obstacles along the path (except what it touches at the
+   start and at the goal — the surface it is lifted from or placed on).
 2. **IK.** Damped closed-loop IK (pinocchio through mplib) for the 7 arm joints, seeded first
    from the current configuration and then from random ones; of the solutions within joint
    limits and collision-free (against the environment and itself) the one closest to the
    current configuration wins. None → "IK failed" (unreachable pose).
 3. **Path.** First a straight Cartesian line (position lerp + slerp, one IK per ≤ 1 cm /
-   ≤ 3° step seeded by the previous one, no joint jumps, every step valid); if that fails,
-   **OMPL RRT-Connect** in the 7-D joint space between the current and the IK configuration
+   ≤ 3° step seeded by the previous one, no joint jumps, every step valid); else the straight
+   joint-space segment to the IK goal when it is valid; else **OMPL RRT-Connect** in the 7-D joint space between the current and the IK configuration
    with the validity checker above, then OMPL's path simplifier (shortcutting).
 4. **Time scaling.** The piecewise-linear joint path gets a trapezoidal velocity profile along
    its max-norm arc length (every joint ≤ ``max_joint_velocity`` rad/s, ≤ ``max_joint_acceleration``
@@ -39,6 +44,8 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 ARM_DOF = 7
+#: Joint distance (rad, max-norm) from the start within which obstacles touched at the start may be touched.
+NEAR_START = 0.15
 TCP_LINK = "panda_hand_tcp"
 BASE_LINK = "panda_link0"
 
@@ -116,9 +123,10 @@ class MotionPlan:
     """A planned motion.
 
     ok: a valid path was found; path: ``(M, 7)`` joint waypoints from the start configuration
-    to the goal (empty when not ok); method: ``"linear"``, ``"rrt_connect"`` or ``"none"``;
+    to the goal (empty when not ok); method: ``"linear"``, ``"joint_interpolation"``, ``"rrt_connect"`` or ``"none"``;
     goal_qpos: ``(7,)`` IK goal; error: why planning failed; timings in seconds; ignored:
-    scene objects left out of the obstacles (touched at start or goal).
+    scene objects not fully obstacles (touched at the start — allowed near it —, touched at the goal, or held); held: objects
+    in the gripper, carried along and collision-checked with the arm.
     """
 
     ok: bool
@@ -130,6 +138,7 @@ class MotionPlan:
     plan_time: float = 0.0
     collision_checks: int = 0
     ignored: tuple[str, ...] = ()
+    held: tuple[str, ...] = ()
     timings: dict[str, float] = field(default_factory=dict)
 
 
@@ -139,6 +148,7 @@ class _SceneObject:
     environment: bool  # static / kinematic (table, fixtures) vs movable
     shapes: list  # list of (fcl geometry, local pose (7,))
     entity: Any
+    actor: Any = None  # the ManiSkill Actor (None for articulation links)
 
 
 # ----------------------------------------------------------------------------- planner
@@ -199,6 +209,13 @@ class PandaPlanner:
         self._fingers = np.zeros(2)
         self._env_names: set[str] = set()
         self._base = _robot_base_pose(self.robot)
+        self._active_objects: dict[str, list] = {}  # name -> FCL CollisionObjects of active obstacles
+        self._attached: list = []  # (FCL CollisionObject, pose relative to the TCP) of grasped objects
+        self._attached_names: tuple[str, ...] = ()
+        self._attached_ignore: set[str] = set()
+        self._check_attached = False
+        self._near_start: set[str] = set()  # obstacles touched at the start: allowed only near it
+        self._start_q = np.zeros(ARM_DOF)
 
     # ------------------------------------------------------------------ robot state
     def current_qpos(self) -> np.ndarray:
@@ -221,6 +238,10 @@ class PandaPlanner:
         for name in list(self.world.get_normal_object_names()):
             self.world.remove_normal_object(name)
         self._active = set()
+        self._active_objects = {}
+        self._attached, self._attached_names, self._attached_ignore = [], (), set()
+        self._check_attached = False
+        self._near_start = set()
         self._obstacles = {}
         for obj in _scene_objects(self.env):
             self._obstacles[obj.name] = obj
@@ -232,13 +253,68 @@ class PandaPlanner:
         for name in self._active - names:
             for k in range(len(self._obstacles[name].shapes)):
                 self.world.remove_normal_object(f"{name}#{k}")
+            self._active_objects.pop(name, None)
         for name in names - self._active:
             obj = self._obstacles[name]
             world_pose = _entity_pose(obj.entity)
+            fcl_objects = []
             for k, (geom, local) in enumerate(obj.shapes):
                 pose = pose_multiply(world_pose, local)
-                self.world.set_normal_object(f"{name}#{k}", fcl.CollisionObject(geom, pose[:3], pose[3:]))
+                co = fcl.CollisionObject(geom, pose[:3], pose[3:])
+                self.world.set_normal_object(f"{name}#{k}", co)
+                fcl_objects.append((co, *_bounding_sphere(geom, pose)))
+            self._active_objects[name] = fcl_objects
         self._active = set(names)
+
+    def _attach_grasped(self, start: np.ndarray) -> tuple[str, ...]:
+        """Attach the objects the gripper holds (ManiSkill's ``is_grasping``) to the TCP; they stop being obstacles."""
+        from mplib.pymp.collision_detection import fcl
+
+        agent = self.env.agent
+        tcp = self.forward_kinematics(start)
+        inv = pose_inverse(tcp)
+        names = []
+        for name, obj in self._obstacles.items():
+            if obj.environment or obj.actor is None:
+                continue
+            try:
+                held = bool(np.asarray(_to_numpy(agent.is_grasping(obj.actor))).reshape(-1)[0])
+            except Exception:  # an actor ManiSkill cannot test (e.g. without contacts)
+                held = False
+            if not held:
+                continue
+            world_pose = _entity_pose(obj.entity)
+            for geom, local in obj.shapes:
+                rel = pose_multiply(inv, pose_multiply(world_pose, local))
+                co = fcl.CollisionObject(geom, rel[:3], rel[3:])
+                self._attached.append((co, rel, *_bounding_sphere(geom, rel)))
+            names.append(name)
+        self._attached_names = tuple(names)
+        return self._attached_names
+
+    def _attached_collisions(self, q_arm: np.ndarray) -> set[str]:
+        """Active obstacles the held objects overlap at ``q_arm``."""
+        from mplib.pymp.collision_detection import fcl
+
+        if not self._attached:
+            return set()
+        tcp = self.forward_kinematics(q_arm)
+        request = fcl.CollisionRequest()
+        rot = quat_to_matrix(tcp[3:])
+        held = []
+        for co, rel, center, radius in self._attached:
+            co.set_transformation(pose_multiply(tcp, rel))
+            held.append((co, rot @ center + tcp[:3], radius))  # centre: TCP-frame → world
+        hit: set[str] = set()
+        for name, objects in self._active_objects.items():
+            if name in self._attached_ignore:
+                continue
+            for other, o_center, o_radius in objects:
+                if any(np.linalg.norm(c - o_center) <= r + o_radius and fcl.collide(co, other, request).is_collision()
+                       for co, c, r in held):
+                    hit.add(name)
+                    break
+        return hit
 
     def _set_q(self, q_arm: np.ndarray) -> None:
         self.model.set_qpos(np.concatenate([q_arm, self._fingers]), True)
@@ -261,9 +337,11 @@ class PandaPlanner:
         if np.any(q_arm < self.lower - 1e-6) or np.any(q_arm > self.upper + 1e-6):
             return False
         objects, pairs = self._collisions(q_arm)
-        if objects:
+        if objects and not (objects <= self._near_start and np.max(np.abs(q_arm - self._start_q)) < NEAR_START):
             return False
-        return pairs <= self._ignore_self_pairs
+        if not pairs <= self._ignore_self_pairs:
+            return False
+        return not (self._check_attached and self._attached_collisions(q_arm))
 
     # ------------------------------------------------------------------ IK
     def inverse_kinematics(self, target_pose: np.ndarray, seed_qpos: np.ndarray, restarts: int | None = None) -> tuple[np.ndarray | None, str | None]:
@@ -321,10 +399,13 @@ class PandaPlanner:
         start = np.clip(start, self.lower, self.upper)
 
         # obstacles: what the collision flag allows, minus what is touched at the start
-        self._activate(set(self._obstacles))
+        held = self._attach_grasped(start)
+        self._activate(set(self._obstacles) - set(held))
         touched_start, self._ignore_self_pairs = self._collisions(start)
         wanted = set(self._env_names) if ignore_collisions else set(self._obstacles)
-        wanted -= touched_start
+        wanted -= set(held)
+        # what the arm touches now may be touched while it stays near the start configuration
+        self._start_q, self._near_start = start.copy(), touched_start & wanted
         self._activate(wanted & self._env_names)  # IK goals must avoid the environment and the robot itself
         goal, err = self.inverse_kinematics(target_pose, start)
         ik_time = time.perf_counter() - t0
@@ -337,11 +418,16 @@ class PandaPlanner:
         movable_goal = {n for n in touched_goal if n not in self._env_names}
         wanted -= movable_goal
         self._activate(wanted)
-        ignored = tuple(sorted(touched_start | movable_goal))
+        # held objects: may touch at the goal what they touch there (placing), and what they touch now
+        self._attached_ignore = self._attached_collisions(start) | self._attached_collisions(goal)
+        self._check_attached = bool(self._attached)
+        ignored = tuple(sorted(touched_start | movable_goal | set(held)))
 
         t1 = time.perf_counter()
         path = self._linear_path(start, target_pose)
         method = "linear"
+        if path is None and self._motion_valid(start, goal):
+            path, method = np.stack([start, goal]), "joint_interpolation"
         if path is None:
             path, err = self._rrt_connect(start, goal)
             method = "rrt_connect"
@@ -349,7 +435,7 @@ class PandaPlanner:
                 return MotionPlan(False, np.zeros((0, ARM_DOF)), "none", goal_qpos=goal, error=err, ik_time=ik_time,
                                   plan_time=time.perf_counter() - t1, collision_checks=self._checks, ignored=ignored)
         return MotionPlan(True, path, method, goal_qpos=path[-1], ik_time=ik_time, plan_time=time.perf_counter() - t1,
-                          collision_checks=self._checks, ignored=ignored)
+                          collision_checks=self._checks, ignored=ignored, held=held)
 
     def _linear_path(self, start: np.ndarray, target_pose: np.ndarray) -> np.ndarray | None:
         """Straight Cartesian TCP line as joint waypoints, or None when any step fails."""
@@ -376,6 +462,11 @@ class PandaPlanner:
             q = q_new
             path.append(q.copy())
         return np.asarray(path)
+
+    def _motion_valid(self, a: np.ndarray, b: np.ndarray) -> bool:
+        """Every configuration on the joint-space segment a → b (every ``validity_resolution`` rad) is valid."""
+        n = max(2, int(math.ceil(float(np.max(np.abs(b - a))) / self.validity_resolution)) + 1)
+        return all(self.is_valid(a + t * (b - a)) for t in np.linspace(0.0, 1.0, n))
 
     def _rrt_connect(self, start: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray | None, str | None]:
         from ompl import base as ob
@@ -485,6 +576,17 @@ def _wrap_into_limits(q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np
     return q
 
 
+def _bounding_sphere(geom: Any, pose: np.ndarray) -> tuple[np.ndarray, float]:
+    """(centre in the frame ``pose`` is expressed in, radius) bounding an FCL geometry placed at ``pose``."""
+    geom.computeLocalAABB()
+    center = np.asarray(geom.aabb_center, dtype=np.float64).reshape(3)
+    return quat_to_matrix(pose[3:]) @ center + pose[:3], float(geom.aabb_radius)
+
+
+def _to_numpy(x: Any) -> np.ndarray:
+    return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
+
+
 def _robot_base_pose(robot: Any) -> np.ndarray:
     p = robot.pose
     return np.concatenate([p.p[0].cpu().numpy(), p.q[0].cpu().numpy()]).astype(np.float64)
@@ -534,8 +636,8 @@ def _scene_objects(env: Any) -> list[_SceneObject]:
     hidden = {id(o) for o in getattr(env, "_hidden_objects", [])}
     out: list[_SceneObject] = []
 
-    def add(name: str, entity: Any, comp: Any) -> None:
-        environment = isinstance(comp, px.PhysxRigidStaticComponent) or bool(getattr(comp, "kinematic", False))
+    def add(name: str, entity: Any, comp: Any, actor: Any = None, environment: bool = False) -> None:
+        environment = environment or isinstance(comp, px.PhysxRigidStaticComponent) or bool(getattr(comp, "kinematic", False))
         shapes = []
         for shape in comp.collision_shapes:
             g = _shape_geometry(shape)
@@ -547,7 +649,7 @@ def _scene_objects(env: Any) -> list[_SceneObject]:
                 local = pose_multiply(local, np.array([-0.5, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]))
             shapes.append((geom, local))
         if shapes:
-            out.append(_SceneObject(name, environment, shapes, entity))
+            out.append(_SceneObject(name, environment, shapes, entity, actor))
 
     for name, actor in env.scene.actors.items():
         if id(actor) in hidden:
@@ -555,11 +657,13 @@ def _scene_objects(env: Any) -> list[_SceneObject]:
         entity = actor._objs[0]
         comp = entity.find_component_by_type(px.PhysxRigidBaseComponent)
         if comp is not None:
-            add(name, entity, comp)
+            add(name, entity, comp, actor)
     for art_name, art in env.scene.articulations.items():
         if art_name in robot_names:
             continue
+        fixed = bool(np.asarray(_to_numpy(getattr(art, "fixed_root_link", False))).reshape(-1)[0])
+        root = art.root.name if hasattr(art, "root") else None
         for link in art.get_links():
             ent = link._objs[0].entity
-            add(f"{art_name}/{link.name}", ent, link._objs[0])
+            add(f"{art_name}/{link.name}", ent, link._objs[0], environment=fixed and link.name == root)
     return out

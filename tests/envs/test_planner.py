@@ -134,7 +134,7 @@ def test_rrt_connect_goes_around_wall_without_touching_it(sim):
     assert r.reached and not r.planner_failed, r.error
     r, hits = _count_contacts_during(sim, "wall", lambda: sim.execute_keyframe(b, record=True))
     assert not r.planner_failed, r.error
-    assert r.method == "rrt_connect"  # the straight line crosses the wall
+    assert r.method in ("joint_interpolation", "rrt_connect")  # the straight Cartesian line crosses the wall
     assert hits == 0, f"the arm touched the wall in {hits} control steps"
     assert r.position_error < 0.01 and r.rotation_error < math.radians(5)
     # the recorded path rose above the wall top to get across
@@ -156,7 +156,7 @@ def test_collision_flag_decides_whether_movable_objects_are_obstacles(sim):
     allow = sim.planner.plan(goal, ignore_collisions=True)
     assert avoid.ok and allow.ok, (avoid.error, allow.error)
     assert allow.method == "linear"  # straight through the box is allowed
-    assert avoid.method == "rrt_connect"  # the box blocks the straight line
+    assert avoid.method in ("joint_interpolation", "rrt_connect")  # the box blocks the straight line
     # the kinematic wall stays an obstacle even when collisions are ignored
     sim.planner.sync()
     assert sim.planner._obstacles["wall"].environment and not sim.planner._obstacles["box"].environment
