@@ -238,6 +238,10 @@ class PretrainResult:
 
 
 # ----------------------------------------------------------------------------- evaluation
+def _device_of(module: torch.nn.Module) -> torch.device:
+    return next(module.parameters()).device
+
+
 @torch.no_grad()
 def _evaluate(loss_fn: RenderingLoss, scenes: Sequence[SceneViews], cfg: DNActConfig, rays_per_scene: int, seed: int) -> dict[str, float]:
     """PSNR / feature MSE / depth error on fixed rays of ``scenes`` (eval mode, deterministic samples)."""
@@ -247,7 +251,7 @@ def _evaluate(loss_fn: RenderingLoss, scenes: Sequence[SceneViews], cfg: DNActCo
     try:
         for i, scene in enumerate(scenes):
             g = torch.Generator().manual_seed(seed + i)
-            td = ray_batch(scene, cfg, rays_per_scene, g)
+            td = ray_batch(scene, cfg, rays_per_scene, g).to(_device_of(loss_fn))
             coarse, fine = loss_fn.render(td["voxels"], td["ray_origin"], td["ray_direction"], perturb=False)
             out = fine if fine is not None else coarse
             se_rgb += float(((out.rgb - td["ray_rgb"]) ** 2).sum())
@@ -263,18 +267,19 @@ def _evaluate(loss_fn: RenderingLoss, scenes: Sequence[SceneViews], cfg: DNActCo
 
 @torch.no_grad()
 def render_scene_views(loss_fn: RenderingLoss, scene: SceneViews, cfg: DNActConfig, cameras: Sequence[int] | None = None,
-                       chunk: int = 4096) -> dict[str, Tensor]:
+                       chunk: int = 1024) -> dict[str, Tensor]:
     """Render full images of the scene's cameras (eval mode, deterministic): (C', H, W, ·) rgb, feature, depth."""
     was_training = loss_fn.training
     loss_fn.eval()
     try:
         C, H, W = scene.point_mask.shape
         cams = list(range(C)) if cameras is None else list(cameras)
-        volume = loss_fn.encoder(scene_voxels(scene, cfg))
+        device = _device_of(loss_fn)
+        volume = loss_fn.encoder(scene_voxels(scene, cfg).to(device))
         pix = pixel_centers(H, W).reshape(-1, 2)
         rgbs, feats, depths = [], [], []
         for c in cams:
-            o, d = camera_rays(scene.intrinsics[c], scene.extrinsics[c], pix)
+            o, d = (t.to(device) for t in camera_rays(scene.intrinsics[c], scene.extrinsics[c], pix))
             parts = []
             for s in range(0, o.shape[0], chunk):
                 coarse, fine = loss_fn.render_volume(volume, o[None, s:s + chunk], d[None, s:s + chunk], perturb=False)
@@ -284,7 +289,7 @@ def render_scene_views(loss_fn: RenderingLoss, scene: SceneViews, cfg: DNActConf
             depths.append(torch.cat([p.depth[0] for p in parts]).view(H, W))
     finally:
         loss_fn.train(was_training)
-    return {"rgb": torch.stack(rgbs), "feature": torch.stack(feats), "depth": torch.stack(depths)}
+    return {"rgb": torch.stack(rgbs).cpu(), "feature": torch.stack(feats).cpu(), "depth": torch.stack(depths).cpu()}
 
 
 def save_views_png(path: Path, loss_fn: RenderingLoss, scenes: Sequence[SceneViews], cfg: DNActConfig, max_views: int = 3) -> Path:
@@ -401,13 +406,15 @@ def build_models(cfg: DNActConfig, feature_dim: int) -> RenderingLoss:
 
 def pretrain_on_scenes(cfg: DNActConfig, train_scenes: Sequence[SceneViews], holdout_scenes: Sequence[SceneViews], out_dir: str | Path,
                        logger: MetricLogger | None = None, progress: bool = True, resume: bool = True,
-                       source: dict[str, Any] | None = None) -> PretrainResult:
+                       source: dict[str, Any] | None = None, device: str | torch.device | None = None) -> PretrainResult:
     """The pretraining loop on in-memory (or lazily loaded) scenes; see the module docstring.
 
     ``holdout_scenes`` may be empty: the before/after PSNR is then measured on (fixed rays
     of) the training scenes and ``metrics["eval_split"] == "train"``. Evaluation uses
     ``cfg.pretrain.eval_keyframes`` keyframes spread over the pool, ``cfg.pretrain.eval_rays``
-    fixed rays each.
+    fixed rays each. ``device`` (default: CUDA when available, else CPU) runs encoder and
+    field; scenes stay on the CPU and each step's voxels and rays are moved over. Resuming is
+    bit-exact on CPU (the CUDA RNG is not checkpointed).
     """
     _check_config(cfg)
     if len(train_scenes) == 0:
@@ -420,7 +427,8 @@ def pretrain_on_scenes(cfg: DNActConfig, train_scenes: Sequence[SceneViews], hol
         raise ConfigError(f"features.feature_dim is {cfg.features.feature_dim} but the 2D features have {feature_dim} channels")
     torch.manual_seed(p.seed)
     gen = torch.Generator().manual_seed(p.seed)
-    loss_fn = build_models(cfg, feature_dim)
+    device = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    loss_fn = build_models(cfg, feature_dim).to(device)
     optimizer = torch.optim.Adam(loss_fn.parameters(), lr=p.lr)
     eval_split = "holdout" if len(holdout_scenes) else "train"
     pool = holdout_scenes if len(holdout_scenes) else train_scenes
@@ -473,7 +481,7 @@ def pretrain_on_scenes(cfg: DNActConfig, train_scenes: Sequence[SceneViews], hol
     for step in range(start + 1, p.iterations + 1):
         t0 = time.perf_counter()
         scene = train_scenes[int(torch.randint(len(train_scenes), (1,), generator=gen))]
-        td = ray_batch(scene, cfg, cfg.render.ray_batch, gen)
+        td = ray_batch(scene, cfg, cfg.render.ray_batch, gen).to(device)
         out = loss_fn(td)
         loss = out["loss_rgb"] + out["loss_feature"]
         optimizer.zero_grad(set_to_none=True)
@@ -611,7 +619,8 @@ def open_feature_cache(feature_dir: str | Path, cfg: DNActConfig) -> Any:
 
 
 def pretrain_encoder(cfg: DNActConfig, demo_dir: str | Path, feature_dir: str | Path, out_dir: str | Path,
-                     logger: MetricLogger | None = None, progress: bool = True, resume: bool = True) -> PretrainResult:
+                     logger: MetricLogger | None = None, progress: bool = True, resume: bool = True,
+                     device: str | torch.device | None = None) -> PretrainResult:
     """Pretrain the 3D encoder on the keyframes of ``demo_dir`` supervised by the 2D features in ``feature_dir``.
 
     Uses the episodes of :func:`pretrain_tasks` (``cfg.pretrain.tasks``; empty = the
@@ -642,4 +651,5 @@ def pretrain_encoder(cfg: DNActConfig, demo_dir: str | Path, feature_dir: str | 
     source = {"demo_dir": str(demo_dir), "feature_dir": str(feature_dir), "tasks": sorted(tasks),
               "train_keyframes": len(train_items), "holdout_keyframes": len(held_items),
               "holdout_episodes": sorted({it[0] for it in held_items})}
-    return pretrain_on_scenes(cfg, train, holdout, out_dir, logger=logger, progress=progress, resume=resume, source=source)
+    return pretrain_on_scenes(cfg, train, holdout, out_dir, logger=logger, progress=progress, resume=resume, source=source,
+                              device=device)
