@@ -206,6 +206,8 @@ class _Stages:
         key = stage_key(cfg, stage)
         if manifest_valid(stage_dir(self.workdir, cfg, stage, name), key):
             return stage_dir(self.workdir, cfg, stage, name)
+        if name is not None:
+            kwargs["name"] = name
         cm = self.tracker.stage_run(run_name or stage) if self.tracker is not None else contextlib.nullcontext()
         with cm:
             out = fn(cfg, self.workdir, *args, **kwargs)
