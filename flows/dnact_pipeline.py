@@ -1,0 +1,106 @@
+"""The whole pipeline as one Prefect flow (``dnact_pipeline``), deployable with ``flows.deploy``."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from prefect import flow
+
+from flows._runner import parent_tracking, task_runner_for
+from flows.collect_demos import collect
+from flows.evaluate import evaluate
+from flows.extract_features import extract
+from flows.pretrain import pretrain
+from flows.train import train
+
+DEFAULT_WORKDIR = "runs/{preset}"
+#: Tasks each preset runs when ``--tasks`` is not given (empty = the whole suite).
+PRESET_TASKS: dict[str, tuple[str, ...]] = {
+    "tiny": (),
+    "smoke": (),
+    "paper": (),
+}
+
+
+def pipeline_config(preset: str = "tiny", tasks: list[str] | None = None, features: str | None = None,
+                    lfs: bool = False, no_diffusion: bool = False, actions_from_diffusion: bool = False,
+                    pretrain_tasks: list[str] | None = None, overrides: dict[str, Any] | None = None):
+    """The config a pipeline run uses: a preset, the CLI's options, then dotted overrides."""
+    from dnact_rl.config import make_config
+
+    o: dict[str, Any] = {"demos.tasks": tuple(tasks) if tasks else PRESET_TASKS.get(preset, ())}
+    if features:
+        o["features.extractor"] = features
+    if lfs:
+        o["variant.use_pretrained_encoder"] = False
+    if no_diffusion:
+        o["variant.use_diffusion"] = False
+    if actions_from_diffusion:
+        o["variant.actions_from_diffusion"] = True
+    if pretrain_tasks:
+        o["pretrain.tasks"] = tuple(pretrain_tasks)
+    o.update(overrides or {})
+    return make_config(preset, **o)
+
+
+def method_name(cfg) -> str:
+    """A readable name for the method a config trains (folders and MLflow run names)."""
+    parts = []
+    if not cfg.variant.use_pretrained_encoder:
+        parts.append("lfs")
+    if not cfg.variant.use_diffusion:
+        parts.append("no-diffusion")
+    if cfg.variant.actions_from_diffusion:
+        parts.append("actions-from-diffusion")
+    if cfg.variant.use_pretrained_encoder and cfg.features.extractor != "efficientnet":
+        parts.append(cfg.features.extractor)
+    if cfg.variant.use_pretrained_encoder and cfg.pretrain.tasks:
+        parts.append("task-agnostic")
+    return "-".join(parts) or "dnact"
+
+
+@flow(name="dnact_pipeline", task_runner=task_runner_for())
+def dnact_pipeline(preset: str = "tiny", tasks: list[str] | None = None, workdir: str | None = None,
+                   tracking_uri: str | None = None, features: str | None = None, lfs: bool = False,
+                   no_diffusion: bool = False, actions_from_diffusion: bool = False,
+                   pretrain_tasks: list[str] | None = None, overrides: dict[str, Any] | None = None,
+                   config_json: str | None = None) -> dict:
+    """collect → features → pretrain → train → evaluate; returns stage folders and the results table.
+
+    ``config_json`` (a full config) takes precedence over ``preset`` and the option flags.
+    """
+    from dnact_rl.config import DNActConfig
+
+    cfg = DNActConfig.from_json(config_json) if config_json else pipeline_config(
+        preset, tasks, features, lfs, no_diffusion, actions_from_diffusion, pretrain_tasks, overrides)
+    workdir = str(Path(workdir or DEFAULT_WORKDIR.format(preset=cfg.preset)).resolve())
+    name = method_name(cfg)
+    with parent_tracking(cfg, workdir, tracking_uri, run_name=f"pipeline-{name}") as tracking:
+        demos = collect(cfg, workdir)
+        feats = extract(cfg, workdir, demos)
+        pre = pretrain(cfg, workdir, demos, feats, tracking=tracking) if cfg.variant.use_pretrained_encoder else None
+        trained = train(cfg, workdir, demos, pre, name=name, tracking=tracking)
+        ev = evaluate(cfg, workdir, trained, name=name, tracking=tracking)
+        _log_summary(tracking, ev["results_dir"])
+    return {"demos": demos, "features": feats, "pretrain": pre, "train": trained, "results_dir": str(ev["results_dir"]),
+            "table": ev["table"], "tracking_uri": tracking["tracking_uri"], "parent_run_id": tracking["parent_run_id"]}
+
+
+def _log_summary(tracking: dict, results_dir) -> None:
+    """The headline numbers on the parent run too, so runs compare at a glance in MLflow."""
+    import json
+
+    from dnact_rl.evaluate import EvalResult
+
+    final = Path(results_dir) / "final" / "results.json"
+    doc = json.loads(final.read_text())
+    for res in doc["results"].values():
+        tracking["tracker"].log_metrics(EvalResult.from_dict(res).metrics())
+    tracking["tracker"].log_artifact(final.parent / "results.md", "results")
+
+
+def run_pipeline(cfg, workdir: str | Path, tracking_uri: str | None = None) -> dict:
+    """Run the pipeline flow for a config (the caller sets up Prefect, e.g. PREFECT_HOME)."""
+    return dnact_pipeline(config_json=cfg.to_json(), workdir=str(workdir), tracking_uri=tracking_uri)
+
+

@@ -1,0 +1,111 @@
+"""The Prefect flows end to end on the smoke preset: outputs, MLflow layout, caching, re-runs."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from dnact_rl.config import make_config
+from dnact_rl.pipeline import STAGES, manifest_valid, read_manifest, stage_dir, stage_key
+
+TASK = "DNAct-LiftCylinder-v0"
+
+
+def _smoke(**overrides):
+    return make_config("smoke", **{"demos.tasks": (TASK,), **overrides})
+
+
+@pytest.fixture(scope="module")
+def harness():
+    from prefect.testing.utilities import prefect_test_harness
+
+    with prefect_test_harness(server_startup_timeout=180):
+        yield
+
+
+@pytest.fixture(scope="module")
+def first_run(harness, tmp_path_factory):
+    from flows.dnact_pipeline import run_pipeline
+
+    workdir = tmp_path_factory.mktemp("pipeline")
+    cfg = _smoke()
+    out = run_pipeline(cfg, workdir)
+    return cfg, workdir, out
+
+
+def _created(cfg, workdir, name="dnact"):
+    return {s: read_manifest(stage_dir(workdir, cfg, s, name if s in ("train", "evaluate") else None)).created for s in STAGES}
+
+
+def test_pipeline_produces_checkpoint_table_and_mlflow_runs(first_run):
+    cfg, workdir, out = first_run
+    ck = read_manifest(out["train"]).path("checkpoint")
+    assert (ck / "tensors.safetensors").is_file()
+    assert "| DNAct-LiftCylinder-v0 |" in out["table"] and "Average" in out["table"]
+    results = Path(out["results_dir"])
+    for f in ("results.md", "results.csv", "results.json"):
+        assert (results / "final" / f).is_file()
+
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=out["tracking_uri"])
+    parent = client.get_run(out["parent_run_id"])
+    assert parent.data.params["train.iterations"] == str(cfg.train.iterations)
+    assert "success/mean" in parent.data.metrics
+    exp = parent.info.experiment_id
+    children = client.search_runs([exp], filter_string=f"tags.mlflow.parentRunId = '{out['parent_run_id']}'")
+    assert {r.data.tags["mlflow.runName"] for r in children} >= {"pretrain", "train", "evaluate"}
+    train_run = next(r for r in children if r.data.tags["mlflow.runName"] == "train")
+    assert any(k.startswith("loss") for k in train_run.data.metrics)
+    eval_run = next(r for r in children if r.data.tags["mlflow.runName"] == "evaluate")
+    assert f"success/{TASK}" in eval_run.data.metrics
+    arts = [a.path for a in client.list_artifacts(eval_run.info.run_id, "plots")]
+    assert any(p.endswith(".png") for p in arts)
+
+
+def test_second_run_skips_every_cached_stage(first_run):
+    from flows.dnact_pipeline import run_pipeline
+
+    cfg, workdir, _ = first_run
+    before = _created(cfg, workdir)
+    run_pipeline(cfg, workdir)
+    assert _created(cfg, workdir) == before
+
+
+def test_changed_training_config_reruns_train_and_evaluate_only(first_run):
+    from flows.dnact_pipeline import run_pipeline
+
+    cfg, workdir, _ = first_run
+    before = _created(cfg, workdir)
+    changed = cfg.replace(**{"train.lr": cfg.train.lr * 2})
+    run_pipeline(changed, workdir)
+    after = _created(changed, workdir)
+    for s in ("collect", "features", "pretrain"):
+        assert after[s] == before[s], s
+    assert stage_key(changed, "train") != stage_key(cfg, "train")
+    assert manifest_valid(stage_dir(workdir, changed, "train", "dnact"), stage_key(changed, "train"))
+    assert manifest_valid(stage_dir(workdir, changed, "evaluate", "dnact"), stage_key(changed, "evaluate"))
+    # the earlier run's outputs are kept, not overwritten
+    assert manifest_valid(stage_dir(workdir, cfg, "train", "dnact"), stage_key(cfg, "train"))
+
+
+def test_stage_tasks_run_through_fn(first_run):
+    from flows.collect_demos import collect_task_demos
+    from flows.evaluate import evaluate_unit
+    from flows.extract_features import features_stage_task
+
+    cfg, workdir, out = first_run
+    store = Path(out["demos"]) / "store"
+    report = collect_task_demos.fn({"config_json": cfg.to_json(), "store": str(store), "task": TASK, "progress": False})
+    assert json.dumps(report)  # JSON-able report; the store already had the demos (resume, no duplicates)
+    from storage.demo_store import DemoStore
+
+    assert len(DemoStore(store).episode_ids(TASK)) == cfg.demos.demos_per_task
+    path = features_stage_task.fn(config_json=cfg.to_json(), workdir=str(workdir), stage="features",
+                                  key=stage_key(cfg, "features"), demos_dir=out["demos"])
+    assert path == out["features"]
+    unit_json = next((Path(out["results_dir"]) / "units").glob("test-*.json"))
+    unit = {"config_json": cfg.to_json(), "checkpoint": str(read_manifest(out["train"]).path("checkpoint")), "task": TASK,
+            "split": "test", "seeds": [0], "out": str(unit_json)}
+    assert evaluate_unit.fn(unit) == str(unit_json)
