@@ -54,24 +54,25 @@ def sim():
     s.close()
 
 
-def _robot_contacts(env, other: str) -> int:
+def _robot_contacts(env, other: str, movers: tuple[str, ...] = ("panda",)) -> int:
+    """Contacts between the body named ``other`` and any body whose name contains one of ``movers``."""
     n = 0
     for c in env.scene.get_contacts():
         names = [b.entity.name for b in c.bodies]  # ManiSkill prefixes "scene-0-"
-        if any(nm.endswith(other) for nm in names) and any("panda" in nm for nm in names) and any(
+        if any(nm.endswith(other) for nm in names) and any(m in nm for nm in names for m in movers) and any(
                 np.linalg.norm(p.impulse) > 0 or p.separation < 0 for p in c.points):
             n += 1
     return n
 
 
-def _count_contacts_during(sim, other: str, fn):
+def _count_contacts_during(sim, other: str, fn, movers: tuple[str, ...] = ("panda",)):
     env = sim.unwrapped
     original = env.step
     hits = [0]
 
     def step(action):
         out = original(action)
-        hits[0] += _robot_contacts(env, other)
+        hits[0] += _robot_contacts(env, other, movers)
         return out
 
     env.step = step
@@ -186,3 +187,51 @@ def test_planned_configurations_are_inside_joint_limits(sim):
     assert plan.path.shape[1] == ARM_DOF
     assert np.all(plan.path >= sim.planner.lower - 1e-6) and np.all(plan.path <= sim.planner.upper + 1e-6)
     np.testing.assert_allclose(plan.path[0], sim.robot_state()["qpos"][:ARM_DOF], atol=1e-5)
+
+
+class PegSceneEnv(PlannerSceneEnv):
+    """Test scene: a tall peg to carry across a low kinematic barrier (the hand clears it, the peg would not)."""
+
+    SPEC = TaskSpec(env_id="DNAct-PlannerPeg-v0", name="planner_peg", variation_type="placement", num_variations=1,
+                    language_template="carry the peg over the barrier", description="planner test scene", expected_keyframes=5)
+    peg_center = (-0.05, 0.2, 0.06)
+    peg_half = (0.015, 0.015, 0.06)
+    barrier_center = (-0.05, 0.05, 0.04)
+    barrier_half = (0.08, 0.01, 0.04)
+
+    def _load_task(self, options: dict) -> None:
+        self.peg = self._build_box("peg", self.peg_half, "blue", density=200.0)
+        self.barrier = self._build_box("barrier", self.barrier_half, "gray", body_type="kinematic")
+
+    def _init_task(self, rng: np.random.Generator, variation: int) -> None:
+        self.set_actor_pose(self.peg, self.peg_center)
+        self.set_actor_pose(self.barrier, self.barrier_center)
+
+
+@pytest.mark.sim
+def test_carried_object_is_kept_clear_of_obstacles():
+    from envs.simulator import KeyframeSimulator
+
+    s = KeyframeSimulator(PegSceneEnv, EnvConfig(camera_names=("front",), image_size=32), render=False)
+    try:
+        s.reset(seed=0)
+        px, py, pz = PegSceneEnv.peg_center
+        grasp_z = pz + PegSceneEnv.peg_half[2] - 0.02
+        for k in (keyframe([px, py, grasp_z + 0.1], DOWN, 1, 0), keyframe([px, py, grasp_z], DOWN, 1, 1),
+                  keyframe([px, py, grasp_z], DOWN, 0, 1), keyframe([px, py, grasp_z + 0.07], DOWN, 0, 1)):
+            r = s.execute_keyframe(k)
+            assert not r.planner_failed, r.error
+        env = s.unwrapped
+        assert bool(env.agent.is_grasping(env.peg)[0])
+        peg_bottom = env.peg.pose.p[0, 2].item() - PegSceneEnv.peg_half[2]
+        barrier_top = PegSceneEnv.barrier_center[2] + PegSceneEnv.barrier_half[2]
+        assert peg_bottom < barrier_top  # a straight carry would drag the peg through the barrier
+        carry = keyframe([px, -0.1, grasp_z + 0.07], DOWN, 0, 0)
+        plan = s.planner.plan(carry[:7], ignore_collisions=False)
+        assert plan.ok and plan.held == ("peg",) and plan.method != "linear", (plan.error, plan.method, plan.held)
+        r, hits = _count_contacts_during(s, "barrier", lambda: s.execute_keyframe(carry), movers=("panda", "peg"))
+        assert not r.planner_failed, r.error
+        assert hits == 0, f"the arm or the peg touched the barrier in {hits} control steps"
+        assert bool(env.agent.is_grasping(env.peg)[0]) and r.position_error < 0.01
+    finally:
+        s.close()
