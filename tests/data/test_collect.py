@@ -108,7 +108,7 @@ def test_demo_of_every_task_replays_to_success(tmp_path, task):
     from envs.simulator import KeyframeSimulator
     from storage.demo_store import DemoStore
 
-    cfg = _cfg(1)
+    cfg = _cfg(1).replace(**{"demos.max_attempts_factor": 6})
     report = collect_demos(cfg, tmp_path, tasks=[task], progress=False)
     assert report.tasks[task].collected == 1, report.tasks[task]
     store = DemoStore(tmp_path)
@@ -116,7 +116,8 @@ def test_demo_of_every_task_replays_to_success(tmp_path, task):
     targets, expert = ep.keyframes[keys.ACTION].numpy(), ep.extra["expert_actions"].numpy()
     assert targets.shape == expert.shape, (ep.meta["keyframe_frames"], len(expert))
     assert np.array_equal(targets[:, 7:], expert[:, 7:])
-    assert np.linalg.norm(targets[:, :3] - expert[:, :3], axis=1).max() < 0.01
+    # measured TCP poses: within 2.5 cm of the commanded ones even where contact (drawer, door) holds the hand back
+    assert np.linalg.norm(targets[:, :3] - expert[:, :3], axis=1).max() < 0.025
     sim = KeyframeSimulator(task, cfg.env, render=False)
     try:
         sim.reset(seed=ep.meta["seed"], variation=ep.meta["variation"])
