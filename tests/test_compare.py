@@ -93,3 +93,41 @@ def test_comparison_at_the_smoke_preset_gives_one_run_per_method_with_matching_m
     env.close()
     action = model.predict(arrays)
     assert action.shape == (1, 9) and abs(float((action[0, 3:7] ** 2).sum()) - 1.0) < 1e-3  # a unit quaternion
+
+
+def test_cli_has_evaluate_and_compare_with_checked_arguments(capsys):
+    from dnact_rl.cli import build_parser
+
+    parser = build_parser()
+    args = parser.parse_args(["compare", "--preset", "smoke", "--methods", "dnact,lfs", "--workdir", "w", "--seeds", "0,2"])
+    assert args.methods == "dnact,lfs" and args.seeds == (0, 2) and args.func.__name__ == "_compare"
+    args = parser.parse_args(["evaluate", "--oracle", "--episodes", "3"])
+    assert args.oracle and args.episodes == 3
+    with pytest.raises(SystemExit):
+        parser.parse_args(["evaluate", "--oracle", "--seeds", "a,b"])
+    assert "--seeds must be comma-separated integers" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        parser.parse_args(["evaluate", "--oracle", "--random"])  # one policy source
+
+
+def test_cli_compare_reports_unknown_methods(tmp_path, capsys):
+    from dnact_rl.cli import main
+
+    assert main(["compare", "--preset", "smoke", "--methods", "dnact,perfect", "--workdir", str(tmp_path), "--no-track"]) == 2
+    assert "unknown method" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_cli_evaluate_oracle_writes_the_tables(tmp_path, capsys):
+    import json
+
+    from dnact_rl.cli import main
+
+    rc = main(["evaluate", "--oracle", "--preset", "smoke", "--tasks", "DNAct-SlideBlock-v0", "--episodes", "2",
+               "--max-keyframes", "12", "--workdir", str(tmp_path), "--track", "--no-progress"])
+    out = capsys.readouterr().out
+    assert rc == 0 and "| DNAct-SlideBlock-v0 | 100.0 [" in out
+    doc = json.loads((tmp_path / "eval" / "oracle" / "results.json").read_text())
+    assert doc["results"]["oracle"]["summary"]["overall"]["mean"] == 1.0
+    assert (tmp_path / "eval" / "oracle" / "success.png").is_file() and (tmp_path / "mlflow.db").is_file()

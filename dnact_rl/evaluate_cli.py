@@ -1,0 +1,179 @@
+"""``dnact evaluate`` and ``dnact compare``: the one evaluation protocol from the command line.
+
+Examples::
+
+    dnact evaluate --checkpoint runs/tiny/train/x/run/checkpoints/step_001500 --episodes 25 --seeds 0,1,2
+    dnact evaluate --checkpoint CK1 --checkpoint CK2 --workdir runs/tiny      # + best checkpoint on validation
+    dnact evaluate --oracle --preset smoke --tasks DNAct-SlideBlock-v0        # the protocol's sanity check
+    dnact compare --preset tiny --methods dnact,lfs,no-diffusion --workdir runs/compare-tiny
+    dnact compare --preset paper --workdir runs/compare-paper                 # on a GPU machine: every method
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from dnact_rl.config import PRESETS, DNActConfig, make_config
+
+
+def _seeds(text: str) -> tuple[int, ...]:
+    try:
+        seeds = tuple(int(s) for s in text.split(",") if s.strip())
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"--seeds must be comma-separated integers, got {text!r}") from e
+    if not seeds:
+        raise argparse.ArgumentTypeError("--seeds needs at least one seed")
+    return seeds
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="tiny", choices=PRESETS, help="configuration preset (default: tiny)")
+    p.add_argument("--config", type=Path, default=None, help="a config JSON (dnact config show) instead of --preset")
+    p.add_argument("--tasks", nargs="+", default=None, metavar="TASK", help="tasks (default: demos.tasks or the whole suite)")
+    p.add_argument("--episodes", type=int, default=None, help="episodes per task and seed (eval.episodes_per_task)")
+    p.add_argument("--seeds", type=_seeds, default=None, help="evaluation seeds, e.g. 0,1,2 (eval.seeds)")
+    p.add_argument("--max-keyframes", type=int, default=None, help="keyframe budget per episode (env.max_keyframes)")
+    p.add_argument("--workdir", type=Path, default=Path("runs/eval"), help="run folder (results in WORKDIR/eval/NAME)")
+    p.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default: sqlite:///WORKDIR/mlflow.db)")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    e = subparsers.add_parser(
+        "evaluate", help="evaluate a policy checkpoint (or the oracle/random reference) by the one protocol",
+        description="Roll a policy out keyframe by keyframe in the task-suite env through a TorchRL collector; "
+                    "success per task and variation, mean ± std over seeds, 95%% Wilson and t intervals. "
+                    "With several --checkpoint the best is chosen on the validation seeds and reported "
+                    "next to the final (last) one. Writes WORKDIR/eval/NAME/results.{md,csv,json}.")
+    src = e.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", type=Path, action="append", help="policy checkpoint folder (repeat: last = final)")
+    src.add_argument("--oracle", action="store_true", help="the scripted expert (expects ~100%%)")
+    src.add_argument("--random", action="store_true", help="uniformly random keyframes (expects ~0%%)")
+    _common(e)
+    e.add_argument("--split", choices=("test", "validation"), default="test")
+    e.add_argument("--generalization", action="store_true", help="also evaluate the generalization variants")
+    e.add_argument("--name", default=None, help="results folder name (default: checkpoint folder / oracle / random)")
+    e.add_argument("--track", action="store_true", help="log to MLflow (a parent run with an evaluate stage run)")
+    e.add_argument("--no-progress", action="store_true")
+    e.set_defaults(func=_evaluate)
+
+    c = subparsers.add_parser(
+        "compare", help="train and evaluate DNAct and its ablations under one protocol",
+        description="Every method (dnact, lfs, no-diffusion, dinov2, clip, task-agnostic, diffusion-actions) on the "
+                    "same demos and seeds, sharing stage outputs; tables in WORKDIR/eval/compare, one MLflow run "
+                    "per method. On a GPU machine the paper preset trains on CUDA.")
+    c.add_argument("--methods", default="all", help="comma-separated method names or 'all' (default)")
+    _common(c)
+    c.add_argument("--keep-going", action="store_true", help="record a failing method and continue")
+    c.add_argument("--no-track", action="store_true", help="no MLflow tracking")
+    c.add_argument("--progress", action="store_true", help="progress bars for each stage")
+    c.set_defaults(func=_compare)
+
+
+def _config(args: argparse.Namespace, base: DNActConfig | None = None) -> DNActConfig:
+    cfg = base if base is not None else (DNActConfig.from_json(args.config) if args.config else make_config(args.preset))
+    over: dict = {}
+    if args.episodes is not None:
+        over["eval.episodes_per_task"] = args.episodes
+    if args.seeds is not None:
+        over["eval.seeds"] = args.seeds
+    if args.max_keyframes is not None:
+        over["env.max_keyframes"] = args.max_keyframes
+    if args.tracking_uri is not None:
+        over["tracking.tracking_uri"] = args.tracking_uri
+    if args.tasks is not None:
+        over["demos.tasks"] = tuple(args.tasks)
+    return cfg.replace(**over) if over else cfg
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    import contextlib
+
+    from dnact_rl.evaluate import (
+        OraclePolicy,
+        RandomKeyframePolicy,
+        default_tasks,
+        evaluate_policy,
+        evaluate_run,
+        generalization_tasks,
+        write_results,
+    )
+    from dnact_rl.plots import success_bar_chart
+    from dnact_rl.tracking import MLflowTracker
+    from storage.paths import RunPaths
+
+    if args.checkpoint:
+        missing = [c for c in args.checkpoint if not c.is_dir()]
+        if missing:
+            sys.stderr.write(f"dnact evaluate: checkpoint folder(s) {[str(m) for m in missing]} do not exist\n")
+            return 2
+        from dnact_rl.train import load_policy
+
+        actor, ck_cfg = load_policy(args.checkpoint[-1])
+        cfg = _config(args, ck_cfg)
+        name = args.name or args.checkpoint[-1].name
+    else:
+        cfg = _config(args)
+        actor = OraclePolicy() if args.oracle else RandomKeyframePolicy(cfg.env.bounds)
+        name = args.name or ("oracle" if args.oracle else "random")
+    paths = RunPaths.at(args.workdir)
+    out = paths.eval(name)
+    tasks = default_tasks(cfg)
+    tracker = MLflowTracker.from_config(cfg, paths.root) if args.track else None
+    progress = not args.no_progress
+    parent = tracker.parent_run(f"evaluate-{name}") if tracker else contextlib.nullcontext()
+    results = {}
+    with parent:
+        if tracker is not None:
+            tracker.log_config(cfg)
+        stage = tracker.stage_run("evaluate") if tracker else contextlib.nullcontext()
+        with stage:
+            if args.checkpoint and len(args.checkpoint) > 1:
+                run = evaluate_run(args.checkpoint, cfg, tasks, logger=tracker, generalization=args.generalization,
+                                   frames_dir=out / "rollouts", progress=progress)
+                results = {"final": run.final, "best": run.best}
+                if run.generalization is not None:
+                    results["generalization"] = run.generalization
+            else:
+                results["final"] = evaluate_policy(actor, cfg, tasks, args.split, logger=tracker, frames_dir=out / "rollouts",
+                                                   checkpoint=args.checkpoint[-1] if args.checkpoint else None,
+                                                   progress=progress)
+                if args.generalization:
+                    results["generalization"] = evaluate_policy(actor, cfg, generalization_tasks(), args.split, logger=tracker,
+                                                                metric_prefix="generalization/", progress=progress)
+            md = []
+            for kind, res in results.items():
+                folder = out if kind == "final" else out / kind
+                files = write_results({name: res}, folder, title=f"{name}: {kind}")
+                md.append(files["md"].read_text())
+                png = success_bar_chart({name: res}, folder / "success.png", title=f"{name}: {kind}")
+                if tracker is not None:
+                    for p in (*files.values(), png):
+                        tracker.log_artifact(p, f"results/{kind}")
+    sys.stdout.write("\n".join(md))
+    sys.stdout.write(json.dumps({k: {"success_mean": r.overall().mean, "episodes": len(r.episodes),
+                                     "planner_failures": r.planner_failures(),
+                                     "episodes_per_minute": round(r.info.get("episodes_per_minute", 0.0), 2)}
+                                 for k, r in results.items()}, indent=1) + "\n")
+    sys.stdout.write(f"results: {out}\n")
+    return 0
+
+
+def _compare(args: argparse.Namespace) -> int:
+    from dnact_rl.compare import CompareError, compare_methods
+
+    cfg = _config(args)
+    try:
+        res = compare_methods(cfg, args.methods, args.workdir, tasks=args.tasks,
+                              logger_factory=(lambda c, w: None) if args.no_track else None,
+                              keep_going=args.keep_going, progress=args.progress)
+    except CompareError as e:
+        sys.stderr.write(f"dnact compare: {e}\n")
+        return 2
+    sys.stdout.write(res.markdown)
+    sys.stdout.write(f"tables: {res.tables['final']['md'].parent}\n")
+    if res.mlflow_run_id:
+        sys.stdout.write(f"MLflow parent run {res.mlflow_run_id} (mlflow ui --backend-store-uri "
+                         f"sqlite:///{Path(args.workdir).resolve() / 'mlflow.db'})\n")
+    return 1 if res.failures else 0
