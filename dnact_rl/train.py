@@ -218,7 +218,8 @@ def wrap_ddp(loss: DNActLoss, info: DistInfo) -> nn.Module:
     from torch.nn.parallel import DistributedDataParallel
 
     device_ids = [info.local_rank] if torch.cuda.is_available() else None
-    return DistributedDataParallel(loss, device_ids=device_ids, broadcast_buffers=False)
+    # no buffer sync per forward: the only buffers are constants and the frozen encoder's BatchNorm statistics
+    return DistributedDataParallel(loss, device_ids=device_ids, forward_sync_buffers=False)
 
 
 # ----------------------------------------------------------------------------- checkpoints
@@ -351,8 +352,14 @@ def train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path,
     buffer = replay_buffer
     start, resumed_from = 0, None
     checkpoints = _list_checkpoints(out_dir) if resume else []
-    if checkpoints:
-        latest = checkpoints[-1]
+    latest = checkpoints[-1] if checkpoints else None
+    if info.enabled:  # rank 0 decides, before any rank can write: every rank resumes from the same step
+        import torch.distributed as dist
+
+        choice = [latest]
+        dist.broadcast_object_list(choice, src=0)
+        latest = choice[0]
+    if latest is not None:
         start = _resume(latest, cfg, model, optimizer, info, buffer)
         resumed_from = latest
         log.info("resumed from %s (step %d)", latest, start)
@@ -372,7 +379,7 @@ def train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path,
     window: dict[str, list[float]] = {}
     last_metrics: dict[str, float] = {}
     step_times: list[float] = []
-    last_ckpt = resumed_from
+    saved_any = resumed_from is not None
     for step in range(start + 1, iterations + 1):
         t0 = time.perf_counter()
         batch = buffer.sample()
@@ -394,8 +401,9 @@ def train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path,
             bar.set_postfix({k[5:]: f"{v:.3g}" for k, v in losses.items() if k.startswith("loss_")})
         if step % cfg.train.checkpoint_every == 0 or step == iterations:
             rng = _gather_rng(info, buffer)
+            saved_any = True
             if info.rank == 0:
-                last_ckpt = _save(out_dir, step, cfg, model, optimizer, semantic.encoder if semantic is not None else None,
+                _save(out_dir, step, cfg, model, optimizer, semantic.encoder if semantic is not None else None,
                                   rng, last_metrics)
             if info.enabled:
                 import torch.distributed as dist
@@ -403,11 +411,11 @@ def train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path,
                 dist.barrier()
     if bar is not None:
         bar.close()
-    if last_ckpt is None:  # nothing left to train and no checkpoint: write the initial state
+    if not saved_any:  # nothing left to train and no checkpoint: write the initial state
         rng = _gather_rng(info, buffer)
         if info.rank == 0:
             _save(out_dir, start, cfg, model, optimizer, semantic.encoder if semantic is not None else None, rng, last_metrics)
-    last_ckpt = _checkpoint_dir(out_dir) / f"step_{max(start, iterations):06d}"  # same path on every rank
+    last_ckpt = _checkpoint_dir(out_dir) / f"step_{max(start, iterations):06d}"  # the same path on every rank
     if info.initialised_here:
         import torch.distributed as dist
 
