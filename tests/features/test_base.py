@@ -47,7 +47,7 @@ def test_upsample_features_keeps_dtype_and_size():
     assert up.shape == (2, 4, 8, 32, 24) and up.dtype == torch.float16
 
 
-def test_make_extractor_rejects_unknown_name_via_config():
+def test_config_rejects_unknown_extractor():
     with pytest.raises(ValueError, match="features.extractor"):
         FeatureConfig(extractor="resnet")
 
