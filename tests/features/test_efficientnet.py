@@ -110,3 +110,11 @@ def test_wrong_weights_file_is_reported(tmp_path):
 def test_layer_index_out_of_range_is_reported():
     with pytest.raises(ValueError, match="block index 16 out of range"):
         EfficientNetExtractor(layers=(4, 16))
+
+
+def test_extractor_stays_frozen_in_eval_mode(extractor, make_images):
+    extractor.train()
+    assert not extractor.training and not extractor.net._bn0.training
+    assert not any(p.requires_grad for p in extractor.parameters())
+    imgs = make_images(2, 32)
+    assert torch.equal(extractor(imgs), extractor(imgs))
