@@ -83,6 +83,20 @@ def parameter_counts(cfg: DNActConfig, model: DNActModel | None = None, encoder:
     return counts
 
 
+def check_encoder(encoder: nn.Module, cfg: DNActConfig) -> None:
+    """The encoder must be the ``VoxelUNet3D`` that ``cfg.encoder`` describes (checkpoints rebuild it from cfg)."""
+    from dnact_rl.modules.voxel_unet3d import VoxelUNet3D
+
+    enc = encoder.encoder if isinstance(encoder, SemanticFeatures) else encoder
+    ref = VoxelUNet3D(cfg.encoder, in_channels=cfg.voxel.in_channels)
+    have = {k: tuple(v.shape) for k, v in enc.state_dict().items()}
+    want = {k: tuple(v.shape) for k, v in ref.state_dict().items()}
+    if have != want:
+        bad = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))[:3]
+        raise ValueError(f"the 3D encoder does not match cfg.encoder={cfg.encoder.to_dict()} (e.g. {bad}: "
+                         f"{[have.get(k) for k in bad]} vs {[want.get(k) for k in bad]}); was it pretrained with another preset?")
+
+
 # ----------------------------------------------------------------------------- v_s cache
 def compute_semantic_features(dataset: TensorDictBase, encoder: nn.Module, cfg: DNActConfig, batch_size: int = 4,
                               progress: bool = False) -> TensorDict:
@@ -320,6 +334,8 @@ def train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path,
             raise ValueError("train_policy: variant.use_pretrained_encoder=True needs the frozen 3D encoder "
                              "(encoder=None and no cached SEMANTIC_FEATURES / augmentation on)")
     _check_dataset(dataset, cfg, need_obs=augment and use_vs)
+    if use_vs and encoder is not None:
+        check_encoder(encoder, cfg)
     if use_vs and not augment and K.SEMANTIC_FEATURES not in dataset.keys():
         t0 = time.perf_counter()
         cache = compute_semantic_features(dataset, encoder, cfg, progress=progress and info.rank == 0)

@@ -294,3 +294,26 @@ def test_training_with_augmentation_recomputes_semantic_features(tmp_path):
     cfg = smoke_cfg(**{"train.iterations": 2, "train.augment": True})
     res = train_policy(cfg, synthetic_dataset(cfg), tmp_path, encoder=VoxelUNet3D(cfg.encoder), progress=False)
     assert res.metrics["loss"] > 0
+
+
+def test_encoder_of_another_preset_is_rejected(tmp_path):
+    cfg = smoke_cfg(**{"train.iterations": 1})
+    other = VoxelUNet3D(make_config("paper").encoder)
+    with pytest.raises(ValueError, match="does not match cfg.encoder"):
+        train_policy(cfg, synthetic_dataset(cfg, num_tasks=1, episodes_per_task=1), tmp_path, encoder=other, progress=False)
+
+
+def test_params_cli_prints_every_module_and_the_total(capsys):
+    import json
+
+    from dnact_rl.cli import main
+    from dnact_rl.train import parameter_counts
+
+    assert main(["params", "--preset", "tiny", "--json"]) == 0
+    counts = json.loads(capsys.readouterr().out)
+    assert counts == parameter_counts(make_config("tiny"))
+    assert main(["params", "--preset", "paper"]) == 0
+    text = capsys.readouterr().out
+    for name in ("3D encoder", "PointNeXt", "fusion decoder", "noise predictor", "policy MLP", "total"):
+        assert name in text
+    assert "11,310,232" in text
