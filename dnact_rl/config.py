@@ -124,9 +124,14 @@ class DemoConfig(_Section):
     stopped_buffer: int = 4  # frames after a stop before another stop can count (PerAct)
     action_seq_len: int = 8  # T: horizon of the diffusion target (next T keyframe actions, padded)
     max_attempts_factor: int = 3  # give up after demos_per_task * factor failed attempts
+    # keyframe target pose: "commanded" = the pose the expert's executed keyframe action asked for
+    # (exact where contact holds the hand back, e.g. a door handle); "measured" = the TCP pose at
+    # the keyframe frame (PerAct / the paper on RLBench; used for imports, which have no commands)
+    target_pose: str = "commanded"
 
     def __post_init__(self) -> None:
         _positive(self, "demos_per_task", "velocity_threshold", "action_seq_len", "max_attempts_factor")
+        _check(self.target_pose in ("commanded", "measured"), "demos.target_pose", "must be 'commanded' or 'measured'", self.target_pose)
         _non_negative(self, "seed_offset", "stopped_buffer")
 
 
