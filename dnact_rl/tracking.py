@@ -296,6 +296,23 @@ class MLflowTracker:
         finally:
             self._stack.pop()
 
+    @contextlib.contextmanager
+    def attach(self, run_id: str) -> Iterator[str]:
+        """Make an existing run (e.g. the parent opened by another process) the current one, without ending it.
+
+        ``with tracker.attach(parent_id), tracker.stage_run("train"): ...`` nests a stage run under
+        a parent run owned elsewhere (a Prefect task in a worker process).
+        """
+        try:
+            run = self.client.get_run(run_id)
+        except Exception as e:  # noqa: BLE001 - MlflowException for unknown ids, re-raised with context
+            raise LookupError(f"no MLflow run {run_id!r} in {self.tracking_uri}: {e}") from e
+        self._stack.append(_Run(run.info.run_id, run.info.run_name or run_id))
+        try:
+            yield run.info.run_id
+        finally:
+            self._stack.pop()
+
     def parent_run(self, name: str, tags: Mapping[str, str] | None = None) -> contextlib.AbstractContextManager[str]:
         """Open the pipeline's top-level run (or a nested one if a run is already open); yields its id."""
         return self._run(name, {"dnact.kind": "pipeline", **(tags or {})})

@@ -132,3 +132,17 @@ def test_failed_stage_marks_the_run_failed(store):
     assert tracker.client.get_run(sid).info.status == "FAILED"
     assert tracker.client.get_run(pid).info.status == "FAILED"
     assert not tracker.active
+
+
+def test_attach_nests_a_stage_under_a_run_opened_elsewhere(store):
+    owner = MLflowTracker(workdir=store, experiment="attach")
+    with owner.parent_run("pipeline") as pid:
+        worker = MLflowTracker(workdir=store, experiment="attach")  # e.g. in a Prefect worker process
+        with worker.attach(pid), worker.stage_run("pretrain") as sid:
+            worker.log_metrics({"psnr": 20.0}, step=5)
+        assert worker.client.get_run(pid).info.status == "RUNNING"  # attaching does not end the parent
+    run = owner.client.get_run(sid)
+    assert run.data.tags["mlflow.parentRunId"] == pid and run.data.metrics["psnr"] == 20.0
+    with pytest.raises(LookupError, match="no MLflow run"):
+        with worker.attach("0" * 32):
+            pass
