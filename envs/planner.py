@@ -15,7 +15,7 @@ DNAct (RLBench's ``EndEffectorPoseViaPlanning``):
    the keyframe asks for. The root link of a fixed-base articulation (a cabinet's body) is
    environment, its other links (doors, drawers) are movable. Contacts of ``panda_link0`` (bolted to the table) are ignored. An object the
    gripper holds (ManiSkill's ``is_grasping``) is attached to the TCP: it is no obstacle but
-   is itself checked against the obstacles along the path (except what it touches at the
+   is itself checked, grown by ``HELD_PADDING``, against the obstacles along the path (except what it touches at the
    start and at the goal — the surface it is lifted from or placed on).
 2. **IK.** Damped closed-loop IK (pinocchio through mplib) for the 7 arm joints, seeded first
    from the current configuration and then from random ones; of the solutions within joint
@@ -44,6 +44,8 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 ARM_DOF = 7
+#: Margin (m) a held object is grown by for collision checks (it can shift in the grasp).
+HELD_PADDING = 0.01
 #: Joint distance (rad, max-norm) from the start within which obstacles touched at the start may be touched.
 NEAR_START = 0.15
 TCP_LINK = "panda_hand_tcp"
@@ -149,6 +151,7 @@ class _SceneObject:
     shapes: list  # list of (fcl geometry, local pose (7,))
     entity: Any
     actor: Any = None  # the ManiSkill Actor (None for articulation links)
+    component: Any = None  # the PhysX rigid component (its collision shapes)
 
 
 # ----------------------------------------------------------------------------- planner
@@ -284,7 +287,11 @@ class PandaPlanner:
             if not held:
                 continue
             world_pose = _entity_pose(obj.entity)
-            for geom, local in obj.shapes:
+            for shape in obj.component.collision_shapes:
+                g = _shape_geometry(shape, padding=HELD_PADDING)
+                if g is None or isinstance(g[0], str):
+                    continue
+                geom, local = g
                 rel = pose_multiply(inv, pose_multiply(world_pose, local))
                 co = fcl.CollisionObject(geom, rel[:3], rel[3:])
                 self._attached.append((co, rel, *_bounding_sphere(geom, rel)))
@@ -592,29 +599,32 @@ def _robot_base_pose(robot: Any) -> np.ndarray:
     return np.concatenate([p.p[0].cpu().numpy(), p.q[0].cpu().numpy()]).astype(np.float64)
 
 
-def _shape_geometry(shape: Any):
-    """FCL geometry and local pose (7,) for one SAPIEN PhysX collision shape, or None."""
+def _shape_geometry(shape: Any, padding: float = 0.0):
+    """FCL geometry and local pose (7,) for one SAPIEN PhysX collision shape (grown by ``padding`` m), or None."""
     import sapien.physx as px
     from mplib.pymp.collision_detection import fcl
 
     lp = shape.local_pose
     local = np.concatenate([np.asarray(lp.p, dtype=np.float64), np.asarray(lp.q, dtype=np.float64)])
     x_to_z = np.array([math.sqrt(0.5), 0.0, math.sqrt(0.5), 0.0])  # PhysX x-axis shapes → FCL z-axis shapes
+    pad = float(padding)
     if isinstance(shape, px.PhysxCollisionShapeBox):
-        return fcl.Box(2.0 * np.asarray(shape.half_size, dtype=np.float64)), local
+        return fcl.Box(2.0 * (np.asarray(shape.half_size, dtype=np.float64) + pad)), local
     if isinstance(shape, px.PhysxCollisionShapeSphere):
-        return fcl.Sphere(float(shape.radius)), local
+        return fcl.Sphere(float(shape.radius) + pad), local
     if isinstance(shape, px.PhysxCollisionShapeCapsule):
-        return fcl.Capsule(float(shape.radius), 2.0 * float(shape.half_length)), np.concatenate([local[:3], quat_multiply(local[3:], x_to_z)])
+        return fcl.Capsule(float(shape.radius) + pad, 2.0 * float(shape.half_length)), np.concatenate([local[:3], quat_multiply(local[3:], x_to_z)])
     if isinstance(shape, px.PhysxCollisionShapeCylinder):
-        return fcl.Cylinder(float(shape.radius), 2.0 * float(shape.half_length)), np.concatenate([local[:3], quat_multiply(local[3:], x_to_z)])
-    if isinstance(shape, px.PhysxCollisionShapeConvexMesh):
+        return fcl.Cylinder(float(shape.radius) + pad, 2.0 * (float(shape.half_length) + pad)), np.concatenate([local[:3], quat_multiply(local[3:], x_to_z)])
+    if isinstance(shape, (px.PhysxCollisionShapeConvexMesh, px.PhysxCollisionShapeTriangleMesh)):
         v = np.asarray(shape.vertices, dtype=np.float64) * np.asarray(shape.scale, dtype=np.float64)
         f = np.asarray(shape.triangles, dtype=np.int32)
-        return fcl.Convex(v, f, False), local
-    if isinstance(shape, px.PhysxCollisionShapeTriangleMesh):
-        v = np.asarray(shape.vertices, dtype=np.float64) * np.asarray(shape.scale, dtype=np.float64)
-        f = np.asarray(shape.triangles, dtype=np.int32)
+        if pad > 0:  # push every vertex out from the centroid by `pad`
+            c = v.mean(axis=0)
+            d = v - c
+            v = c + d * (1.0 + pad / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9))
+        if isinstance(shape, px.PhysxCollisionShapeConvexMesh):
+            return fcl.Convex(v, f, False), local
         bvh = fcl.BVHModel()
         bvh.beginModel(len(f), len(v))
         bvh.addSubModel(list(v), list(f))
@@ -649,7 +659,7 @@ def _scene_objects(env: Any) -> list[_SceneObject]:
                 local = pose_multiply(local, np.array([-0.5, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]))
             shapes.append((geom, local))
         if shapes:
-            out.append(_SceneObject(name, environment, shapes, entity, actor))
+            out.append(_SceneObject(name, environment, shapes, entity, actor, comp))
 
     for name, actor in env.scene.actors.items():
         if id(actor) in hidden:
