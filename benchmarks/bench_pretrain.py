@@ -16,13 +16,19 @@ import time
 import torch
 
 
+#: (wall s, process CPU s) of every timed call, for the contention note printed at the end
+_CPU: list[tuple[float, float]] = []
+
+
 def _time(fn, repeats: int) -> float:
+    """Median wall-clock seconds of ``fn`` over ``repeats`` calls after one warm-up."""
     fn()  # warm-up
     ts = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         ts.append(time.perf_counter() - t0)
+        _CPU.append((ts[-1], time.process_time() - c0))
     return statistics.median(ts)
 
 
@@ -80,13 +86,20 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    print(f"device={args.device} threads={args.threads} torch={torch.__version__}")
+    import os
+
+    print(f"device={args.device} threads={args.threads} torch={torch.__version__} load average={os.getloadavg()[0]:.1f} "
+          f"on {os.cpu_count()} CPUs")
     for preset in args.presets:
         r = bench(preset, args.repeats, args.device, args.image_size)
         print(f"[{preset}] encoder {int(r['encoder_parameters']):,} params, {int(r['resolution'])}^3 voxels: "
               f"forward {r['encoder_forward_s'] * 1e3:.1f} ms | voxelise 4 cams {r['voxelize_s'] * 1e3:.1f} ms | "
               f"render {r['render_rays_per_s']:.0f} rays/s (forward, {int(r['samples_per_ray'])} field evaluations/ray) | "
               f"train step {r['train_step_s'] * 1e3:.0f} ms = {r['train_rays_per_s']:.0f} rays/s (encoder+field fwd+bwd+Adam)")
+    wall = sum(w for w, _ in _CPU)
+    cpu = sum(c for _, c in _CPU)
+    print(f"CPU time / wall time over all timed calls: {cpu / max(wall, 1e-9):.2f} (≈ threads when the machine is idle; "
+          f"much lower means other processes shared the cores and the wall times above are inflated)")
 
 
 if __name__ == "__main__":

@@ -31,7 +31,6 @@ def _smoke_cfg(iterations: int, **extra):
 
 
 def test_pretraining_lowers_loss_and_raises_heldout_psnr(tmp_path):
-    torch.set_num_threads(min(2, torch.get_num_threads()))
     cfg = _learning_cfg()
     train, held = split_scenes(synthetic_box_scenes(8, cfg, seed=0, image_size=32), 0.25, seed=0)
     assert len(held) == 2 and not {s.name for s in held} & {s.name for s in train}
