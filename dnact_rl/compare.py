@@ -222,8 +222,8 @@ class _Stages:
         feats = self.run("features", pre, pipeline.features_stage, demos, run_name=f"features/{pre.features.extractor}",
                          progress=self.progress)
         out = self.run("pretrain", pre, pipeline.pretrain_stage, demos, feats, logger=self.tracker, progress=self.progress)
-        if self.tracker is not None and ("pretrain", pipeline.stage_key(pre, "pretrain")) in self.ran[-1:]:
-            for png in sorted((out / "run").rglob("*.png"))[:16]:
+        if self.tracker is not None:  # rendered views + feature PCA and PSNR curves, on every method run using them
+            for png in sorted((out / "run").glob("*.png"))[:8]:
                 self.tracker.log_artifact(png, "pretrain")
         return out
 

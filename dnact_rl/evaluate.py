@@ -548,11 +548,24 @@ def _episode_schedule_transform_class() -> type:
     return EpisodeScheduleTransform
 
 
-class _SeededPolicy(TensorDictModuleBase):
-    """Seeds the global torch RNG with the episode's env seed before the policy's first call in it.
+def _private_generators(policy: Any) -> list[torch.Generator]:
+    """The ``generator`` attributes (``torch.Generator``) of the policy's submodules (point/DDPM samplers)."""
+    mods = policy.modules() if isinstance(policy, torch.nn.Module) else [policy]
+    gens = []
+    for m in mods:
+        g = getattr(m, "generator", None)
+        if isinstance(g, torch.Generator) and all(g is not h for h in gens):
+            gens.append(g)
+    return gens
 
-    Every call at ``KEYFRAME_INDEX == 0`` reseeds (the collector may probe the policy once on the
-    first reset), so an episode's policy randomness depends on its env seed only.
+
+class _SeededPolicy(TensorDictModuleBase):
+    """Seeds the policy's randomness with the episode's env seed before its first call in the episode.
+
+    The global torch RNG and every private ``generator`` of the policy's submodules (the point
+    sampler's, the DDPM sampler's) are reseeded at each call with ``KEYFRAME_INDEX == 0`` (the
+    collector may probe the policy once on the first reset), so an episode's policy randomness
+    depends on its env seed only, not on the episodes played before it.
     """
 
     def __init__(self, policy: TensorDictModuleBase, specs: Sequence[EpisodeSpec]) -> None:
@@ -561,11 +574,15 @@ class _SeededPolicy(TensorDictModuleBase):
         self.in_keys = list(dict.fromkeys([*getattr(policy, "in_keys", []), EVAL_EPISODE, keys.KEYFRAME_INDEX]))
         self.out_keys = list(getattr(policy, "out_keys", [keys.ACTION]))
         self.seeds = [s.env_seed for s in specs]
+        self.generators = _private_generators(policy)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if EVAL_EPISODE in tensordict.keys() and keys.KEYFRAME_INDEX in tensordict.keys():
             if int(tensordict.get(keys.KEYFRAME_INDEX).reshape(-1)[0]) == 0:
-                torch.manual_seed(self.seeds[int(tensordict.get(EVAL_EPISODE).reshape(-1)[0])])
+                seed = self.seeds[int(tensordict.get(EVAL_EPISODE).reshape(-1)[0])]
+                torch.manual_seed(seed)
+                for i, g in enumerate(self.generators):
+                    g.manual_seed(seed * 1009 + i)
         return self.policy(tensordict)
 
 
@@ -646,6 +663,7 @@ def run_episodes(policy: TensorDictModuleBase, env: Any, specs: Sequence[Episode
         policy.bind_env(env)
     wrapped_env = TransformedEnv(env, _episode_schedule_transform_class()(specs))
     seeded = _SeededPolicy(policy, specs)
+    generator_states = [g.get_state() for g in seeded.generators]
     collector = None
     with torch.random.fork_rng(devices=[]), set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         try:
@@ -669,6 +687,8 @@ def run_episodes(policy: TensorDictModuleBase, env: Any, specs: Sequence[Episode
         finally:
             if collector is not None:
                 collector.shutdown(close_env=True, raise_on_error=False)
+            for g, st in zip(seeded.generators, generator_states):
+                g.set_state(st)
 
 
 def _outcome(traj: TensorDictBase, spec: EpisodeSpec, wall_s: float) -> EpisodeOutcome:
@@ -831,10 +851,12 @@ class RunEvaluation:
 
 
 def evaluate_run(checkpoints: Sequence[str | Path], cfg: DNActConfig, tasks: Sequence[str] | None = None,
-                 logger: Any = None, load_fn: LoadFn | None = None, generalization: bool | None = None,
+                 logger: Any = None, load_fn: LoadFn | None = None, generalization: bool | Sequence[str] | None = None,
                  **eval_kwargs: Any) -> RunEvaluation:
     """The paper's reports for one training run: test success of the final checkpoint (the last of
-    ``checkpoints``), of the best checkpoint chosen on validation, and generalization of the final one.
+    ``checkpoints``), of the best checkpoint chosen on validation, and generalization of the final one
+    (``generalization``: None = ``cfg.eval.generalization``, True = ``envs.list_generalization_tasks()``,
+    or the task ids; skipped with a warning when the suite has none).
 
     ``logger`` receives ``val/...`` at each checkpoint's step, ``success/...`` (final), ``best/success/...``
     and ``generalization/success/...``.
@@ -858,10 +880,14 @@ def evaluate_run(checkpoints: Sequence[str | Path], cfg: DNActConfig, tasks: Seq
         best = evaluate_policy(best_actor, cfg, tasks, "test", logger=logger, checkpoint=best_ck, metric_prefix="best/",
                                **eval_kwargs)
     gen = None
-    if cfg.eval.generalization if generalization is None else generalization:
-        gen_kwargs = {k: v for k, v in eval_kwargs.items() if k not in ("num_variations",)}
-        gen = evaluate_policy(actor, cfg, generalization_tasks(), "test", logger=logger, checkpoint=final_ck,
-                              metric_prefix="generalization/", **gen_kwargs)
+    if generalization is None:
+        generalization = cfg.eval.generalization
+    gen_tasks = (generalization_tasks() if generalization is True else list(generalization)) if generalization else []
+    if generalization and not gen_tasks:
+        log.warning("eval.generalization is on but the suite has no generalization tasks; skipped")
+    if gen_tasks:
+        gen = evaluate_policy(actor, cfg, gen_tasks, "test", logger=logger, checkpoint=final_ck,
+                              metric_prefix="generalization/", **eval_kwargs)
     return RunEvaluation(final=final, best=best, best_checkpoint=best_ck, final_checkpoint=final_ck, selection=selection,
                          generalization=gen)
 

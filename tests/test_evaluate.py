@@ -299,6 +299,12 @@ def test_best_checkpoint_is_chosen_on_validation_and_reported_on_test(tmp_path):
     sel = select_best_checkpoint(ckpts[:1], cfg, list(TOY_TASKS), load_fn=load_fn, env_factory=factory,
                                  num_variations=TOY_VARIATIONS)
     assert sel.best == ckpts[0]
+    # a single checkpoint is final and best; generalization variants are evaluated with the final one
+    one = evaluate_run(ckpts[1:2], cfg, TOY_TASKS[:1], load_fn=load_fn, env_factory=factory, num_variations=TOY_VARIATIONS,
+                       generalization=[TOY_TASKS[1]], logger=logger)
+    assert one.selection is None and one.best_checkpoint == one.final_checkpoint == ckpts[1]
+    assert one.generalization is not None and one.generalization.tasks == (TOY_TASKS[1],)
+    assert one.generalization.overall().mean == 1.0 and logger.series("generalization/success/mean") == [(None, 1.0)]
 
 
 # ============================================================================ results and tables
