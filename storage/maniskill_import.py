@@ -22,7 +22,8 @@ controllers). Keyframes are extracted with the same rule as for our experts
 frames, and the episode is written as ``<env_id>/maniskill-<file stem>-<episode_id>``.
 
 Differences from our expert demos (stored in ``meta``): ``source = "maniskill"``; the
-trajectories carry no collision flag, so ``ignore_collisions`` is 0 everywhere; ``task_id`` is
+trajectories carry no collision flag, so ``ignore_collisions`` is 0 everywhere, and no keyframe
+commands, so target poses are the measured TCP poses (``target_pose = "measured"``); ``task_id`` is
 the suite index when the env is a suite task, else ``-1`` (the keyframe dataset then assigns
 it an id after the suite's); the instruction is the given one or the env id's words
 (``"PickCube-v1"`` → ``"pick cube"``); ``steps.state`` is our env's flat state at each recorded
@@ -213,7 +214,7 @@ def import_maniskill_trajectories(
                 rows["state"].append(_numpy(base.get_state())[0].astype(np.float32))
                 rows["keyframe_action"].append(np.zeros(9, np.float32))
             steps = {k: np.stack(v).astype(np.float32) for k, v in rows.items()}
-            samples, kfs, targets = keyframe_targets(steps, cfg.demos.velocity_threshold, cfg.demos.stopped_buffer)
+            samples, kfs, targets = keyframe_targets(steps, cfg.demos.velocity_threshold, cfg.demos.stopped_buffer, "measured")
             obs_rows: dict[str, list[np.ndarray]] = {k: [] for k in (keys.RGB, keys.DEPTH, keys.INTRINSICS, keys.EXTRINSICS)}
             proprio = []
             for j, fr in enumerate(samples):
@@ -237,7 +238,7 @@ def import_maniskill_trajectories(
                 "bounds": [list(b) for b in cfg.env.bounds], "max_keyframes": int(cfg.env.max_keyframes),
                 "action_seq_len": int(cfg.demos.action_seq_len), "env_config": cfg.env.to_dict(),
                 "keyframe_rule": {"velocity_threshold": cfg.demos.velocity_threshold, "stopped_buffer": cfg.demos.stopped_buffer},
-                "keyframe_frames": [int(k) for k in kfs],
+                "keyframe_frames": [int(k) for k in kfs], "target_pose": "measured",
             }
             store.write_episode(eid, meta, steps, kf)
             report.imported.append(eid)

@@ -20,8 +20,10 @@ variation ``i % num_variations`` (so demos are spread evenly over the variations
    ``set_state`` and ``observe(render=True)`` (RGB, depth, intrinsics, extrinsics);
 5. write the episode atomically to the :class:`storage.demo_store.DemoStore`.
 
-A target action is ``(TCP pose at the keyframe (wxyz, w ≥ 0), commanded gripper state at the
-keyframe, ignore_collisions of the executed keyframe action that brought the arm there)``.
+A target action is ``(pose (wxyz, w ≥ 0), commanded gripper state at the keyframe,
+ignore_collisions of the executed keyframe action that brought the arm there)``; the pose is
+the one that action commanded (``cfg.demos.target_pose = "commanded"``, default) or the TCP
+pose measured at the keyframe (``"measured"``, PerAct's rule) — see :func:`keyframe_targets`.
 ``PROPRIO`` of sample ``j`` is built from the recorded step with keyframe index ``j``
 (``envs.observation.proprio_vector``), as the TorchRL env builds it after ``j`` keyframe actions.
 
@@ -148,26 +150,37 @@ def run_expert_episode(sim: Any, seed: int, variation: int, max_keyframes: int) 
 
 
 # ----------------------------------------------------------------------------- keyframes
-def keyframe_targets(steps: dict[str, np.ndarray], velocity_threshold: float = 0.1, stopped_buffer: int = 4) -> tuple[list[int], list[int], np.ndarray]:
+def keyframe_targets(steps: dict[str, np.ndarray], velocity_threshold: float = 0.1, stopped_buffer: int = 4,
+                     target_pose: str = "measured") -> tuple[list[int], list[int], np.ndarray]:
     """``(sample_frames, target_frames, targets (K, 9))`` of a recorded episode.
 
     Samples are frame 0 and every keyframe but the last; sample ``j``'s target is keyframe
-    ``j``: the TCP pose there (quaternion sign fixed to ``w ≥ 0``), the commanded gripper state
-    there and the ignore_collisions flag of the keyframe action that brought the arm there
-    (read at the keyframe's arrival frame: the stillest frame of a stop may already be a step
-    of the next action).
+    ``j``: a pose, the commanded gripper state there and the ignore_collisions flag of the
+    keyframe action that brought the arm there (read at the keyframe's arrival frame: the
+    stillest frame of a stop may already be a step of the next action). The pose is the TCP
+    pose at the keyframe (``target_pose="measured"``, PerAct's rule) or the pose that action
+    commanded (``"commanded"``: where contact held the hand back, e.g. on a door handle, the
+    measured pose is millimetres off and replaying it can fail). Quaternions are stored with
+    ``w ≥ 0``.
     """
     from dnact_rl.data.rotation import canonical_quaternion
 
+    if target_pose not in ("measured", "commanded"):
+        raise ValueError(f"target_pose must be 'measured' or 'commanded', got {target_pose!r}")
     arm_qvel = steps["qvel"][:, :ARM_JOINTS]
     kfs = extract_keyframes(arm_qvel, steps["gripper_open"], velocity_threshold, stopped_buffer)
     arrived = arrival_frames(arm_qvel, kfs, velocity_threshold, stopped_buffer)
     samples = [0] + kfs[:-1]
-    tcp = steps["tcp_pose"][kfs].astype(np.float32)
-    quat = canonical_quaternion(tcp[:, 3:7].astype(np.float64)).astype(np.float32)
+    if target_pose == "commanded":
+        pose = steps["keyframe_action"][arrived, :7].astype(np.float32)
+        if not np.isfinite(pose).all() or (np.linalg.norm(pose[:, 3:7], axis=1) < 0.5).any():
+            raise ValueError("target_pose='commanded' needs the executed keyframe action of every step (steps.keyframe_action)")
+    else:
+        pose = steps["tcp_pose"][kfs].astype(np.float32)
+    quat = canonical_quaternion(pose[:, 3:7].astype(np.float64)).astype(np.float32)
     grip = (steps["gripper_open"][kfs] > 0.5).astype(np.float32)
     ignore = (steps["keyframe_action"][arrived, 8] > 0.5).astype(np.float32)
-    targets = np.concatenate([tcp[:, :3], quat, grip[:, None], ignore[:, None]], axis=1)
+    targets = np.concatenate([pose[:, :3], quat, grip[:, None], ignore[:, None]], axis=1)
     return samples, kfs, targets
 
 
@@ -178,7 +191,7 @@ def build_episode(sim: Any, run: ExpertRun, cfg: Any, meta: dict[str, Any]) -> t
     """
     from envs.observation import proprio_vector
 
-    samples, kfs, targets = keyframe_targets(run.steps, cfg.demos.velocity_threshold, cfg.demos.stopped_buffer)
+    samples, kfs, targets = keyframe_targets(run.steps, cfg.demos.velocity_threshold, cfg.demos.stopped_buffer, cfg.demos.target_pose)
     t0 = time.perf_counter()
     obs_rows: dict[str, list[np.ndarray]] = {k: [] for k in (keys.RGB, keys.DEPTH, keys.INTRINSICS, keys.EXTRINSICS)}
     proprio = []
@@ -271,6 +284,7 @@ def collect_demos(cfg: Any, out_dir: str | Path, tasks: Sequence[str] | None = N
                         "bounds": [list(b) for b in cfg.env.bounds], "max_keyframes": int(cfg.env.max_keyframes),
                         "action_seq_len": int(cfg.demos.action_seq_len),
                         "keyframe_rule": {"velocity_threshold": cfg.demos.velocity_threshold, "stopped_buffer": cfg.demos.stopped_buffer},
+                        "target_pose": cfg.demos.target_pose,
                         "num_expert_keyframes": int(len(run.expert_actions)),
                     }
                     keyframes, render_s = build_episode(sim, run, cfg, meta)

@@ -19,7 +19,7 @@ def _cfg(n: int):
 def test_interrupted_collection_resumes_without_duplicates_or_partial_episodes(tmp_path, monkeypatch):
     import safetensors.torch as st
 
-    from dnact_rl.data.collect import collect_demos
+    from dnact_rl.data.collect import collect_demos, keyframe_targets
     from storage.demo_store import DemoStore
 
     out = tmp_path / "demos"
@@ -57,10 +57,14 @@ def test_interrupted_collection_resumes_without_duplicates_or_partial_episodes(t
         assert ep.meta["variation"] == variation and ep.meta["seed"] == variation
         assert ep.meta["instruction"] and ep.meta["env_kwargs"]["camera_names"] == ["front", "wrist"]
         targets, expert = ep.keyframes[keys.ACTION].numpy(), ep.extra["expert_actions"].numpy()
-        assert targets.shape == expert.shape
-        assert np.linalg.norm(targets[:, :3] - expert[:, :3], axis=1).max() < 0.01
-        assert quaternion_angle(targets[:, 3:7], expert[:, 3:7]).max() < 2.0
+        assert targets.shape == expert.shape  # one extracted keyframe per expert keyframe
+        assert np.allclose(targets[:, :3], expert[:, :3]) and quaternion_angle(targets[:, 3:7], expert[:, 3:7]).max() < 1e-3
         assert np.array_equal(targets[:, 7:], expert[:, 7:])
+        # the extracted keyframe frames are where the arm reached the expert's poses
+        _, _, measured = keyframe_targets({k: v.numpy() for k, v in ep.steps.items()}, target_pose="measured")
+        assert np.linalg.norm(measured[:, :3] - expert[:, :3], axis=1).max() < 0.01
+        assert quaternion_angle(measured[:, 3:7], expert[:, 3:7]).max() < 2.0
+        assert np.array_equal(measured[:, 7:], expert[:, 7:])
         assert ep.keyframes[keys.RGB].shape[1:] == (2, 32, 32, 3)
         assert ep.keyframes[keys.POINT_MASK].any(dim=(1, 2, 3)).all()
 
@@ -104,7 +108,7 @@ def _all_tasks() -> list[str]:
 @pytest.mark.slow
 @pytest.mark.parametrize("task", _all_tasks())
 def test_demo_of_every_task_replays_to_success(tmp_path, task):
-    from dnact_rl.data.collect import collect_demos
+    from dnact_rl.data.collect import collect_demos, keyframe_targets
     from envs.simulator import KeyframeSimulator
     from storage.demo_store import DemoStore
 
@@ -116,8 +120,10 @@ def test_demo_of_every_task_replays_to_success(tmp_path, task):
     targets, expert = ep.keyframes[keys.ACTION].numpy(), ep.extra["expert_actions"].numpy()
     assert targets.shape == expert.shape, (ep.meta["keyframe_frames"], len(expert))
     assert np.array_equal(targets[:, 7:], expert[:, 7:])
-    # measured TCP poses: within 2.5 cm of the commanded ones even where contact (drawer, door) holds the hand back
-    assert np.linalg.norm(targets[:, :3] - expert[:, :3], axis=1).max() < 0.025
+    # measured TCP poses at the keyframes: within 2.5 cm of the commanded ones even where contact
+    # (drawer, door) holds the hand back
+    _, _, measured = keyframe_targets({k: v.numpy() for k, v in ep.steps.items()}, target_pose="measured")
+    assert np.linalg.norm(measured[:, :3] - expert[:, :3], axis=1).max() < 0.025
     sim = KeyframeSimulator(task, cfg.env, render=False)
     try:
         sim.reset(seed=ep.meta["seed"], variation=ep.meta["variation"])
