@@ -71,17 +71,22 @@ def place_discs(
     radii: Sequence[float],
     gap: float = 0.01,
     tries: int = 2000,
+    avoid: Sequence[tuple[Sequence[float], float]] = (),
 ) -> np.ndarray:
     """(n, 2) xy positions, object ``i`` uniform in the box ``regions[i] = ((x0, y0), (x1, y1))``,
-    no two footprint discs (``radii``) closer than ``gap``. Rejection sampling from ``rng``."""
+    no two footprint discs (``radii``) closer than ``gap``, none within ``gap`` of the fixed
+    discs ``avoid`` (``(xy, radius)`` pairs). Rejection sampling from ``rng``."""
     if len(regions) != len(radii):
         raise ValueError(f"expected one region per radius, got {len(regions)} regions and {len(radii)} radii")
+    fixed = [(np.asarray(c, dtype=np.float64)[:2], float(r)) for c, r in avoid]
     for _ in range(tries):
         xy = np.zeros((len(radii), 2))
         ok = True
         for i, ((x0, y0), (x1, y1)) in enumerate(regions):
             xy[i] = rng.uniform([x0, y0], [x1, y1])
-            if any(np.linalg.norm(xy[i] - xy[j]) < radii[i] + radii[j] + gap for j in range(i)):
+            if any(np.linalg.norm(xy[i] - xy[j]) < radii[i] + radii[j] + gap for j in range(i)) or any(
+                np.linalg.norm(xy[i] - c) < radii[i] + r + gap for c, r in fixed
+            ):
                 ok = False
                 break
         if ok:

@@ -69,9 +69,13 @@ class PlaceWineEnv(DNActTaskEnv):
         self.bottle = build_upright_cylinder(self, "bottle", self.bottle_radius, self.bottle_half_height, self.bottle_color, neck=self.neck)
         self.wine_rack = build_tray(self, "wine_rack", self.rack, self.rack_color)
 
+    def _regions(self, rng: np.random.Generator) -> list:
+        """Boxes ((x0, y0), (x1, y1)) the rack centre and the bottle are drawn from."""
+        return [self.rack_region, self.bottle_region]
+
     def _init_task(self, rng: np.random.Generator, variation: int) -> None:
         radii = [float(np.hypot(*self.rack.outer_half)), self.bottle_radius]
-        (rx, ry), (bx, by) = place_discs(rng, [self.rack_region, self.bottle_region], radii, gap=0.03)
+        (rx, ry), (bx, by) = place_discs(rng, self._regions(rng), radii, gap=0.03)
         self.set_actor_pose(self.wine_rack, [rx, ry, 0.0], yaw_quat(rng.uniform(-1, 1) * self.max_rack_yaw))
         self.set_actor_pose(self.bottle, [bx, by, self.bottle_half_height])
 
