@@ -88,6 +88,7 @@ def build_keyframe_dataset(
     include_images: bool = True,
     out_dir: str | Path | None = None,
     progress: bool = False,
+    skip_corrupt: bool = False,
 ) -> TensorDict:
     """One row per keyframe sample of the store at ``store_dir`` (keys in the module docstring).
 
@@ -100,8 +101,10 @@ def build_keyframe_dataset(
         include_images: keep ``POINT_MAP, POINT_MASK, RGB``.
         out_dir: write the dataset as a memory-mapped TensorDict there (for datasets larger
             than memory) instead of keeping it in RAM.
+        skip_corrupt: leave out (with a warning) episodes whose file is corrupt instead of
+            raising the store's ``DemoStoreError``.
     """
-    from storage.demo_store import DemoStore
+    from storage.demo_store import DemoStore, DemoStoreError
 
     store = DemoStore(store_dir)
     all_ids = store.episode_ids()
@@ -121,6 +124,13 @@ def build_keyframe_dataset(
         raise ValueError(f"the demo store {store_dir} has no episodes to build a dataset from")
     episode_index = {eid: all_ids.index(eid) for eid in ids}
 
+    if skip_corrupt:
+        bad = store.verify(ids)
+        for eid, err in bad.items():
+            log.warning("leaving out episode %s: %s", eid, err)
+        ids = [e for e in ids if e not in bad]
+        if not ids:
+            raise DemoStoreError(f"every selected episode of the demo store {store_dir} is corrupt")
     headers = {eid: store.read_header(eid) for eid in ids}
     task_of = _task_ids({eid: h["meta"] for eid, h in headers.items()})
     instructions = sorted({str(h["meta"]["instruction"]) for h in headers.values()})

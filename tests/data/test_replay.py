@@ -140,6 +140,17 @@ def test_memmap_dataset_folder(store_dir, tmp_path):
         build_keyframe_dataset(store_dir, _cfg(), hash_encoder, out_dir=tmp_path / "ds")
 
 
+def test_corrupt_episode_is_named_or_left_out(store_dir):
+    from storage.demo_store import DemoStoreError
+
+    path = DemoStore(store_dir).path_of("Synthetic-A-v0/seed000002")
+    path.write_bytes(path.read_bytes()[:1000])
+    with pytest.raises(DemoStoreError, match="seed000002"):
+        build_keyframe_dataset(store_dir, _cfg(), hash_encoder)
+    ds = build_keyframe_dataset(store_dir, _cfg(), hash_encoder, skip_corrupt=True, include_images=False)
+    assert ds.batch_size[0] == 3 * 3 + 2 + 5
+
+
 def test_bad_inputs_are_named(store_dir, tmp_path):
     with pytest.raises(KeyError, match="no episodes of"):
         build_keyframe_dataset(store_dir, _cfg(), hash_encoder, tasks=["Nope-v0"])
