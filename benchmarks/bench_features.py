@@ -13,10 +13,13 @@ projection, upsampling) and NOT the cost of the real models — those rows say "
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 
-import torch
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as the tests: spinning OpenMP threads collapse on a shared CPU
+
+import torch  # noqa: E402
 
 
 def _images(n: int, size: int) -> torch.Tensor:
@@ -48,7 +51,8 @@ def _tiny_models():
     vae = AutoencoderKL(down_block_types=("DownEncoderBlock2D",) * 2, up_block_types=("UpDecoderBlock2D",) * 2,
                         block_out_channels=(16, 32), latent_channels=4, norm_num_groups=8, layers_per_block=1)
     text = CLIPTextModel(CLIPTextConfig(vocab_size=tok.vocab_size, hidden_size=32, intermediate_size=64, num_hidden_layers=2,
-                                        num_attention_heads=4, max_position_embeddings=32, eos_token_id=tok.sep_token_id))
+                                        num_attention_heads=4, max_position_embeddings=32, eos_token_id=tok.sep_token_id,
+                                        bos_token_id=tok.cls_token_id, pad_token_id=tok.pad_token_id))
     clip = CLIPVisionModel(CLIPVisionConfig(hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4,
                                             image_size=224, patch_size=16))
     dino = Dinov2Model(Dinov2Config(hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4,
@@ -80,27 +84,31 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--sizes", type=int, nargs="+", default=[64, 128])
     p.add_argument("--batch", type=int, default=8)
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--feature-dim", type=int, default=512)
     p.add_argument("--sd-path")
     p.add_argument("--clip-path")
     p.add_argument("--dinov2-path")
     args = p.parse_args()
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, batch {args.batch}, D = {args.feature_dim}")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, batch {args.batch}, D = {args.feature_dim}, "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs (timings are contended when it exceeds the CPUs), "
+          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}")
 
-    print("\n== extractors: images/s (native feature map h×w)")
-    print(f"{'extractor':34s} {'input':>8s} " + " ".join(f"{'img ' + str(s):>18s}" for s in args.sizes))
+    print("\n== extractors: images/s — native = backbone + projection (what the cache stores, h×w given); "
+          "full = also upsampled to (D, H, W)")
+    print(f"{'extractor':32s} {'input':>8s} " + " ".join(f"{'img ' + str(s) + ' native':>22s} {'full':>7s}" for s in args.sizes))
     for input_mode in ("default", "=image"):
         rows: dict[str, list[str]] = {}
         for size in args.sizes:
             for name, ex in build_extractors(args, 0 if input_mode == "default" else size, args.feature_dim):
                 imgs = _images(args.batch, size)
                 texts = ["pick up the red block"] * args.batch
-                rate = _rate(lambda: ex(imgs, texts), args.batch, args.repeats)
+                native = _rate(lambda: ex.forward_native(imgs, texts), args.batch, args.repeats)
+                full = _rate(lambda: ex(imgs, texts), args.batch, args.repeats)
                 hw = tuple(ex.forward_native(imgs[:1], texts[:1]).shape[-2:])
-                rows.setdefault(name, []).append(f"{rate:8.1f} ({hw[0]}×{hw[1]})".rjust(18))
+                rows.setdefault(name, []).append(f"{native:12.1f} ({hw[0]:>2d}×{hw[1]:<2d})".rjust(22) + f" {full:7.1f}")
         for name, cells in rows.items():
-            print(f"{name:34s} {input_mode:>8s} " + " ".join(cells))
+            print(f"{name:32s} {input_mode:>8s} " + " ".join(cells))
 
     print("\n== language encoder (MiniLM, 384-d): sentences/s")
     from dnact_rl.config import make_config
@@ -139,6 +147,9 @@ def main() -> None:
     print(f"build {first.images / first.seconds:7.1f} images/s ({first.seconds:.2f}s); second call (reuse, sha256 checked) "
           f"{second.seconds:.3f}s = {first.seconds / max(second.seconds, 1e-9):.0f}× faster; "
           f"{size_mb / 32:.2f} MiB/image stored (float16, native res); load+upsample {load_rate:.0f} maps/s")
+
+
+    print(f"\nload average at the end {os.getloadavg()[0]:.1f}")
 
 
 if __name__ == "__main__":
