@@ -299,7 +299,7 @@ class EvalResult:
 
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(path, json.dumps(self.to_dict(), indent=1, default=_json_default))
+        atomic_write_text(path, json.dumps(_nan_to_none(self.to_dict()), indent=1, default=_json_default))
         return path
 
     @classmethod
@@ -348,18 +348,22 @@ def task_num_variations(task: str) -> int:
 
 
 def check_seed_separation(cfg: DNActConfig, seeds: Sequence[int] | None = None) -> None:
-    """Raise unless evaluation env seeds avoid every demo seed and test/validation do not overlap."""
+    """Raise unless test and validation env seeds avoid every demo seed and each other."""
     e = cfg.eval
     seeds = tuple(e.seeds if seeds is None else seeds)
-    if any(s < 0 for s in seeds):
-        raise EvaluationError(f"evaluation seeds must be >= 0, got {seeds}")
-    demo_hi = cfg.demos.seed_offset + cfg.demos.demos_per_task * cfg.demos.max_attempts_factor
-    if cfg.demos.seed_offset < e.seed_base + 1000 * (max(seeds) + 1) and demo_hi > e.seed_base:
-        raise EvaluationError(f"demo seeds [{cfg.demos.seed_offset}, {demo_hi}) overlap evaluation seeds from "
-                              f"eval.seed_base={e.seed_base}; move demos.seed_offset or eval.seed_base")
-    if e.seed_base + 1000 * (max(seeds) + 1) > e.validation_seed_base:
-        raise EvaluationError(f"test seeds reach {e.seed_base + 1000 * (max(seeds) + 1)} > "
-                              f"eval.validation_seed_base={e.validation_seed_base}")
+    if not seeds or any(s < 0 for s in seeds):
+        raise EvaluationError(f"evaluation seeds must be a non-empty list of ints >= 0, got {seeds}")
+    span = 1000 * (max(seeds) + 1)
+    # collect_demos: attempt i uses seed seed_offset + i, at most N successes + N * factor failures
+    demo = (cfg.demos.seed_offset, cfg.demos.seed_offset + cfg.demos.demos_per_task * (1 + cfg.demos.max_attempts_factor))
+    test = (e.seed_base, e.seed_base + span)
+    val = (e.validation_seed_base, e.validation_seed_base + span)
+    for name, (lo, hi) in (("test", test), ("validation", val)):
+        if demo[0] < hi and lo < demo[1]:
+            raise EvaluationError(f"demo seeds [{demo[0]}, {demo[1]}) overlap the {name} env seeds [{lo}, {hi}); "
+                                  f"move demos.seed_offset or eval.seed_base/validation_seed_base")
+    if test[0] < val[1] and val[0] < test[1]:
+        raise EvaluationError(f"test env seeds [{test[0]}, {test[1]}) overlap validation env seeds [{val[0]}, {val[1]})")
 
 
 def episode_schedule(cfg: DNActConfig, tasks: Sequence[str], split: str = "test", seeds: Sequence[int] | None = None,

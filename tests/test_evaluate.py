@@ -175,7 +175,8 @@ def test_evaluation_seeds_avoid_demo_seeds_and_validation_seeds():
     cfg = make_config("paper")
     test = episode_schedule(cfg, ["A"], "test", num_variations={"A": 4})
     val = episode_schedule(cfg, ["A"], "validation", num_variations={"A": 4})
-    demo_seeds = set(range(cfg.demos.seed_offset, cfg.demos.seed_offset + cfg.demos.demos_per_task * cfg.demos.max_attempts_factor))
+    n = cfg.demos.demos_per_task
+    demo_seeds = set(range(cfg.demos.seed_offset, cfg.demos.seed_offset + n + n * cfg.demos.max_attempts_factor))
     test_seeds = {e.env_seed for e in test}
     val_seeds = {e.env_seed for e in val}
     assert len(test) == 25 * 3 and len(test_seeds) == 75 and min(test_seeds) >= 10_000
@@ -185,9 +186,11 @@ def test_evaluation_seeds_avoid_demo_seeds_and_validation_seeds():
 
 
 def test_overlapping_demo_seeds_are_rejected():
-    cfg = make_config("smoke", **{"demos.seed_offset": 10_000})
+    cfg = make_config("smoke", **{"demos.seed_offset": 9_999})
     with pytest.raises(EvaluationError, match="overlap"):
         episode_schedule(cfg, ["A"], num_variations={"A": 1})
+    with pytest.raises(EvaluationError, match="overlap the validation"):
+        episode_schedule(make_config("smoke", **{"demos.seed_offset": 50_500}), ["A"], num_variations={"A": 1})
     with pytest.raises(EvaluationError, match="split"):
         episode_schedule(make_config("smoke"), ["A"], split="train", num_variations={"A": 1})
 
