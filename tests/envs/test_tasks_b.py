@@ -1,0 +1,308 @@
+"""Properties of the second half of the task suite that the suite-wide tests do not check.
+
+The instruction must name something that exists in the scene (with that colour / size / place),
+the target must not be given away by its position, the success check must accept the solved
+scene and reject near misses, and every generalization variant must really differ from its
+training task. Scenes are solved by placing objects directly (no motion planning), so these
+tests are fast; the experts are exercised by tests/envs/test_experts.py.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mani_skill")
+
+import envs.tasks as suite  # noqa: E402  (registers the envs)
+from envs.base import yaw_quat  # noqa: E402
+from envs.spec import COLOR_NAMES, SIZES, color_rgba  # noqa: E402
+from envs.tasks._builders import local_to_world, place_discs, world_to_local  # noqa: E402
+
+SEEDS = (0, 1, 2, 3, 4, 5)
+
+
+@pytest.fixture(scope="module")
+def make():
+    """Build (once per module) a physics-only env of a task, one front camera of 32 px."""
+    import gymnasium as gym
+
+    cache: dict = {}
+
+    def _make(env_id: str):
+        if env_id not in cache:
+            cache[env_id] = gym.make(env_id, obs_mode="none", camera_names=("front",), image_size=32)
+        return cache[env_id].unwrapped
+
+    yield _make
+    for env in cache.values():
+        env.close()
+
+
+def _reset(env, seed: int, variation: int):
+    env.reset(seed=seed, options={"variation": variation})
+    return env
+
+
+def _render_rgba(actor) -> list[float]:
+    """Base colour of the first visual part of an actor, as the renderer holds it."""
+    import sapien
+
+    body = actor._objs[0].find_component_by_type(sapien.render.RenderBodyComponent)
+    return [float(c) for c in body.render_shapes[0].parts[0].material.base_color]
+
+
+def _success(env) -> bool:
+    return bool(env.evaluate()["success"].item())
+
+
+# ----------------------------------------------------------------------------- colour tasks
+
+
+@pytest.mark.parametrize("variation", [0, 7, 19])
+def test_put_in_bowl_instruction_names_the_colour_of_exactly_one_bowl(make, variation):
+    env = make("DNAct-PutInBowl-v0")
+    for seed in SEEDS[:3]:
+        _reset(env, seed, variation)
+        named = COLOR_NAMES[variation]
+        assert named in env.instruction
+        rendered = [_render_rgba(b) for b in env.bowls]
+        matches = [i for i, c in enumerate(rendered) if np.allclose(c, color_rgba(named))]
+        assert matches == [env.target_bowl], (named, rendered)
+        assert len({tuple(c) for c in rendered}) == len(rendered), "bowl colours must differ"
+
+
+def test_put_in_bowl_target_is_not_given_away_by_its_place(make):
+    env = make("DNAct-PutInBowl-v0")
+    targets = {_reset(env, seed, 3).target_bowl for seed in range(12)}
+    assert len(targets) > 1  # which bowl has the named colour changes between episodes
+
+
+def test_put_in_bowl_success_only_in_the_named_bowl(make):
+    env = _reset(make("DNAct-PutInBowl-v0"), 2, 5)
+    other = (env.target_bowl + 1) % env.num_bowls
+    for index, expected in ((env.target_bowl, True), (other, False)):
+        p, q = env.actor_pose(env.bowls[index])
+        env.set_actor_pose(env.cube, local_to_world(p, q, [0.0, 0.0, env.bowl.floor + env.cube_half]), q)
+        assert _success(env) is expected
+    p, q = env.actor_pose(env.bowls[env.target_bowl])
+    env.set_actor_pose(env.cube, local_to_world(p, q, [env.bowl.slot_half[0] + 0.03, 0.0, env.cube_half]), q)
+    assert not _success(env)  # beside the named bowl is not in it
+
+
+def test_drag_stick_instruction_names_one_target_and_success_needs_that_target(make):
+    env = make("DNAct-DragStick-v0")
+    for seed in SEEDS[:3]:
+        _reset(env, seed, 11)
+        rendered = [_render_rgba(t) for t in env.targets]
+        matches = [i for i, c in enumerate(rendered) if np.allclose(c, color_rgba(COLOR_NAMES[11]))]
+        assert matches == [env.target_index]
+    assert not _success(env)
+    for index in range(env.num_targets):
+        tp, _ = env.actor_pose(env.targets[index])
+        env.set_actor_pose(env.cube, [tp[0] + 0.02, tp[1] - 0.02, env.cube_half])
+        assert _success(env) is (index == env.target_index)
+    # the cube starts out of easy reach, behind the targets as seen from the robot
+    _reset(env, 4, 0)
+    cube, _ = env.actor_pose(env.cube)
+    assert all(cube[0] > env.actor_pose(t)[0][0] + 0.15 for t in env.targets)
+
+
+# ----------------------------------------------------------------------------- placement tasks
+
+
+def test_place_wine_slot_words_follow_the_robots_left_and_right(make):
+    env = make("DNAct-PlaceWine-v0")
+    for seed in SEEDS:
+        _reset(env, seed, 0)
+        rp, rq = env.actor_pose(env.wine_rack)
+        y = {w: local_to_world(rp, rq, env.rack.slot_center(s))[1] for w, s in (("left", 2), ("middle", 1), ("right", 0))}
+        assert y["left"] > y["middle"] > y["right"]  # the robot looks along +x, its left is +y
+    assert [env.instruction_for(v).split()[-4] for v in range(3)] == ["left", "middle", "right"]
+
+
+def test_place_wine_success_needs_the_named_slot_and_an_upright_bottle(make):
+    env = _reset(make("DNAct-PlaceWine-v0"), 1, 1)  # middle
+    rp, rq = env.actor_pose(env.wine_rack)
+    for slot, expected in ((1, True), (0, False), (2, False)):
+        centre = local_to_world(rp, rq, env.rack.slot_center(slot))
+        env.set_actor_pose(env.bottle, centre + np.array([0.0, 0.0, env.bottle_half_height]))
+        assert _success(env) is expected
+    centre = local_to_world(rp, rq, env.rack.slot_center(1))
+    tipped = [np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0]  # 90 degrees about x
+    env.set_actor_pose(env.bottle, centre + np.array([0.0, 0.0, env.bottle_radius]), tipped)
+    assert not _success(env)
+
+
+def test_put_in_safe_shelf_words_are_ordered_by_height_and_success_needs_the_named_shelf(make):
+    env = make("DNAct-PutInSafe-v0")
+    heights = []
+    for v in range(3):
+        _reset(env, 3, v)
+        sp, sq = env.actor_pose(env.safe_unit)
+        heights.append(local_to_world(sp, sq, env.safe.compartment_center(v))[2])
+    assert heights[0] < heights[1] < heights[2]
+    assert [env.instruction_for(v).split()[-2] for v in range(3)] == ["bottom", "middle", "top"]
+    _reset(env, 3, 1)
+    assert not _success(env)
+    sp, sq = env.actor_pose(env.safe_unit)
+    for shelf, expected in ((1, True), (0, False), (2, False)):
+        c = env.safe.compartment_center(shelf)
+        env.set_actor_pose(env.money, local_to_world(sp, sq, c + np.array([0.0, 0.0, env.money_half[2]])), sq)
+        assert _success(env) is expected
+    c = env.safe.compartment_center(1)
+    env.set_actor_pose(env.money, local_to_world(sp, sq, c + np.array([-0.15, 0.0, env.money_half[2]])), sq)
+    assert not _success(env)  # in front of the opening is not inside
+
+
+def test_put_in_safe_note_starts_reachable_on_its_stand_overhanging_towards_the_robot(make):
+    env = make("DNAct-PutInSafe-v0")
+    for seed in SEEDS:
+        _reset(env, seed, 0)
+        mp, mq = env.actor_pose(env.money)
+        tp, tq = env.actor_pose(env.stand)
+        local = world_to_local(tp, tq, mp)
+        assert abs(local[2] - (env.stand_half[2] + env.money_half[2])) < 1e-4  # resting on the stand
+        assert local[0] - env.money_half[0] < -env.stand_half[0] - 0.02  # overhang for the fingers
+        sp, _ = env.actor_pose(env.safe_unit)
+        assert sp[0] - mp[0] > env.safe.outer_half[0] + 0.1  # in front of the safe
+
+
+def test_phone_on_base_success_needs_a_seated_aligned_phone(make):
+    env = _reset(make("DNAct-PhoneOnBase-v0"), 0, 0)
+    assert not _success(env)
+    bp, bq = env.actor_pose(env.phone_base)
+    seat = local_to_world(bp, bq, env.base.slot_center(0) + np.array([0.0, 0.0, env.phone_half[2]]))
+    yaw = 2.0 * np.arctan2(bq[3], bq[0])
+    env.set_actor_pose(env.phone, seat, yaw_quat(yaw + np.pi))  # either way round
+    assert _success(env)
+    env.set_actor_pose(env.phone, seat + local_to_world([0, 0, 0], bq, [0.0, env.tolerance + 0.004, 0.0]), bq)
+    assert not _success(env)  # off centre beyond the tolerance
+    env.set_actor_pose(env.phone, seat, yaw_quat(yaw + np.deg2rad(30)))
+    assert not _success(env)  # not aligned with the pocket
+    env.set_actor_pose(env.phone, seat + np.array([0.0, 0.0, 0.03]), bq)
+    assert not _success(env)  # hovering above the pocket
+
+
+# ----------------------------------------------------------------------------- size / category tasks
+
+
+def test_lift_cylinder_size_words_match_the_cylinders_and_success_needs_the_named_one(make):
+    env = make("DNAct-LiftCylinder-v0")
+    assert env.half_heights[SIZES.index("short")] < env.half_heights[SIZES.index("tall")]
+    for v in range(2):
+        _reset(env, 5, v)
+        assert SIZES[v] in env.instruction
+        assert not _success(env)
+        for k, (cyl, h) in enumerate(zip(env.cylinders, env.half_heights)):
+            p, _ = env.actor_pose(cyl)
+            env.set_actor_pose(cyl, [p[0], p[1], h + env.lift_height + 0.02])
+            assert _success(env) is (k == v)
+            env.set_actor_pose(cyl, [p[0], p[1], h])
+
+
+def test_meat_off_grill_starts_with_both_pieces_on_the_grill_and_success_needs_the_named_piece(make):
+    env = make("DNAct-MeatOffGrill-v0")
+    for v, word in enumerate(("steak", "chicken")):
+        _reset(env, 2, v)
+        assert word in env.instruction
+        assert all(env._on_grill(k) == (True, True) for k in range(2))
+        assert not _success(env)
+        gp, gq = env.actor_pose(env.grill_body)
+        beside = local_to_world(gp, gq, [0.0, env.grill.half[1] + 0.08, 0.0])
+        for k, meat in enumerate(env.meats):
+            p, q = env.actor_pose(meat)
+            env.set_actor_pose(meat, [beside[0], beside[1], env.rest_heights[k]], q)
+            assert _success(env) is (k == v)
+            env.set_actor_pose(meat, p, q)
+
+
+# ----------------------------------------------------------------------------- generalization
+
+
+def test_generalization_variants_keep_their_tasks_language_and_variations():
+    mine = [k for k in suite.GENERALIZATION if suite.GENERALIZATION[k].__module__ == "envs.tasks.generalization"]
+    assert len(mine) >= 5
+    for env_id in mine:
+        spec = suite.GENERALIZATION[env_id].SPEC
+        base = suite.TASKS[spec.generalization_of].SPEC
+        assert spec.env_id != base.env_id
+        assert spec.language_template == base.language_template
+        assert spec.num_variations == base.num_variations
+        assert spec.variation_type == base.variation_type
+        assert issubclass(suite.GENERALIZATION[env_id], suite.TASKS[spec.generalization_of])
+
+
+@pytest.mark.parametrize(
+    "variant,base",
+    [
+        ("DNAct-PutInBowlDistractor-v0", "DNAct-PutInBowl-v0"),
+        ("DNAct-PutInSafeDistractor-v0", "DNAct-PutInSafe-v0"),
+        ("DNAct-PutInDrawerDistractor-v0", "DNAct-PutInDrawer-v0"),
+    ],
+)
+def test_distractor_variants_add_objects_clear_of_the_task_objects(make, variant, base):
+    env, ref = make(variant), make(base)
+    assert len(env.scene.actors) >= len(ref.scene.actors) + 3
+    for seed in SEEDS[:4]:
+        _reset(env, seed, seed % env.SPEC.num_variations)
+        _reset(ref, seed, seed % env.SPEC.num_variations)
+        d = env.distractor_positions()
+        assert np.all(d[:, 2] > 0) and np.all(np.abs(d[:, :2]) < 0.4)  # on the table, inside the workspace
+        for name, actor in env.scene.actors.items():
+            if name.startswith("distractor") or name in ("table-workspace", "ground"):
+                continue
+            p, _ = env.actor_pose(actor)
+            if p[2] < -0.5:  # parked
+                continue
+            assert np.min(np.linalg.norm(d[:, :2] - p[:2], axis=1)) > 0.04, f"distractor on top of {name}"
+    assert set(ref.scene.actors) < set(env.scene.actors)  # the training task's objects, and more
+
+
+def _outside(xy: np.ndarray, region) -> bool:
+    (x0, y0), (x1, y1) = region
+    return not (x0 <= xy[0] <= x1 and y0 <= xy[1] <= y1)
+
+
+def test_new_position_variants_place_the_fixture_outside_the_training_range(make):
+    wine, grill = make("DNAct-PlaceWineNewPosition-v0"), make("DNAct-MeatOffGrillNewPosition-v0")
+    base_wine, base_grill = suite.TASKS["DNAct-PlaceWine-v0"], suite.TASKS["DNAct-MeatOffGrill-v0"]
+    sides = set()
+    for seed in range(10):
+        rp, _ = _reset(wine, seed, seed % 3).actor_pose(wine.wine_rack)
+        gp, _ = _reset(grill, seed, seed % 2).actor_pose(grill.grill_body)
+        assert _outside(rp[:2], base_wine.rack_region), rp
+        assert _outside(gp[:2], base_grill.grill_region), gp
+        sides.add(np.sign(rp[1]))
+    assert sides == {-1.0, 1.0}
+    # and the training task itself stays inside its range
+    train = make("DNAct-PlaceWine-v0")
+    for seed in range(5):
+        rp, _ = _reset(train, seed, 0).actor_pose(train.wine_rack)
+        assert not _outside(rp[:2], base_wine.rack_region)
+
+
+def test_large_slide_block_is_larger_than_the_training_block(make):
+    import sapien.physx as physx
+
+    def half_size(env) -> float:
+        comp = env.block._objs[0].find_component_by_type(physx.PhysxRigidDynamicComponent)
+        return float(np.max(comp.collision_shapes[0].half_size))
+
+    large, base = make("DNAct-SlideBlockLarge-v0"), make("DNAct-SlideBlock-v0")
+    assert half_size(large) >= 1.4 * half_size(base)
+    _reset(large, 0, 2)
+    tp, _ = large.actor_pose(large._target())
+    large.set_actor_pose(large.block, [tp[0], tp[1], large.block_half])
+    assert _success(large)  # resting on the target counts, whatever the block's size
+
+
+def test_place_discs_keeps_footprints_apart_and_reports_impossible_layouts():
+    rng = np.random.default_rng(0)
+    regions = [((-0.1, -0.1), (0.1, 0.1))] * 3
+    xy = place_discs(rng, regions, [0.03, 0.03, 0.03], gap=0.01, avoid=[((0.0, 0.0), 0.02)])
+    d = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(3)
+    assert d.min() >= 0.07 and np.all(np.linalg.norm(xy, axis=1) >= 0.06)
+    with pytest.raises(RuntimeError, match="could not place"):
+        place_discs(rng, [((0.0, 0.0), (0.01, 0.01))] * 2, [0.05, 0.05], tries=50)
+    with pytest.raises(ValueError, match="one region per radius"):
+        place_discs(rng, regions, [0.03])
