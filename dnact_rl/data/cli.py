@@ -21,6 +21,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, type=Path, help="demo store folder")
     p.add_argument("--preset", default="tiny", choices=PRESETS, help="configuration preset (default: tiny)")
     p.add_argument("--seed-offset", type=int, default=None, help="override demos.seed_offset")
+    p.add_argument("--retry-failed", action="store_true", help="attempt known failed seeds again (default: skip them)")
     p.add_argument("--png", type=int, default=1, metavar="N",
                    help="write a keyframe picture of the first N episodes per task to OUT/png/ (default 1; 0 = none)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -56,7 +57,8 @@ def _collect(args: argparse.Namespace) -> int:
         overrides["demos.seed_offset"] = args.seed_offset
     cfg = make_config(args.preset, **overrides)
     try:
-        report = collect_demos(cfg, args.out, tasks=args.tasks or None, progress=not args.no_progress)
+        report = collect_demos(cfg, args.out, tasks=args.tasks or None, progress=not args.no_progress,
+                               retry_failed=args.retry_failed)
     except KeyError as e:
         sys.stderr.write(f"dnact collect: {e.args[0] if e.args else e}\n")
         return 2

@@ -215,11 +215,13 @@ def build_episode(sim: Any, run: ExpertRun, cfg: Any, meta: dict[str, Any]) -> t
 
 
 # ----------------------------------------------------------------------------- collection
-def collect_demos(cfg: Any, out_dir: str | Path, tasks: Sequence[str] | None = None, progress: bool = True) -> CollectReport:
+def collect_demos(cfg: Any, out_dir: str | Path, tasks: Sequence[str] | None = None, progress: bool = True,
+                  retry_failed: bool = False) -> CollectReport:
     """Collect ``cfg.demos.demos_per_task`` successful expert demos of every task into ``out_dir``.
 
     ``tasks`` defaults to ``cfg.demos.tasks`` or, when that is empty, ``envs.list_tasks()``.
-    Resumes: existing episodes and known failed attempts are skipped (see the module docstring).
+    Resumes: existing episodes and known failed attempts are skipped (see the module docstring);
+    ``retry_failed=True`` attempts the known failures again (e.g. after fixing a task's expert).
     """
     import envs
     from envs.simulator import KeyframeSimulator
@@ -262,7 +264,7 @@ def collect_demos(cfg: Any, out_dir: str | Path, tasks: Sequence[str] | None = N
                     if bar is not None:
                         bar.update(1)
                     continue
-                if store.is_failed(eid):
+                if store.is_failed(eid) and not retry_failed:
                     stats.failed_before += 1
                     continue
                 if sim is None:

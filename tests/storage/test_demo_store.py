@@ -144,3 +144,17 @@ def test_bad_ids_and_payloads_are_named(tmp_path):
     with pytest.raises(ValueError, match="meta is missing"):
         store.write_episode(**{**ep, "meta": {"env_id": "x"}})
     assert store.episode_ids() == []
+
+
+def test_demos_info_cli_reports_counts_and_corrupt_files(tmp_path, capsys):
+    from dnact_rl.cli import main
+
+    store = DemoStore(tmp_path)
+    for s in range(2):
+        store.write_episode(**synthetic_episode(seed=s))
+    assert main(["demos-info", str(tmp_path)]) == 0
+    assert "Synthetic-A-v0: 2 episodes, 6 keyframe samples, 0 failed attempts" in capsys.readouterr().out
+    bad = store.path_of("Synthetic-A-v0/seed000001")
+    bad.write_bytes(bad.read_bytes()[:-7])
+    assert main(["demos-info", str(tmp_path)]) == 1
+    assert f"CORRUPT Synthetic-A-v0/seed000001: episode file {bad}" in capsys.readouterr().out
