@@ -68,7 +68,6 @@ def test_runs_params_metrics_artifacts_and_registered_model(store, tmp_path):
     import mlflow
 
     import tiny_policy_for_tracking as tiny
-    from dnact_rl.plots import save_gif
 
     cfg = make_config("smoke")
     uri_before = mlflow.get_tracking_uri()
