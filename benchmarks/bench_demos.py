@@ -2,8 +2,8 @@
 
 For each task: collect ``--demos`` expert demos into a fresh store (``--preset``, default tiny)
 and print demos/minute (wall, with the physics / rendering split), the store's bytes per
-keyframe sample, how far the extracted keyframe targets lie from the expert's commanded
-keyframes, and (``--replay``) whether executing the stored keyframe targets through the
+keyframe sample, whether one keyframe was extracted per expert keyframe and how far the TCP
+poses measured at the extracted keyframes lie from the expert's commanded ones, and (``--replay``) whether executing the stored keyframe targets through the
 planner solves the task again. Ends with the load speed of the store.
 
     .venv/bin/python benchmarks/bench_demos.py --tasks DNAct-SlideBlock-v0 --demos 3
@@ -25,7 +25,7 @@ def main(argv: list[str] | None = None) -> int:
     import envs
     from dnact_rl import keys
     from dnact_rl.config import PRESETS, make_config
-    from dnact_rl.data.collect import collect_demos
+    from dnact_rl.data.collect import collect_demos, keyframe_targets
     from dnact_rl.data.rotation import quaternion_angle
     from storage.demo_store import DemoStore
 
@@ -60,7 +60,10 @@ def main(argv: list[str] | None = None) -> int:
         match, pos, rot = 0, [], []
         eps = [store.load_episode(e) for e in ids]
         for ep in eps:
-            t, x = ep.keyframes[keys.ACTION].numpy(), ep.extra["expert_actions"].numpy()
+            # the TCP poses measured at the extracted keyframes vs the expert's commanded keyframes
+            _, _, t = keyframe_targets({k: v.numpy() for k, v in ep.steps.items()}, cfg.demos.velocity_threshold,
+                                       cfg.demos.stopped_buffer, "measured")
+            x = ep.extra["expert_actions"].numpy()
             if t.shape == x.shape:
                 match += 1
                 pos.append(np.linalg.norm(t[:, :3] - x[:, :3], axis=1).max() * 1000)
