@@ -1,19 +1,23 @@
 """Evaluation: one protocol, one code path, for every method.
 
 A policy (any TorchRL policy module mapping an observation TensorDict to ``ACTION``) is
-rolled out keyframe by keyframe in the task-suite env (``envs.make_env``) through a
-``torchrl.collectors.Collector``; each episode is one complete trajectory of at most
-``cfg.env.max_keyframes`` keyframe actions. Planner failures (``("next", PLANNER_FAILED)``)
-are tallied and an episode without ``("next", SUCCESS)`` counts as a failure, whatever
-the reason.
+rolled out keyframe by keyframe in the task-suite env (``envs.make_env``, one env per task)
+through a ``torchrl.collectors.Collector`` (one per task, ``trajs_per_batch=1``: each batch
+is one complete episode of at most ``cfg.env.max_keyframes`` keyframe actions). Which
+episode a reset starts is decided by :class:`EpisodeScheduleTransform`, which writes the
+episode's ``"seed"`` and ``VARIATION`` into the reset TensorDict and stamps each
+trajectory with its schedule index. Planner failures (``("next", PLANNER_FAILED)``) are
+tallied and an episode without ``("next", SUCCESS)`` counts as a failure, whatever the
+reason.
 
 Protocol (paper: 25 episodes per task × 3 seeds, final and best checkpoints reported
 separately):
 
 * Episode ``e`` of evaluation seed ``s`` uses env seed ``seed_base + 1000·s + e`` on the
   ``test`` split and ``validation_seed_base + 1000·s + e`` on the ``validation`` split
-  (both ≥ 10000, so never a demo seed), variation ``e mod V`` (every variation equally
-  often). The policy's own randomness is seeded with the env seed, so an evaluation is
+  (both ≥ 10000; :func:`check_seed_separation` checks them against every seed
+  ``collect_demos`` may use and against each other), variation ``e mod V`` (every
+  variation equally often). The policy's own randomness is seeded with the env seed, so an evaluation is
   a deterministic function of (policy, config, tasks, seeds).
 * The best checkpoint is chosen on the validation seeds (:func:`select_best_checkpoint`),
   never on the test seeds it is then reported on.
@@ -41,6 +45,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Unbounded
+from torchrl.envs.transforms import Transform
 
 from dnact_rl import keys
 from dnact_rl.config import DNActConfig
@@ -505,51 +511,45 @@ EVAL_EPISODE = "eval_episode"
 RESET_SEED_KEY = "seed"
 
 
-def _episode_schedule_transform_class() -> type:
-    from torchrl.data import Unbounded
-    from torchrl.envs.transforms import Transform
+class EpisodeScheduleTransform(Transform):
+    """Plays a fixed list of episodes: each reset asks the env for the next (seed, variation).
 
-    class EpisodeScheduleTransform(Transform):
-        """Plays a fixed list of episodes: each reset asks the env for the next (seed, variation).
+    Writes ``"seed"`` and ``VARIATION`` into the reset TensorDict (read by the suite env,
+    see ``envs.torchrl_env``) and stamps every observation with ``EVAL_EPISODE``, the index
+    of the episode being played, so trajectories map to their schedule entries exactly.
+    Resets past the end of the schedule replay its last episode.
+    """
 
-        Writes ``"seed"`` and ``VARIATION`` into the reset TensorDict (read by the suite env,
-        see ``envs.torchrl_env``) and stamps every observation with ``EVAL_EPISODE``, the
-        index of the episode being played, so trajectories map to their schedule entries
-        exactly. Resets past the end of the schedule replay its last episode.
-        """
+    def __init__(self, specs: Sequence[EpisodeSpec]) -> None:
+        super().__init__(in_keys=[], out_keys=[EVAL_EPISODE])
+        if not specs:
+            raise EvaluationError("an episode schedule needs at least one episode")
+        self.specs = list(specs)
+        self.resets = 0
+        self.current = 0
 
-        def __init__(self, specs: Sequence[EpisodeSpec]) -> None:
-            super().__init__(in_keys=[], out_keys=[EVAL_EPISODE])
-            if not specs:
-                raise EvaluationError("an episode schedule needs at least one episode")
-            self.specs = list(specs)
-            self.resets = 0
-            self.current = 0
+    def _reset_env_preprocess(self, tensordict: TensorDictBase | None) -> TensorDictBase:
+        self.current = min(self.resets, len(self.specs) - 1)
+        self.resets += 1
+        spec = self.specs[self.current]
+        td = tensordict.copy() if tensordict is not None else TensorDict({}, batch_size=[])
+        td.set(RESET_SEED_KEY, torch.tensor(spec.env_seed, dtype=torch.int64))
+        td.set(keys.VARIATION, torch.tensor(spec.variation, dtype=torch.int64))
+        return td
 
-        def _reset_env_preprocess(self, tensordict):
-            self.current = min(self.resets, len(self.specs) - 1)
-            self.resets += 1
-            spec = self.specs[self.current]
-            td = tensordict.copy() if tensordict is not None else TensorDict({}, batch_size=[])
-            td.set(RESET_SEED_KEY, torch.tensor(spec.env_seed, dtype=torch.int64))
-            td.set(keys.VARIATION, torch.tensor(spec.variation, dtype=torch.int64))
-            return td
+    def _stamp(self, td: TensorDictBase) -> TensorDictBase:
+        td.set(EVAL_EPISODE, torch.tensor(self.current, dtype=torch.int64))
+        return td
 
-        def _stamp(self, td):
-            td.set(EVAL_EPISODE, torch.tensor(self.current, dtype=torch.int64))
-            return td
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._stamp(tensordict_reset)
 
-        def _reset(self, tensordict, tensordict_reset):
-            return self._stamp(tensordict_reset)
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self._stamp(next_tensordict)
 
-        def _step(self, tensordict, next_tensordict):
-            return self._stamp(next_tensordict)
-
-        def transform_observation_spec(self, observation_spec):
-            observation_spec[EVAL_EPISODE] = Unbounded(shape=(), dtype=torch.int64)
-            return observation_spec
-
-    return EpisodeScheduleTransform
+    def transform_observation_spec(self, observation_spec):
+        observation_spec[EVAL_EPISODE] = Unbounded(shape=(), dtype=torch.int64)
+        return observation_spec
 
 
 def _private_generators(policy: Any) -> list[torch.Generator]:
@@ -665,7 +665,7 @@ def run_episodes(policy: TensorDictModuleBase, env: Any, specs: Sequence[Episode
     specs = list(specs)
     if hasattr(policy, "bind_env"):
         policy.bind_env(env)
-    wrapped_env = TransformedEnv(env, _episode_schedule_transform_class()(specs))
+    wrapped_env = TransformedEnv(env, EpisodeScheduleTransform(specs))
     seeded = _SeededPolicy(policy, specs)
     generator_states = [g.get_state() for g in seeded.generators]
     collector = None
@@ -814,26 +814,34 @@ class CheckpointSelection:
         return [(checkpoint_step(p), r.overall().mean) for p, r in self.validation.items()]
 
 
+def best_checkpoint(validation: Mapping[str | Path, EvalResult]) -> Path:
+    """The protocol's choice among checkpoints (in training order): the highest mean validation success
+    over all tasks; ties go to the later checkpoint. Used by every evaluation path."""
+    if not validation:
+        raise EvaluationError("best_checkpoint needs at least one validation result")
+    best: tuple[float, int] | None = None
+    chosen: str | Path | None = None
+    for i, (ck, res) in enumerate(validation.items()):
+        score = (res.overall().mean, i)
+        if best is None or score >= best:
+            best, chosen = score, ck
+    return Path(chosen)
+
+
 def select_best_checkpoint(checkpoints: Sequence[str | Path], cfg: DNActConfig, tasks: Sequence[str] | None = None,
                            logger: Any = None, load_fn: LoadFn | None = None, **eval_kwargs: Any) -> CheckpointSelection:
-    """Evaluate each checkpoint on the **validation** split; the best mean success wins (ties: the later one)."""
+    """Evaluate each checkpoint on the **validation** split and pick one by :func:`best_checkpoint`."""
     if not checkpoints:
         raise EvaluationError("select_best_checkpoint needs at least one checkpoint")
     load_fn = load_fn or _default_load_fn()
     results: dict[str, EvalResult] = {}
-    best: tuple[float, int, Path] | None = None
     for i, ck in enumerate(checkpoints):
         ck = Path(ck)
         actor, _ = load_fn(ck)
         step = checkpoint_step(ck)
-        res = evaluate_policy(actor, cfg, tasks, split="validation", logger=logger, checkpoint=ck,
-                              step=step if step is not None else i, metric_prefix="val/", **eval_kwargs)
-        results[str(ck)] = res
-        score = (res.overall().mean, i, ck)
-        if best is None or score[:2] >= best[:2]:
-            best = score
-    assert best is not None
-    return CheckpointSelection(best=best[2], validation=results)
+        results[str(ck)] = evaluate_policy(actor, cfg, tasks, split="validation", logger=logger, checkpoint=ck,
+                                           step=step if step is not None else i, metric_prefix="val/", **eval_kwargs)
+    return CheckpointSelection(best=best_checkpoint(results), validation=results)
 
 
 @dataclass
