@@ -50,6 +50,7 @@ from dnact_rl.modules.nerf import NeuralFeatureField, camera_rays, pixel_centers
 from dnact_rl.modules.voxel_unet3d import VoxelUNet3D, count_parameters
 from dnact_rl.objectives.rendering_loss import RenderingLoss, psnr
 from dnact_rl.tracking import MetricLogger
+from storage.atomic import atomic_write_text
 from storage.checkpoints import CheckpointError, latest_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 
 log = logging.getLogger(__name__)
@@ -492,14 +493,14 @@ def pretrain_on_scenes(cfg: DNActConfig, train_scenes: Sequence[SceneViews], hol
                        "psnr": float(out["psnr"]), "depth_abs_error": float(out["depth_abs_error"])})
         if bar is not None:
             bar.update(1)
-            bar.set_postfix(loss=f"{float(loss):.4f}", psnr=f"{float(out['psnr']):.1f}")
+            bar.set_postfix(loss=f"{window[-1]['loss']:.4f}", psnr=f"{window[-1]['psnr']:.1f}")
         if step % p.log_every == 0 or step == p.iterations:
             row = {"step": float(step), **{f"train/{k}": float(np.mean([w[k] for w in window])) for k in window[0]},
-                   "train/rays_per_s": cfg.render.ray_batch * step / max(train_seconds, 1e-9) if start == 0 else float("nan")}
+                   "train/rays_per_s": cfg.render.ray_batch * step / max(train_seconds, 1e-9)}  # cumulative, across resumes
             window = []
             history.append(row)
             if logger is not None:
-                logger.log_metrics({k: v for k, v in row.items() if k != "step" and math.isfinite(v)}, step=step)
+                logger.log_metrics({k: v for k, v in row.items() if k != "step"}, step=step)
         if step % p.eval_every == 0 or step == p.iterations:
             ev = _evaluate(loss_fn, eval_scenes, cfg, eval_rays, seed=10_000)
             row = {"step": float(step), **{f"eval/{k}": v for k, v in ev.items()}}
@@ -523,7 +524,7 @@ def pretrain_on_scenes(cfg: DNActConfig, train_scenes: Sequence[SceneViews], hol
         "train_loss_first": train_rows[0]["train/loss"] if train_rows else float("nan"),
         "train_loss_last": train_rows[-1]["train/loss"] if train_rows else float("nan"),
         "iterations": p.iterations, "train_seconds": train_seconds,
-        "rays_per_s": cfg.render.ray_batch * (p.iterations - start) / max(train_seconds, 1e-9) if p.iterations > start else float("nan"),
+        "rays_per_s": cfg.render.ray_batch * p.iterations / max(train_seconds, 1e-9),  # training steps only, all runs
         "train_scenes": len(train_scenes), "holdout_scenes": len(holdout_scenes),
         "encoder_parameters": count_parameters(loss_fn.encoder), "voxel_resolution": cfg.voxel.resolution,
         "feature_dim": feature_dim, "samples_per_ray": cfg.render.num_samples, "importance_samples_per_ray": cfg.render.num_importance,
@@ -533,7 +534,7 @@ def pretrain_on_scenes(cfg: DNActConfig, train_scenes: Sequence[SceneViews], hol
         "views": save_views_png(out_dir / "views.png", loss_fn, eval_scenes, cfg),
     }
     metrics_path = out_dir / "metrics.json"
-    metrics_path.write_text(json.dumps(metrics, indent=2, sort_keys=True))
+    atomic_write_text(metrics_path, json.dumps(metrics, indent=2, sort_keys=True))
     artifacts["metrics"] = metrics_path
     if logger is not None:
         logger.log_metrics({k: float(v) for k, v in metrics.items() if isinstance(v, (int, float)) and math.isfinite(float(v))}, step=p.iterations)
