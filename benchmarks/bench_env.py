@@ -6,6 +6,8 @@ Prints measured numbers (no assertions):
   control step is ``sim_freq / control_freq`` PhysX steps), and the same through
   ``KeyframeSimulator`` with per-step recording;
 * planner — collision checks/s, IK + plan time of the expert's keyframes (linear / RRT-Connect);
+* point cloud — how far the fused points of a known object (SlideBlock's block, found by
+  segmentation) lie outside the object's true box;
 * keyframe step — wall time of one TorchRL ``env.step`` (plan + execute + settle + render +
   point map) with 1 and with 4 cameras, and their ratio; render-only time per call.
 
@@ -79,6 +81,7 @@ def bench_physics(task: str, steps: int) -> dict[str, float]:
     sim.reset(seed=0)
     original = planner._linear_path
     planner._linear_path = lambda *a, **k: None
+    planner._motion_valid = lambda *a, **k: False  # no direct joint segment either
     try:
         for k in range(6):
             p = rng.uniform([-0.2, -0.25, 0.1], [0.15, 0.25, 0.4])
@@ -87,6 +90,7 @@ def bench_physics(task: str, steps: int) -> dict[str, float]:
                 rrt_forced.append(r.timings["plan"])
     finally:
         planner._linear_path = original
+        del planner._motion_valid
     sim.close()
     return {
         "control_steps_per_s": steps / dt,
@@ -136,6 +140,30 @@ def bench_keyframe_step(task: str, cameras: tuple[str, ...], image_size: int, ep
     }
 
 
+def bench_point_cloud(image_size: int) -> dict[str, float]:
+    """SlideBlock's block seen by the 4 cameras: how far its points lie outside its true box."""
+    from envs.planner import quat_to_matrix
+    from envs.simulator import KeyframeSimulator
+
+    sim = KeyframeSimulator("DNAct-SlideBlock-v0", EnvConfig(image_size=image_size))
+    outside, counts = [], []
+    for seed in range(3):
+        sim.reset(seed=seed)
+        obs = sim.observe(segmentation=True)
+        block = sim.unwrapped.block
+        p, q = sim.unwrapped.actor_pose(block)
+        rot = quat_to_matrix(q)
+        sel = (obs["segmentation"] == int(block.per_scene_id[0])) & obs[keys.POINT_MASK]
+        pts = obs[keys.POINT_MAP][sel].astype(np.float64)
+        local = (pts - p) @ rot
+        outside.append(np.clip(np.max(np.abs(local) - sim.unwrapped.block_half, axis=-1), 0, None))
+        counts.append(len(pts))
+    sim.close()
+    d = np.concatenate(outside)
+    return {"points": float(np.mean(counts)), "outside_max_mm": 1e3 * float(d.max()),
+            "outside_p99_mm": 1e3 * float(np.percentile(d, 99)), "outside_mean_mm": 1e3 * float(d.mean())}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--task", default="DNAct-SlideBlock-v0")
@@ -152,6 +180,10 @@ def main(argv: list[str] | None = None) -> int:
           f"linear plan {phys['linear_plan_ms_median']:.1f} ms (median over the expert's keyframes; "
           f"{phys['expert_rrt_plans']:.0f} of them needed RRT-Connect), "
           f"RRT-Connect {phys['rrt_plan_ms_median']:.1f} ms median / {phys['rrt_plan_ms_max']:.1f} ms max (forced, 6 queries)")
+    pc = bench_point_cloud(args.image_size)
+    print(f"point cloud: {pc['points']:.0f} block points per scene (4 cameras, {args.image_size}px); distance outside the "
+          f"block's true box: mean {pc['outside_mean_mm']:.2f} mm, 99th percentile {pc['outside_p99_mm']:.2f} mm, "
+          f"max {pc['outside_max_mm']:.2f} mm (voxel: 10 mm)")
     one = bench_keyframe_step(args.task, ("front",), args.image_size, args.episodes)
     four = bench_keyframe_step(args.task, ("front", "left_shoulder", "right_shoulder", "wrist"), args.image_size, args.episodes)
     for name, r in (("1 camera ", one), ("4 cameras", four)):
