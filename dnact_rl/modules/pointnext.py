@@ -49,15 +49,15 @@ def farthest_point_sample(xyz: Tensor, num_samples: int) -> Tensor:
     B, N, _ = xyz.shape
     if not 0 < num_samples <= N:
         raise ValueError(f"expected 0 < num_samples <= N={N}, got {num_samples}")
-    xyz = xyz.float()
+    coords = xyz.float().permute(2, 0, 1).contiguous()  # (3, B, N): per-axis slabs, fast elementwise updates
     idx = torch.zeros(B, num_samples, dtype=torch.long, device=xyz.device)
     dist = torch.full((B, N), float("inf"), device=xyz.device)
     farthest = torch.zeros(B, dtype=torch.long, device=xyz.device)
     rows = torch.arange(B, device=xyz.device)
     for i in range(num_samples):
         idx[:, i] = farthest
-        centre = xyz[rows, farthest].unsqueeze(1)  # (B, 1, 3)
-        dist = torch.minimum(dist, (xyz - centre).square().sum(-1))
+        d = coords - coords[:, rows, farthest].unsqueeze(-1)
+        torch.minimum(dist, d.mul_(d).sum(0), out=dist)
         farthest = dist.argmax(-1)
     return idx
 
@@ -143,6 +143,33 @@ def mlp(dims: list[int] | tuple[int, ...], last_act: bool = True) -> nn.Sequenti
     return nn.Sequential(*layers)
 
 
+class GroupedLinear(nn.Module):
+    """``Linear(cat[rel_xyz, f_j])`` for every neighbour ``j``, computed without materialising the concat.
+
+    ``W·[rel; f_j] + b = W_xyz·rel + (W_f·f + b)_j``: the feature part is applied once per
+    point (N rows) and then gathered, instead of once per (centroid, neighbour) pair (M·k
+    rows) — the same function and parameter count as the plain layer, several times cheaper.
+
+    Forward: ``features (B, N, C_in), idx (B, M, k), rel (B, M, k, 3) → (B, M, k, C_out)``.
+    """
+
+    def __init__(self, in_dim: int, out_dim: int) -> None:
+        super().__init__()
+        self.feature = nn.Linear(in_dim, out_dim)
+        self.offset = nn.Linear(3, out_dim, bias=False)
+
+    def forward(self, features: Tensor, idx: Tensor, rel: Tensor) -> Tensor:
+        return group(self.feature(features), idx) + self.offset(rel)
+
+
+def grouped_mlp(in_dim: int, out_dim: int, num_layers: int) -> tuple[GroupedLinear, nn.Sequential]:
+    """First layer as :class:`GroupedLinear`, then LayerNorm → ReLU (→ Linear → LayerNorm → ReLU)×(num_layers−1)."""
+    rest: list[nn.Module] = [nn.LayerNorm(out_dim), nn.ReLU(inplace=True)]
+    for _ in range(num_layers - 1):
+        rest += [nn.Linear(out_dim, out_dim), nn.LayerNorm(out_dim), nn.ReLU(inplace=True)]
+    return GroupedLinear(in_dim, out_dim), nn.Sequential(*rest)
+
+
 class SetAbstraction(nn.Module):
     """PointNet++ set abstraction: FPS centroids, ball-query grouping, shared MLP, max pool.
 
@@ -157,7 +184,7 @@ class SetAbstraction(nn.Module):
             raise ValueError("SetAbstraction needs exactly one of num_centroids or stride")
         self.num_centroids, self.stride = num_centroids, stride
         self.radius, self.num_neighbors = float(radius), int(num_neighbors)
-        self.mlp = mlp([in_dim + 3] + [out_dim] * num_layers)
+        self.first, self.mlp = grouped_mlp(in_dim, out_dim, num_layers)
 
     def forward(self, xyz: Tensor, features: Tensor) -> tuple[Tensor, Tensor]:
         N = xyz.shape[1]
@@ -167,7 +194,7 @@ class SetAbstraction(nn.Module):
         new_xyz = group(xyz, centre_idx.unsqueeze(-1)).squeeze(2)  # (B, M, 3)
         idx = ball_query(xyz, new_xyz, self.radius, self.num_neighbors)
         rel = (group(xyz, idx) - new_xyz.unsqueeze(2)) / self.radius
-        h = self.mlp(torch.cat([rel, group(features, idx)], dim=-1))  # (B, M, k, C_out)
+        h = self.mlp(self.first(features, idx, rel))  # (B, M, k, C_out)
         return new_xyz, h.amax(dim=2)
 
 
@@ -184,7 +211,7 @@ class InvResMLP(nn.Module):
     def __init__(self, dim: int, radius: float, num_neighbors: int, expansion: int = 4) -> None:
         super().__init__()
         self.radius, self.num_neighbors = float(radius), int(num_neighbors)
-        self.local = mlp([dim + 3, dim])
+        self.first, self.local = grouped_mlp(dim, dim, 1)
         self.pointwise = nn.Sequential(nn.Linear(dim, dim * expansion), nn.LayerNorm(dim * expansion), nn.ReLU(inplace=True),
                                        nn.Linear(dim * expansion, dim), nn.LayerNorm(dim))
         self.act = nn.ReLU(inplace=True)
@@ -192,7 +219,7 @@ class InvResMLP(nn.Module):
     def forward(self, xyz: Tensor, features: Tensor) -> Tensor:
         idx = ball_query(xyz, xyz, self.radius, self.num_neighbors)
         rel = (group(xyz, idx) - xyz.unsqueeze(2)) / self.radius
-        h = self.local(torch.cat([rel, group(features, idx)], dim=-1)).amax(dim=2)
+        h = self.local(self.first(features, idx, rel)).amax(dim=2)
         return self.act(features + self.pointwise(h))
 
 
@@ -273,5 +300,5 @@ def num_parameters(module: nn.Module, trainable_only: bool = False) -> int:
     return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
 
 
-__all__ = ["PointNeXt", "SetAbstraction", "InvResMLP", "FeaturePropagation", "farthest_point_sample", "knn",
+__all__ = ["PointNeXt", "SetAbstraction", "GroupedLinear", "grouped_mlp", "InvResMLP", "FeaturePropagation", "farthest_point_sample", "knn",
            "ball_query", "group", "mlp", "num_parameters"]

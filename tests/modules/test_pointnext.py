@@ -93,7 +93,8 @@ def test_pointnext_output_shape_any_leading_batch_and_per_sample_independence():
 def test_pointnext_gradients_reach_every_parameter():
     cfg = PointNeXtConfig(num_points=64, width=8, num_stages=2, stride=4, radius=0.2, num_neighbors=8)
     net = PointNeXt(cfg)
-    net(torch.rand(2, 64, 3), torch.rand(2, 64, 6)).square().mean().backward()
+    # points dense enough that every ball has neighbours besides its centre (else the xyz offsets get no gradient)
+    net(0.3 * torch.rand(2, 64, 3), torch.rand(2, 64, 6)).square().mean().backward()
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in net.parameters())
 
 

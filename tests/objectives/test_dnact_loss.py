@@ -22,8 +22,9 @@ def _batch(cfg, *shape, with_obs=False, seed=0):
     g = torch.Generator().manual_seed(seed)
     n, T = cfg.pointnext.num_points, cfg.demos.action_seq_len
     lo, hi = torch.tensor(cfg.env.bounds)
-    d = {
-        K.POINTS: lo + (hi - lo) * torch.rand(*shape, n, 3, generator=g),
+    centre = (lo + hi) / 2
+    d = {  # points in a 30 cm cube: dense enough that the set-abstraction balls have neighbours
+        K.POINTS: centre + 0.3 * (torch.rand(*shape, n, 3, generator=g) - 0.5),
         K.POINT_RGB: torch.rand(*shape, n, 3, generator=g),
         K.SEMANTIC_FEATURES: torch.randn(*shape, n, cfg.encoder.out_channels, generator=g),
         K.LANG_EMB: torch.randn(*shape, cfg.features.language_dim, generator=g),

@@ -1,0 +1,143 @@
+"""Policy speed: cached v_s vs recomputing the frozen encoder per training step; policy head vs DDPM sampling.
+
+Prints, in one run (all numbers measured here, medians over ``--repeats``):
+
+1. **train step** (sample-free: forward + backward + Adam on one batch of ``train.batch_size``)
+   reading cached ``SEMANTIC_FEATURES`` vs recomputing them every step through the frozen
+   3D encoder (voxelise the full observation, 3D UNet, trilinear sampling) — the
+   baselines' way. Goal ≥ 10×.
+2. **action latency** for one observation: the policy MLP head (+ argmax decoding) vs
+   ``diffusion.num_inference_steps``-step DDPM sampling, both from the same v_f; and the
+   full actors (point sampling + encoder + PointNeXt + fusion + head / sampler). Goal ≥ 50×
+   for head vs sampling.
+
+Inputs are synthetic observations of the preset's camera / image sizes (speed does not
+depend on the content). Usage::
+
+    python benchmarks/bench_policy.py --preset tiny
+    python benchmarks/bench_policy.py --preset paper --batch-size 2 --repeats 2
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torch  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+
+from dnact_rl import keys as K  # noqa: E402
+from dnact_rl.agent import (ActionDecoder, DiffusionActionSampler, DNActModel, SemanticFeatures, make_actor,  # noqa: E402
+                            make_network)
+from dnact_rl.config import make_config  # noqa: E402
+from dnact_rl.data.points import sample_points  # noqa: E402
+from dnact_rl.modules.voxel_unet3d import VoxelUNet3D  # noqa: E402
+from dnact_rl.objectives.dnact_loss import DNActLoss  # noqa: E402
+from dnact_rl.train import parameter_counts, train_step  # noqa: E402
+
+
+def _median_time(fn, repeats: int, warmup: int = 1) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def synthetic_batch(cfg, batch: int, seed: int = 0) -> TensorDict:
+    """Observation + targets of ``batch`` keyframe samples with the preset's cameras and image size."""
+    g = torch.Generator().manual_seed(seed)
+    C, S = len(cfg.env.camera_names), cfg.env.image_size
+    lo, hi = torch.tensor(cfg.env.bounds)
+    n, T = cfg.pointnext.num_points, cfg.demos.action_seq_len
+    pm = lo + (hi - lo) * torch.rand(batch, C, S, S, 3, generator=g)
+    mask = torch.rand(batch, C, S, S, generator=g) > 0.3
+    rgb = torch.randint(0, 256, (batch, C, S, S, 3), generator=g, dtype=torch.uint8)
+    pts, cols = zip(*(sample_points(pm[i], mask[i], rgb[i], n, g) for i in range(batch)))
+    return TensorDict({
+        K.POINT_MAP: pm, K.POINT_MASK: mask, K.RGB: rgb, K.POINTS: torch.stack(pts), K.POINT_RGB: torch.stack(cols),
+        K.PROPRIO: torch.randn(batch, 18, generator=g), K.LANG_EMB: torch.randn(batch, cfg.features.language_dim, generator=g),
+        K.TARGET_TRANS: lo + (hi - lo) * torch.rand(batch, 3, generator=g), K.TARGET_ROT: torch.randint(0, 72, (batch, 3), generator=g),
+        K.TARGET_OPEN: torch.randint(0, 2, (batch,), generator=g), K.TARGET_COLLISION: torch.randint(0, 2, (batch,), generator=g),
+        K.ACTION_SEQ: torch.rand(batch, T, 9, generator=g) * 2 - 1,
+    }, batch_size=[batch])
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--preset", default="tiny", choices=("tiny", "paper", "smoke"))
+    ap.add_argument("--batch-size", type=int, default=None, help="training batch (default: the preset's train.batch_size)")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's choice)")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    over = {"train.batch_size": args.batch_size} if args.batch_size else {}
+    cfg = make_config(args.preset, **over)
+    torch.manual_seed(0)
+    encoder = VoxelUNet3D(cfg.encoder)
+    semantic = SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution)
+    model = DNActModel(cfg)
+    counts = parameter_counts(cfg, model, encoder)
+    B = cfg.train.batch_size
+    print(f"preset {args.preset}: batch {B}, {cfg.pointnext.num_points} points, {len(cfg.env.camera_names)} cameras "
+          f"{cfg.env.image_size}px, voxels {cfg.voxel.resolution}^3, {counts['total'] / 1e6:.2f}M parameters, "
+          f"{torch.get_num_threads()} threads")
+
+    batch = synthetic_batch(cfg, B)
+    with torch.no_grad():
+        cached = batch.exclude(K.POINT_MAP, K.POINT_MASK, K.RGB)
+        cached[K.SEMANTIC_FEATURES] = semantic(batch[K.POINT_MAP], batch[K.POINT_MASK], batch[K.RGB], batch[K.POINTS])
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
+    loss_cached = DNActLoss(make_network(cfg, model), model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion)
+    loss_recompute = DNActLoss(make_network(cfg, model, semantic), model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion)
+    t_cached = _median_time(lambda: train_step(loss_cached, opt, cached), args.repeats)
+    t_recompute = _median_time(lambda: train_step(loss_recompute, opt, batch), args.repeats)
+    t_encoder = _median_time(lambda: semantic(batch[K.POINT_MAP], batch[K.POINT_MASK], batch[K.RGB], batch[K.POINTS]), args.repeats)
+    print("\n[1] training step (forward + backward + Adam)")
+    print(f"  cached v_s          {t_cached * 1e3:10.1f} ms")
+    print(f"  recompute encoder   {t_recompute * 1e3:10.1f} ms   (encoder alone {t_encoder * 1e3:.1f} ms)")
+    print(f"  speed-up            {t_recompute / t_cached:10.1f} x   (goal >= 10x)")
+
+    model.eval()
+    obs = batch[0].select(K.POINT_MAP, K.POINT_MASK, K.RGB, K.PROPRIO, K.LANG_EMB)
+    with torch.no_grad():
+        fused = make_network(cfg, model)(cached[:1])[K.FUSED_FEATURE]
+    decoder = ActionDecoder(cfg.policy.rotation_bins)
+    sampler = DiffusionActionSampler(model.noise_predictor, cfg)
+
+    @torch.no_grad()
+    def head():
+        return decoder(*model.heads(fused))
+
+    @torch.no_grad()
+    def diffuse():
+        return sampler(fused)
+
+    t_head = _median_time(head, max(args.repeats, 20))
+    t_diff = _median_time(diffuse, args.repeats)
+    actor_head = make_actor(cfg, encoder, model).eval()
+    actor_diff = make_actor(cfg.replace(**{"variant.actions_from_diffusion": True}), encoder, model).eval()
+    with torch.no_grad():
+        t_actor_head = _median_time(lambda: actor_head(obs.clone()), args.repeats)
+        t_actor_diff = _median_time(lambda: actor_diff(obs.clone()), args.repeats)
+    steps = cfg.diffusion.num_inference_steps
+    print(f"\n[2] action latency, one observation")
+    print(f"  policy head (from v_f)        {t_head * 1e3:10.3f} ms")
+    print(f"  {steps}-step DDPM (from v_f)      {t_diff * 1e3:10.3f} ms")
+    print(f"  speed-up                      {t_diff / t_head:10.1f} x   (goal >= 50x)")
+    print(f"  full actor, policy head       {t_actor_head * 1e3:10.1f} ms")
+    print(f"  full actor, {steps}-step DDPM     {t_actor_diff * 1e3:10.1f} ms")
+    print(f"  speed-up (same encoder)       {t_actor_diff / t_actor_head:10.1f} x")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
