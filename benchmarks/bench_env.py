@@ -16,7 +16,6 @@ Run: ``.venv/bin/python benchmarks/bench_env.py [--task DNAct-SlideBlock-v0] [--
 from __future__ import annotations
 
 import argparse
-import hashlib
 import statistics
 import sys
 import time
@@ -29,14 +28,6 @@ import torch  # noqa: E402
 
 from dnact_rl import keys  # noqa: E402
 from dnact_rl.config import EnvConfig  # noqa: E402
-
-
-def hashing_encoder(texts: list[str]) -> torch.Tensor:
-    out = torch.zeros(len(texts), 16)
-    for i, t in enumerate(texts):
-        for w in t.split():
-            out[i, int(hashlib.md5(w.encode()).hexdigest(), 16) % 16] += 1.0
-    return out
 
 
 def bench_physics(task: str, steps: int) -> dict[str, float]:
@@ -109,7 +100,7 @@ def bench_keyframe_step(task: str, cameras: tuple[str, ...], image_size: int, ep
     from envs import make_env
 
     cfg = EnvConfig(camera_names=cameras, image_size=image_size)
-    env = make_env(task, seed=0, config=cfg, language_encoder=hashing_encoder)
+    env = make_env(task, seed=0, config=cfg)  # default language encoder (MiniLM, offline)
     env.reset()  # warm-up: first render compiles the shaders
     sim = env.simulator(task)
     step_times, render_times, exec_times = [], [], []

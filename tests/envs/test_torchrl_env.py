@@ -129,3 +129,17 @@ def test_tasks_cli_lists_every_task_with_its_template(capsys):
     assert f"{len(list_tasks())} training task(s)" in out
     with pytest.raises(KeyError, match=SLIDE_BLOCK):
         task_spec("DNAct-Nope-v0")
+
+
+@pytest.mark.slow
+def test_default_language_encoder_embeds_the_instruction():
+    from envs import make_env
+
+    env = make_env(SLIDE_BLOCK, seed=0, variation=0, config=CONFIG)
+    try:
+        td = env.reset()
+        emb = td[keys.LANG_EMB]
+        assert emb.shape == env.observation_spec[keys.LANG_EMB].shape and torch.isfinite(emb).all()
+        assert emb.norm().item() == pytest.approx(1.0, abs=1e-4)  # MiniLM embeddings are L2-normalised
+    finally:
+        env.close()
