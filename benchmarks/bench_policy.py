@@ -40,13 +40,20 @@ from dnact_rl.objectives.dnact_loss import DNActLoss  # noqa: E402
 from dnact_rl.train import parameter_counts, train_step  # noqa: E402
 
 
+def _sync() -> None:
+    if torch.cuda.is_available():
+        torch.cuda.synchronize()
+
+
 def _median_time(fn, repeats: int, warmup: int = 1) -> float:
     for _ in range(warmup):
         fn()
     times = []
     for _ in range(repeats):
+        _sync()
         t0 = time.perf_counter()
         fn()
+        _sync()
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
 
@@ -76,22 +83,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch-size", type=int, default=None, help="training batch (default: the preset's train.batch_size)")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's choice)")
+    ap.add_argument("--device", default="cpu", help="cpu or cuda")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     over = {"train.batch_size": args.batch_size} if args.batch_size else {}
     cfg = make_config(args.preset, **over)
+    device = torch.device(args.device)
     torch.manual_seed(0)
     encoder = VoxelUNet3D(cfg.encoder)
-    semantic = SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution)
-    model = DNActModel(cfg)
+    semantic = SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution).to(device)
+    model = DNActModel(cfg).to(device)
     counts = parameter_counts(cfg, model, encoder)
     B = cfg.train.batch_size
     print(f"preset {args.preset}: batch {B}, {cfg.pointnext.num_points} points, {len(cfg.env.camera_names)} cameras "
           f"{cfg.env.image_size}px, voxels {cfg.voxel.resolution}^3, {counts['total'] / 1e6:.2f}M parameters, "
-          f"{torch.get_num_threads()} threads")
+          f"{torch.get_num_threads()} threads, device {device}")
 
-    batch = synthetic_batch(cfg, B)
+    batch = synthetic_batch(cfg, B).to(device)
     with torch.no_grad():
         cached = batch.exclude(K.POINT_MAP, K.POINT_MASK, K.RGB)
         cached[K.SEMANTIC_FEATURES] = semantic(batch[K.POINT_MAP], batch[K.POINT_MASK], batch[K.RGB], batch[K.POINTS])

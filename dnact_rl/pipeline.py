@@ -284,98 +284,129 @@ def _units(cfg: DNActConfig, checkpoint: Path, tasks: Sequence[str], split: str,
     from dnact_rl.evaluate import checkpoint_step
 
     step = checkpoint_step(checkpoint)
-    tag = f"step{step}" if step is not None else checkpoint.name
+    tag = f"{checkpoint.parent.parent.parent.name}-step{step}" if step is not None else checkpoint.name
     return [{"config_json": cfg.to_json(), "checkpoint": str(checkpoint), "task": t, "split": split, "seeds": [s],
              "out": str(folder / f"{split}-{tag}-{t}-seed{s}.json"),
-             "frames_dir": str(frames_dir) if frames_dir and s == seeds[0] else None}
+             "frames_dir": str(frames_dir / f"seed{s}") if frames_dir else None}
             for t in tasks for s in seeds]
 
 
-def _reset_units_if_stale(units_dir: Path, train_dir: str | Path) -> None:
+def train_seeds(cfg: DNActConfig) -> list[int]:
+    """Training seeds of a method: one policy per evaluation seed when ``eval.train_per_seed`` (the paper's
+    3 seeds), else the single ``train.seed``."""
+    return [int(s) for s in cfg.eval.seeds] if cfg.eval.train_per_seed else [int(cfg.train.seed)]
+
+
+def seed_config(cfg: DNActConfig, seed: int) -> DNActConfig:
+    return cfg.replace(**{"train.seed": int(seed)}) if cfg.train.seed != seed else cfg
+
+
+def _reset_units_if_stale(units_dir: Path, train_dirs: Sequence[str | Path]) -> None:
     """Finished evaluation units are reused on resume, but only for the same trained checkpoints."""
     import shutil
 
-    stamp = units_dir / "train_manifest.sha256"
-    sha = sha256_file(Path(train_dir) / MANIFEST)
+    stamp = units_dir / "train_manifests.sha256"
+    sha = ",".join(sha256_file(Path(d) / MANIFEST) for d in train_dirs)
     if units_dir.exists() and (not stamp.is_file() or stamp.read_text() != sha):
         shutil.rmtree(units_dir)
     units_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(stamp, sha)
 
 
-def evaluate_stage(cfg: DNActConfig, workdir: str | Path, train_dir: str | Path, name: str = "dnact", logger: Any = None,
-                   run_units: RunUnits | None = None) -> Path:
-    """The paper's protocol for one trained method, fanned out over checkpoints × tasks × seeds.
+def evaluate_stage(cfg: DNActConfig, workdir: str | Path, train_dirs: dict[int, str | Path] | str | Path, name: str = "dnact",
+                   logger: Any = None, run_units: RunUnits | None = None) -> Path:
+    """The one evaluation protocol for a trained method, fanned out over checkpoints × tasks × seeds.
 
-    1. every checkpoint on the validation seeds → the best checkpoint (highest mean; ties: later);
-    2. the final and the best checkpoint on the test seeds, reported separately;
+    ``train_dirs`` maps each training seed (:func:`train_seeds`) to its train stage folder (a single
+    folder means one policy for every evaluation seed). For each seed's run:
+
+    1. every checkpoint on that seed's **validation** episodes → its best checkpoint (highest mean
+       success over all tasks; ties: the later one), never chosen on test episodes;
+    2. the final and the best checkpoint on the **test** episodes, reported separately;
     3. the final checkpoint on the generalization variants (``eval.generalization``).
-    Writes ``results.{md,csv,json}`` (final / best / generalization) and ``evaluation.json``.
+
+    Results merge over seeds (mean ± std over seeds, Wilson interval over episodes). Writes
+    ``{final,best,generalization}/results.{md,csv,json}`` and ``evaluation.json``.
     """
     import envs
-    from dnact_rl.evaluate import EvalResult, checkpoint_step, write_results
+    from dnact_rl.evaluate import EvalResult, best_checkpoint, checkpoint_step, write_results
 
+    if not isinstance(train_dirs, dict):
+        train_dirs = {s: train_dirs for s in cfg.eval.seeds}
     key, out = stage_key(cfg, "evaluate"), stage_dir(workdir, cfg, "evaluate", name)
     if manifest_valid(out, key):
         return out
     run = run_units or run_units_locally(eval_unit)
     units_dir = out / "units"
-    _reset_units_if_stale(units_dir, train_dir)
+    dirs = list(dict.fromkeys(str(d) for d in train_dirs.values()))
+    _reset_units_if_stale(units_dir, dirs)
     tasks = list(cfg.demos.tasks) or envs.list_tasks()
-    cks = train_checkpoints(train_dir)
-    final_ck = cks[-1]
-    val_seeds, test_seeds = list(cfg.eval.seeds), list(cfg.eval.seeds)
+    # one policy per distinct train folder; the evaluation seeds it serves
+    runs: dict[str, list[int]] = {}
+    for s in cfg.eval.seeds:
+        if s not in train_dirs:
+            raise StageError(f"evaluate: no trained policy for evaluation seed {s}; have seeds {sorted(train_dirs)}")
+        runs.setdefault(str(train_dirs[s]), []).append(int(s))
+    cks = {d: train_checkpoints(d) for d in runs}
 
-    # 1. validation of every checkpoint (skipped when there is only one)
-    best_ck, curve = final_ck, []
-    if len(cks) > 1:
-        val_units = [u for ck in cks for u in _units(cfg, ck, tasks, "validation", val_seeds, units_dir)]
-        paths = run(val_units)
-        by_ck: dict[str, list[EvalResult]] = {}
-        for u, p in zip(val_units, paths):
-            by_ck.setdefault(u["checkpoint"], []).append(EvalResult.load(p))
-        best_score = None
-        for i, ck in enumerate(cks):
-            res = EvalResult.merge(by_ck[str(ck)])
-            mean = res.overall().mean
-            step = checkpoint_step(ck)
-            curve.append((step, mean))
-            if logger is not None:
-                logger.log_metrics(res.metrics("val/"), step=step if step is not None else i)
-            if best_score is None or (mean, i) >= best_score:
-                best_score, best_ck = (mean, i), ck
+    # 1. validation of every checkpoint of every run (skipped for a run with one checkpoint)
+    val_units = [u for d, seeds in runs.items() if len(cks[d]) > 1 for ck in cks[d]
+                 for u in _units(cfg, ck, tasks, "validation", seeds, units_dir)]
+    val_paths = run(val_units) if val_units else []
+    val: dict[str, dict[Path, list[EvalResult]]] = {}
+    for u, p in zip(val_units, val_paths):
+        d = next(d for d in runs if u["checkpoint"] in map(str, cks[d]))
+        val.setdefault(d, {}).setdefault(Path(u["checkpoint"]), []).append(EvalResult.load(p))
+    best_ck: dict[str, Path] = {}
+    curves: dict[str, list] = {}
+    for d in runs:
+        if d not in val:
+            best_ck[d] = cks[d][-1]
+            continue
+        merged = {ck: EvalResult.merge(rs) for ck, rs in val[d].items()}
+        best_ck[d] = best_checkpoint(merged)
+        curves[d] = [(checkpoint_step(ck), r.overall().mean) for ck, r in merged.items()]
+        if logger is not None:
+            for i, (ck, r) in enumerate(merged.items()):
+                step = checkpoint_step(ck)
+                logger.log_metrics(r.metrics("val/"), step=step if step is not None else i)
 
-    # 2. test split: final and best; 3. generalization of the final checkpoint
+    # 2. test episodes: final and best of each run; 3. generalization of the final checkpoints
     frames = out / "frames"
-    final_units = _units(cfg, final_ck, tasks, "test", test_seeds, units_dir, frames)
-    best_units = _units(cfg, best_ck, tasks, "test", test_seeds, units_dir) if best_ck != final_ck else []
     gen_tasks = envs.list_generalization_tasks() if cfg.eval.generalization else []
-    gen_units = _units(cfg, final_ck, gen_tasks, "test", test_seeds, units_dir) if gen_tasks else []
-    paths = run(final_units + best_units + gen_units)
-    n1, n2 = len(final_units), len(final_units) + len(best_units)
-    final = EvalResult.merge([EvalResult.load(p) for p in paths[:n1]])
-    best = EvalResult.merge([EvalResult.load(p) for p in paths[n1:n2]]) if best_units else final
-    results = {name: final, f"{name} (best)": best}
-    extra: dict[str, Any] = {"final_checkpoint": str(final_ck), "best_checkpoint": str(best_ck), "validation_curve": curve}
-    if gen_units:
-        gen = EvalResult.merge([EvalResult.load(p) for p in paths[n2:]])
-        results[f"{name} (generalization)"] = gen
-    files = write_results({name: final}, out / "final", title=f"{name}: final checkpoint", extra=extra)
-    write_results({f"{name} (best)": best}, out / "best", title=f"{name}: best checkpoint on validation", extra=extra)
-    if gen_units:
-        write_results({f"{name} (generalization)": results[f"{name} (generalization)"]}, out / "generalization",
-                      title=f"{name}: generalization (final checkpoint)", extra=extra)
+    groups: dict[str, list[dict[str, Any]]] = {"final": [], "best": [], "generalization": []}
+    for d, seeds in runs.items():
+        groups["final"] += _units(cfg, cks[d][-1], tasks, "test", seeds, units_dir, frames)
+        if best_ck[d] != cks[d][-1]:
+            groups["best"] += _units(cfg, best_ck[d], tasks, "test", seeds, units_dir)
+        if gen_tasks:
+            groups["generalization"] += _units(cfg, cks[d][-1], gen_tasks, "test", seeds, units_dir)
+    flat = [u for g in groups.values() for u in g]
+    paths = iter(run(flat))
+    loaded = {g: [EvalResult.load(next(paths)) for _ in us] for g, us in groups.items()}
+    final = EvalResult.merge(loaded["final"])
+    # a run whose best checkpoint is its final one contributes its final test episodes to "best"
+    same = [u for u in groups["final"] if any(u["checkpoint"] == str(best_ck[d]) for d in runs)]
+    best_parts = loaded["best"] + [EvalResult.load(u["out"]) for u in same]
+    best = EvalResult.merge(best_parts)
+    extra: dict[str, Any] = {"train_dirs": {str(s): str(d) for s, d in train_dirs.items()},
+                             "final_checkpoints": {d: str(c[-1]) for d, c in cks.items()},
+                             "best_checkpoints": {d: str(c) for d, c in best_ck.items()},
+                             "validation_curves": curves}
+    tables = {"final": ({name: final}, f"{name}: final checkpoint"),
+              "best": ({f"{name} (best)": best}, f"{name}: best checkpoint on validation")}
+    if loaded["generalization"]:
+        gen = EvalResult.merge(loaded["generalization"])
+        tables["generalization"] = ({f"{name} (generalization)": gen}, f"{name}: generalization (final checkpoint)")
+    files = {sub: write_results(res, out / sub, title=title, extra=extra) for sub, (res, title) in tables.items()}
     if logger is not None:
         logger.log_metrics(final.metrics())
         logger.log_metrics(best.metrics("best/"))
-        if gen_units:
-            logger.log_metrics(results[f"{name} (generalization)"].metrics("generalization/"))
+        if "generalization" in tables:
+            logger.log_metrics(next(iter(tables["generalization"][0].values())).metrics("generalization/"))
     summary = {"final": final.to_dict(), "best": best.to_dict(), **extra}
-    from storage.atomic import atomic_write_text
-
     atomic_write_text(out / "evaluation.json", json.dumps(summary, indent=1, default=str))
-    write_manifest(out, "evaluate", key, {"results": files["json"], "evaluation": out / "evaluation.json"},
-                   info={"final_checkpoint": str(final_ck), "best_checkpoint": str(best_ck),
-                         "success_mean": final.overall().mean, "best_success_mean": best.overall().mean},
-                   upstream=[train_dir])
+    write_manifest(out, "evaluate", key, {"results": files["final"]["json"], "evaluation": out / "evaluation.json"},
+                   info={"success_mean": final.overall().mean, "best_success_mean": best.overall().mean, **extra},
+                   upstream=dirs)
     return out

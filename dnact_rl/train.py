@@ -116,6 +116,7 @@ def compute_semantic_features(dataset: TensorDictBase, encoder: nn.Module, cfg: 
         raise KeyError(f"compute_semantic_features: the dataset lacks {missing}")
     module = encoder if isinstance(encoder, SemanticFeatures) else SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution)
     module.eval()
+    device = next(module.encoder.parameters()).device
     n = dataset.shape[0]
     out = []
     rows = range(0, n, batch_size)
@@ -124,8 +125,8 @@ def compute_semantic_features(dataset: TensorDictBase, encoder: nn.Module, cfg: 
 
         rows = tqdm(rows, desc="v_s cache", unit="batch")
     for s in rows:
-        b = dataset[s:s + batch_size]
-        out.append(module(b[K.POINT_MAP], b[K.POINT_MASK], b[K.RGB], b[K.POINTS]).float())
+        b = dataset[s:s + batch_size].select(K.POINT_MAP, K.POINT_MASK, K.RGB, K.POINTS).to(device)
+        out.append(module(b[K.POINT_MAP], b[K.POINT_MASK], b[K.RGB], b[K.POINTS]).float().cpu())
     return TensorDict({K.SEMANTIC_FEATURES: torch.cat(out)}, batch_size=[n])
 
 
@@ -337,6 +338,7 @@ def train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path,
     if use_vs and encoder is not None:
         check_encoder(encoder, cfg)
     if use_vs and not augment and K.SEMANTIC_FEATURES not in dataset.keys():
+        encoder.to(device)
         t0 = time.perf_counter()
         cache = compute_semantic_features(dataset, encoder, cfg, progress=progress and info.rank == 0)
         dataset = dataset.clone(False)

@@ -19,20 +19,23 @@ def resolve_config(config_json: str | None, preset: str, overrides: dict[str, An
     return cfg.replace(**overrides) if overrides else cfg
 
 
-def call_stage(task, cfg: DNActConfig, workdir: str | Path, stage: str, name: str | None = None, **params: Any) -> str:
+def call_stage(task, cfg: DNActConfig, workdir: str | Path, stage: str, name: str | None = None, submit: bool = False,
+               **params: Any):
     """Call a stage ``task`` with its cache key; Prefect's cache is refreshed when the stage's manifest is invalid.
 
     The task receives ``config_json``, ``workdir``, ``stage``, ``key`` and ``params`` (paths of
     upstream outputs, tracking ids) and returns the stage folder. Its body calls the library
-    stage function, which itself skips work whose manifest is valid.
+    stage function, which itself skips work whose manifest is valid. ``submit=True`` returns a
+    Prefect future instead (to run several stages side by side on the flow's task runner).
     """
     from dnact_rl.pipeline import manifest_valid
 
     key = stage_key(cfg, stage)
     valid = manifest_valid(stage_dir(workdir, cfg, stage, name), key)
     log.info("stage %s: %s", stage, "cached" if valid else "runs")
-    return task.with_options(refresh_cache=not valid)(config_json=cfg.to_json(), workdir=str(workdir), stage=stage, key=key,
-                                                       **params)
+    t = task.with_options(refresh_cache=not valid)
+    call = t.submit if submit else t
+    return call(config_json=cfg.to_json(), workdir=str(workdir), stage=stage, key=key, **params)
 
 
 def mapped(task):

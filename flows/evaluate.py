@@ -19,17 +19,17 @@ def evaluate_unit(unit: dict) -> str:
 
 
 @task(name="evaluate-policy", cache_key_fn=cache_key_from_params, persist_result=True)
-def evaluate_stage_task(config_json: str, workdir: str, stage: str, key: str, train_dir: str, name: str = "dnact",
+def evaluate_stage_task(config_json: str, workdir: str, stage: str, key: str, train_dirs: dict[int, str], name: str = "dnact",
                         tracking: dict | None = None) -> str:
     cfg = resolve_config(config_json, "tiny")
     with stage_logger(tracking, "evaluate", cfg) as logger:
-        out = pipeline.evaluate_stage(cfg, workdir, train_dir, name=name, logger=logger, run_units=mapped(evaluate_unit))
+        out = pipeline.evaluate_stage(cfg, workdir, train_dirs, name=name, logger=logger, run_units=mapped(evaluate_unit))
         if logger is not None:
-            _log_evaluation(logger, cfg, out, train_dir)
+            _log_evaluation(logger, cfg, out, train_dirs)
     return str(out)
 
 
-def _log_evaluation(tracker, cfg, out: Path, train_dir: str) -> None:
+def _log_evaluation(tracker, cfg, out: Path, train_dirs: dict[int, str]) -> None:
     """Artifacts of the evaluate stage: tables, bar chart, rollout frames, and the registered policy."""
     from dnact_rl.evaluate import EvalResult
     from dnact_rl.plots import success_bar_chart
@@ -52,13 +52,14 @@ def _log_evaluation(tracker, cfg, out: Path, train_dir: str) -> None:
     if frames.is_dir():
         for f in sorted(frames.iterdir()):
             tracker.log_artifact(f, "rollouts")
-    if cfg.tracking.register_model:
-        tracker.log_policy_model(read_manifest(train_dir).path("checkpoint"), registered_model_name=cfg.tracking.model_name)
+    if cfg.tracking.register_model:  # the final policy of the first training seed
+        first = train_dirs[min(train_dirs)]
+        tracker.log_policy_model(read_manifest(first).path("checkpoint"), registered_model_name=cfg.tracking.model_name)
 
 
-def evaluate(cfg, workdir, train_dir: str, name: str = "dnact", tracking: dict | None = None) -> dict:
+def evaluate(cfg, workdir, train_dirs: dict[int, str], name: str = "dnact", tracking: dict | None = None) -> dict:
     """Run (or reuse) the evaluate stage; returns the results folder and the Markdown table."""
-    out = call_stage(evaluate_stage_task, cfg, workdir, "evaluate", name=name, train_dir=train_dir,
+    out = call_stage(evaluate_stage_task, cfg, workdir, "evaluate", name=name, train_dirs=train_dirs,
                      tracking=tracking_ids(tracking))
     table = "\n".join((Path(out) / sub / "results.md").read_text() for sub in ("final", "best", "generalization")
                       if (Path(out) / sub / "results.md").is_file())
@@ -75,8 +76,8 @@ def _links(tracking: dict | None) -> str:
 
 
 @flow(name="evaluate", task_runner=task_runner_for())
-def evaluate_flow(train_dir: str, config_json: str | None = None, preset: str = "tiny", workdir: str = "runs/tiny",
+def evaluate_flow(train_dirs: dict[int, str], config_json: str | None = None, preset: str = "tiny", workdir: str = "runs/tiny",
                   name: str = "dnact") -> dict:
-    """Evaluate the checkpoints of ``train_dir`` (a train stage folder) by the one protocol."""
-    res = evaluate(resolve_config(config_json, preset), workdir, train_dir, name=name)
+    """Evaluate the checkpoints of ``train_dirs`` (training seed → train stage folder) by the one protocol."""
+    res = evaluate(resolve_config(config_json, preset), workdir, train_dirs, name=name)
     return {"results_dir": str(res["results_dir"]), "table": res["table"]}

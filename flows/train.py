@@ -12,17 +12,21 @@ from flows._runner import call_stage, resolve_config, stage_logger, tracking_ids
 def train_stage_task(config_json: str, workdir: str, stage: str, key: str, demos_dir: str, pretrain_dir: str | None,
                      name: str = "dnact", tracking: dict | None = None) -> str:
     cfg = resolve_config(config_json, "tiny")
-    with stage_logger(tracking, "train", cfg) as logger:
+    with stage_logger(tracking, f"train/seed{cfg.train.seed}", cfg) as logger:
         return str(pipeline.train_stage(cfg, workdir, demos_dir, pretrain_dir, name=name, logger=logger))
 
 
-def train(cfg, workdir, demos_dir: str, pretrain_dir: str | None, name: str = "dnact", tracking: dict | None = None) -> str:
-    return call_stage(train_stage_task, cfg, workdir, "train", name=name, demos_dir=demos_dir, pretrain_dir=pretrain_dir,
-                      tracking=tracking_ids(tracking))
+def train(cfg, workdir, demos_dir: str, pretrain_dir: str | None, name: str = "dnact",
+          tracking: dict | None = None) -> dict[int, str]:
+    """One policy per training seed (``pipeline.train_seeds``), side by side; returns seed → stage folder."""
+    futures = {s: call_stage(train_stage_task, pipeline.seed_config(cfg, s), workdir, "train", name=name, submit=True,
+                             demos_dir=demos_dir, pretrain_dir=pretrain_dir, tracking=tracking_ids(tracking))
+               for s in pipeline.train_seeds(cfg)}
+    return {s: f.result() for s, f in futures.items()}
 
 
 @flow(name="train")
 def train_flow(demos_dir: str, pretrain_dir: str | None = None, config_json: str | None = None, preset: str = "tiny",
-               workdir: str = "runs/tiny", name: str = "dnact") -> str:
-    """Train a policy on the demos of ``demos_dir`` with the encoder of ``pretrain_dir``."""
+               workdir: str = "runs/tiny", name: str = "dnact") -> dict[int, str]:
+    """Train the policies (one per training seed) on the demos of ``demos_dir`` with the encoder of ``pretrain_dir``."""
     return train(resolve_config(config_json, preset), workdir, demos_dir, pretrain_dir, name=name)

@@ -38,9 +38,13 @@ def _created(cfg, workdir, name="dnact"):
     return {s: read_manifest(stage_dir(workdir, cfg, s, name if s in ("train", "evaluate") else None)).created for s in STAGES}
 
 
+def _train_dir(out):
+    return out["train"][min(out["train"])]
+
+
 def test_pipeline_produces_checkpoint_table_and_mlflow_runs(first_run):
     cfg, workdir, out = first_run
-    ck = read_manifest(out["train"]).path("checkpoint")
+    ck = read_manifest(_train_dir(out)).path("checkpoint")
     assert (ck / "tensors.safetensors").is_file()
     assert "| DNAct-LiftCylinder-v0 |" in out["table"] and "Average" in out["table"]
     results = Path(out["results_dir"])
@@ -55,8 +59,8 @@ def test_pipeline_produces_checkpoint_table_and_mlflow_runs(first_run):
     assert "success/mean" in parent.data.metrics
     exp = parent.info.experiment_id
     children = client.search_runs([exp], filter_string=f"tags.mlflow.parentRunId = '{out['parent_run_id']}'")
-    assert {r.data.tags["mlflow.runName"] for r in children} >= {"pretrain", "train", "evaluate"}
-    train_run = next(r for r in children if r.data.tags["mlflow.runName"] == "train")
+    assert {r.data.tags["mlflow.runName"] for r in children} >= {"pretrain", "train/seed0", "evaluate"}
+    train_run = next(r for r in children if r.data.tags["mlflow.runName"] == "train/seed0")
     assert any(k.startswith("loss") for k in train_run.data.metrics)
     eval_run = next(r for r in children if r.data.tags["mlflow.runName"] == "evaluate")
     assert f"success/{TASK}" in eval_run.data.metrics
@@ -106,6 +110,6 @@ def test_stage_tasks_run_through_fn(first_run):
                                   key=stage_key(cfg, "features"), demos_dir=out["demos"])
     assert path == out["features"]
     unit_json = next((Path(out["results_dir"]) / "units").glob("test-*.json"))
-    unit = {"config_json": cfg.to_json(), "checkpoint": str(read_manifest(out["train"]).path("checkpoint")), "task": TASK,
+    unit = {"config_json": cfg.to_json(), "checkpoint": str(read_manifest(_train_dir(out)).path("checkpoint")), "task": TASK,
             "split": "test", "seeds": [0], "out": str(unit_json)}
     assert evaluate_unit.fn(unit) == str(unit_json)
