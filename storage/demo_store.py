@@ -23,7 +23,9 @@ document ::
 the suite), ``env_kwargs``, ``seed``, ``variation``, ``instruction``, ``control_mode``,
 ``source`` (``"expert"`` or ``"maniskill"``), ``camera_names``, ``image_size``, ``bounds`` and
 ``max_keyframes`` (the :class:`~dnact_rl.config.EnvConfig` values the observations were made
-with), ``action_seq_len``, ``keyframe_rule`` (velocity threshold and buffer), ``num_steps``.
+with; ``env_config`` the whole section), ``action_seq_len``, ``keyframe_rule`` (velocity
+threshold and buffer), ``target_pose`` (``"commanded"`` or ``"measured"``), ``keyframe_frames``,
+``num_steps``, ``num_keyframe_samples`` (the last two filled in by :meth:`DemoStore.write_episode`).
 
 Tensors (``S`` control steps, ``K`` keyframe samples, ``C`` cameras):
 
@@ -37,7 +39,8 @@ Tensors (``S`` control steps, ``K`` keyframe samples, ``C`` cameras):
   ``rgb (K, C, H, W, 3) uint8``, ``depth (K, C, H, W) float32`` (metres, 0 = invalid),
   ``intrinsics (K, C, 3, 3)``, ``extrinsics (K, C, 4, 4)`` (OpenCV camera-to-world),
   ``proprio (K, 18)``, ``keyframe_index (K,)``, ``frame (K,)`` (control step of the
-  observation), ``action (K, 9)`` (target: the next keyframe's TCP pose, gripper open state and
+  observation), ``action (K, 9)`` (target: the next keyframe's pose — commanded by the expert
+  action that reached it, or measured there, see ``meta.target_pose`` — gripper open state and
   ignore_collisions flag);
 * ``extra.<name>`` — anything else (e.g. the expert's commanded keyframe actions).
 
