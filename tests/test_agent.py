@@ -116,3 +116,34 @@ def test_paper_preset_has_11_1M_parameters_and_runs_a_forward_pass():
     assert out[K.POINT_FEATURES].shape == (2, 4096, 32)
     assert out[K.FUSED_FEATURE].shape == (2, 1024)
     assert out[K.Q_ROT].shape == (2, 3, 72)
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_actor_drives_the_torchrl_env():
+    """The actor's in/out keys fit the TorchRL env: a rollout of 2 keyframes runs and its actions are valid."""
+    import hashlib
+
+    from envs import make_env
+
+    from dnact_rl.config import EnvConfig
+
+    def hashing_encoder(texts):
+        out = torch.zeros(len(texts), 16)
+        for i, t in enumerate(texts):
+            for w in t.split():
+                out[i, int(hashlib.md5(w.encode()).hexdigest(), 16) % 16] += 1.0
+        return out
+
+    env_cfg = EnvConfig(camera_names=("front",), image_size=32, max_keyframes=2)
+    cfg = make_config("smoke", **{"features.language_dim": 16, "env.camera_names": ("front",), "env.image_size": 32})
+    env = make_env("DNAct-SlideBlock-v0", seed=0, config=env_cfg, language_encoder=hashing_encoder)
+    try:
+        actor = make_actor(cfg, encoder=VoxelUNet3D(cfg.encoder)).eval()
+        with torch.no_grad():
+            td = env.rollout(2, actor, break_when_any_done=False)
+        assert td.batch_size[0] >= 1
+        _check_action(td[K.ACTION])
+        assert env.action_spec.is_in(td[K.ACTION][0])
+    finally:
+        env.close()
