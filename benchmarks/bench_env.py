@@ -155,13 +155,55 @@ def bench_point_cloud(image_size: int) -> dict[str, float]:
             "outside_p99_mm": 1e3 * float(np.percentile(d, 99)), "outside_mean_mm": 1e3 * float(d.mean())}
 
 
+def save_point_cloud_png(path: str, image_size: int, seed: int = 0) -> None:
+    """The four camera views and the fused, cropped point cloud (top and side view) of one scene."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from envs.simulator import KeyframeSimulator
+
+    sim = KeyframeSimulator("DNAct-SlideBlock-v0", EnvConfig(image_size=image_size))
+    obs = sim.reset(seed=seed)
+    sim.close()
+    names = sim.camera_names
+    fig, axes = plt.subplots(2, len(names), figsize=(3.2 * len(names), 6.4))
+    for c, name in enumerate(names):
+        axes[0, c].imshow(obs[keys.RGB][c])
+        axes[0, c].set_title(name)
+        axes[0, c].axis("off")
+    pts = obs[keys.POINT_MAP][obs[keys.POINT_MASK]]
+    rgb = obs[keys.RGB][obs[keys.POINT_MASK]] / 255.0
+    order = np.argsort(pts[:, 2])  # draw low points first so the top view shows the top
+    views = [(0, 1, "top view (x, y)"), (0, 2, "side view (x, z)"), (1, 2, "front view (y, z)")]
+    for k, (i, j, title) in enumerate(views[: max(1, len(names) - 1)]):
+        ax = axes[1, k]
+        o = order if j != 2 else np.argsort(pts[:, 1 - i if i < 2 else 0])
+        ax.scatter(pts[o, i], pts[o, j], c=rgb[o], s=1, marker="s", linewidths=0)
+        ax.set_title(title)
+        ax.set_aspect("equal")
+    for k in range(len(views), len(names)):
+        axes[1, k].axis("off")
+    if len(names) > len(views):
+        axes[1, -1].axis("off")
+    fig.suptitle(f"{sim.instruction!r}: {len(pts)} fused points inside the workspace bounds")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--task", default="DNAct-SlideBlock-v0")
     p.add_argument("--episodes", type=int, default=2)
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--physics-steps", type=int, default=500)
+    p.add_argument("--png", default=None, help="also write the camera views and the fused point cloud to this PNG")
     args = p.parse_args(argv)
+    if args.png:
+        save_point_cloud_png(args.png, args.image_size)
+        print(f"wrote {args.png}")
 
     phys = bench_physics(args.task, args.physics_steps)
     print(f"task {args.task}")
