@@ -82,8 +82,28 @@ def bench_physics(task: str, steps: int) -> dict[str, float]:
     finally:
         planner._linear_path = original
         del planner._motion_valid
+    # reach accuracy: random top-down-ish poses above the table
+    from envs.base import top_down_quat
+    from envs.planner import quat_multiply
+
+    sim.reset(seed=1)
+    errs_p, errs_r, failed = [], [], 0
+    for _ in range(20):
+        pos = rng.uniform([-0.2, -0.3, 0.1], [0.2, 0.3, 0.4])
+        tilt = rng.uniform(-0.4, 0.4)
+        quat = quat_multiply(top_down_quat(rng.uniform(-1.5, 1.5)), [np.cos(tilt / 2), np.sin(tilt / 2), 0.0, 0.0])
+        r = sim.execute_keyframe(np.array([*pos, *quat, 1.0, 0.0]))
+        if r.planner_failed:
+            failed += 1
+        else:
+            errs_p.append(r.position_error)
+            errs_r.append(np.degrees(r.rotation_error))
     sim.close()
     return {
+        "reach_failed": float(failed),
+        "reach_pos_mm_max": 1e3 * max(errs_p) if errs_p else float("nan"),
+        "reach_pos_mm_median": 1e3 * statistics.median(errs_p) if errs_p else float("nan"),
+        "reach_rot_deg_max": max(errs_r) if errs_r else float("nan"),
         "control_steps_per_s": steps / dt,
         "sim_steps_per_s": steps * env.sim_freq / env.control_freq / dt,
         "recorded_control_steps_per_s": steps / dt_rec,
@@ -213,6 +233,8 @@ def main(argv: list[str] | None = None) -> int:
           f"linear plan {phys['linear_plan_ms_median']:.1f} ms (median over the expert's keyframes; "
           f"{phys['expert_rrt_plans']:.0f} of them needed RRT-Connect), "
           f"RRT-Connect {phys['rrt_plan_ms_median']:.1f} ms median / {phys['rrt_plan_ms_max']:.1f} ms max (forced, 6 queries)")
+    print(f"reach: 20 random poses above the table, {phys['reach_failed']:.0f} unplannable; final TCP error median "
+          f"{phys['reach_pos_mm_median']:.2f} mm, max {phys['reach_pos_mm_max']:.2f} mm / {phys['reach_rot_deg_max']:.2f} deg")
     pc = bench_point_cloud(args.image_size)
     print(f"point cloud: {pc['points']:.0f} block points per scene (4 cameras, {args.image_size}px); distance outside the "
           f"block's true box: mean {pc['outside_mean_mm']:.2f} mm, 99th percentile {pc['outside_p99_mm']:.2f} mm, "
