@@ -71,8 +71,17 @@ def _params(model_state: dict) -> dict:
     return {k: v for k, v in model_state.items()}
 
 
+@pytest.fixture
+def one_thread():
+    """Small nets train faster on one thread, and far faster on a CPU shared with other processes."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 # ----------------------------------------------------------------------------- learning
-def test_network_overfits_one_small_batch():
+def test_network_overfits_one_small_batch(one_thread):
     """BC loss (trans + rot + open + collision) falls ≥ 8× in 120 Adam steps on one batch of 4 (tiny preset sizes)."""
     cfg = make_config("tiny")
     data = synthetic_dataset(cfg, num_tasks=2, episodes_per_task=1, keyframes=2, cameras=1, image=24)
@@ -100,7 +109,7 @@ def test_network_overfits_one_small_batch():
 
 
 # ----------------------------------------------------------------------------- resume
-def test_training_n_then_resuming_n_equals_2n_straight(tmp_path):
+def test_training_n_then_resuming_n_equals_2n_straight(tmp_path, one_thread):
     data = synthetic_dataset(smoke_cfg())
     enc = VoxelUNet3D(smoke_cfg().encoder)
     n = 3
@@ -144,11 +153,12 @@ train_policy(cfg, synthetic_dataset(cfg), {out!r}, encoder=enc, progress=False)
 """
 
 
-def test_sigkilled_training_resumes_from_its_last_complete_checkpoint(tmp_path):
+def test_sigkilled_training_resumes_from_its_last_complete_checkpoint(tmp_path, one_thread):
     out = tmp_path / "run"
     script = tmp_path / "train.py"
     script.write_text(_KILL_SCRIPT.format(tests=str(TESTS), root=str(ROOT), out=str(out), enc_path=str(tmp_path / "enc.pt")))
-    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            env=dict(os.environ, OMP_NUM_THREADS="1"))
     ckpts = out / "checkpoints"
     deadline = time.time() + 120
     try:
