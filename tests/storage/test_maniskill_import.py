@@ -65,18 +65,13 @@ def test_maniskill_trajectory_imports(pickcube_h5, tmp_path):
     # re-importing skips what is there
     again = import_maniskill_trajectories(pickcube_h5, tmp_path / "demos", cfg, progress=False)
     assert again.imported == [] and again.existing == ["PickCube-v1/maniskill-pickcube-0"]
-
-
-def test_imported_episodes_feed_the_keyframe_dataset(pickcube_h5, tmp_path):
+    # and the imported episode feeds the keyframe dataset (an env outside the suite gets a task id of its own)
     import torch
 
     from dnact_rl.data.replay import build_keyframe_dataset
-    from storage.maniskill_import import import_maniskill_trajectories
 
-    cfg = make_config("smoke")
-    import_maniskill_trajectories(pickcube_h5, tmp_path, cfg, progress=False)
-    ds = build_keyframe_dataset(tmp_path, cfg, lambda texts: torch.ones(len(texts), 4))
-    assert ds[keys.POINTS].shape[1:] == (cfg.pointnext.num_points, 3)
+    ds = build_keyframe_dataset(tmp_path / "demos", cfg, lambda texts: torch.ones(len(texts), 4))
+    assert ds.batch_size[0] == K and ds[keys.POINTS].shape[1:] == (cfg.pointnext.num_points, 3)
     assert (ds[keys.TASK_ID] >= 0).all()
 
 
