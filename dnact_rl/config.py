@@ -353,14 +353,19 @@ class TrainConfig(_Section):
     checkpoint_every: int = 5000
     log_every: int = 100
     seed: int = 0
-    augment: bool = True  # SE(3) augmentation (recomputes v_s through the encoder)
+    augment: bool = True  # SE(3) augmentation
     augment_translation: float = 0.125
     augment_yaw_deg: float = 45.0
+    # with augmentation: True = recompute v_s through the frozen encoder on the moved scene every step
+    # (exact, as the baselines do); False = keep the cached v_s attached to the moved points (no encoder per step)
+    augment_recompute: bool = True
     buffer_storage: str = "memmap"  # "memmap" (LazyMemmapStorage) or "memory" (LazyTensorStorage)
 
     def __post_init__(self) -> None:
         _positive(self, "batch_size", "lr", "iterations", "checkpoint_every", "log_every")
         _non_negative(self, "weight_decay", "augment_translation", "augment_yaw_deg")
+        for f in ("augment", "augment_recompute"):
+            _check(isinstance(getattr(self, f), bool), f"train.{f}", "must be a bool", getattr(self, f))
         _check(self.buffer_storage in ("memmap", "memory"), "train.buffer_storage", "must be 'memmap' or 'memory'", self.buffer_storage)
 
 

@@ -131,7 +131,8 @@ def compute_semantic_features(dataset: TensorDictBase, encoder: nn.Module, cfg: 
 
 
 # ----------------------------------------------------------------------------- augmentation
-def augment_batch(batch: TensorDictBase, cfg: DNActConfig, max_tries: int = 10) -> TensorDictBase:
+def augment_batch(batch: TensorDictBase, cfg: DNActConfig, max_tries: int = 10,
+                  keep_semantic_features: bool = False) -> TensorDictBase:
     """SE(3) augmentation: a random translation (±``train.augment_translation`` m per axis) and yaw
     (±``train.augment_yaw_deg``) about the vertical axis through the workspace centre.
 
@@ -139,7 +140,9 @@ def augment_batch(batch: TensorDictBase, cfg: DNActConfig, max_tries: int = 10) 
     the TCP pose in ``PROPRIO``, ``TARGET_TRANS``, ``TARGET_ROT`` and ``ACTION_SEQ``.
     Perturbations that would move the target outside the workspace are redrawn (up to
     ``max_tries``; a sample that never fits is left unchanged). Draws from the global RNG,
-    so checkpointed RNG states make resumed runs exact.
+    so checkpointed RNG states make resumed runs exact. ``SEMANTIC_FEATURES`` are dropped
+    (recomputed on the moved scene by the network) unless ``keep_semantic_features``, which
+    keeps each point's cached v_s attached to the moved point (``train.augment_recompute=False``).
     """
     from dnact_rl.data.actions import denormalize_action, normalize_action
     from dnact_rl.data.rotation import bins_to_quaternion, matrix_to_quaternion, quaternion_to_bins, quaternion_to_matrix
@@ -192,7 +195,8 @@ def augment_batch(batch: TensorDictBase, cfg: DNActConfig, max_tries: int = 10) 
         seq = denormalize_action(td[K.ACTION_SEQ].float(), cfg.env.bounds)
         seq = torch.cat([move(seq[..., :3]), turn(seq[..., 3:7]), seq[..., 7:]], dim=-1)
         td[K.ACTION_SEQ] = normalize_action(seq, cfg.env.bounds).to(td[K.ACTION_SEQ].dtype)
-    td.pop(K.SEMANTIC_FEATURES, None)  # stale after moving the scene: recomputed by the network
+    if not keep_semantic_features:
+        td.pop(K.SEMANTIC_FEATURES, None)  # stale after moving the scene: recomputed by the network
     return td
 
 
@@ -330,14 +334,15 @@ def train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path,
     device = torch.device(f"cuda:{info.local_rank}" if torch.cuda.is_available() else "cpu")
     use_vs = cfg.variant.use_pretrained_encoder
     augment = cfg.train.augment
+    recompute = augment and cfg.train.augment_recompute and use_vs  # v_s through the encoder every step
     if use_vs and encoder is None:
-        if augment or K.SEMANTIC_FEATURES not in dataset.keys():
+        if recompute or K.SEMANTIC_FEATURES not in dataset.keys():
             raise ValueError("train_policy: variant.use_pretrained_encoder=True needs the frozen 3D encoder "
                              "(encoder=None and no cached SEMANTIC_FEATURES / augmentation on)")
-    _check_dataset(dataset, cfg, need_obs=augment and use_vs)
+    _check_dataset(dataset, cfg, need_obs=recompute)
     if use_vs and encoder is not None:
         check_encoder(encoder, cfg)
-    if use_vs and not augment and K.SEMANTIC_FEATURES not in dataset.keys():
+    if use_vs and not recompute and K.SEMANTIC_FEATURES not in dataset.keys():
         encoder.to(device)
         t0 = time.perf_counter()
         cache = compute_semantic_features(dataset, encoder, cfg, progress=progress and info.rank == 0)
@@ -352,7 +357,7 @@ def train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path,
     semantic = None
     if use_vs and encoder is not None:
         semantic = encoder if isinstance(encoder, SemanticFeatures) else SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution)
-    network = make_network(cfg, model, semantic if augment else None)
+    network = make_network(cfg, model, semantic if recompute else None)
     loss = DNActLoss(network, model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion).to(device)
     if semantic is not None:
         semantic.to(device)
@@ -365,7 +370,7 @@ def train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path,
     np.random.seed(sampler_seed)
     random.seed(sampler_seed)
     if replay_buffer is None:
-        keep = dataset if (augment and use_vs) else dataset.exclude(K.POINT_MAP, K.POINT_MASK, K.RGB)
+        keep = dataset if recompute else dataset.exclude(K.POINT_MAP, K.POINT_MASK, K.RGB)
         replay_buffer = _make_buffer(keep, cfg, sampler_seed)
     buffer = replay_buffer
     start, resumed_from = 0, None
@@ -402,7 +407,7 @@ def train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path,
         t0 = time.perf_counter()
         batch = buffer.sample()
         if augment:
-            batch = augment_batch(batch, cfg)
+            batch = augment_batch(batch, cfg, keep_semantic_features=not recompute)
         batch = batch.to(device)
         losses = train_step(train_module, optimizer, batch)
         step_times.append(time.perf_counter() - t0)

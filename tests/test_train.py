@@ -327,3 +327,17 @@ def test_params_cli_prints_every_module_and_the_total(capsys):
     for name in ("3D encoder", "PointNeXt", "fusion decoder", "noise predictor", "policy MLP", "total"):
         assert name in text
     assert "11,310,232" in text
+
+
+def test_augmentation_can_keep_the_cached_features_without_the_encoder(tmp_path):
+    cfg = smoke_cfg(**{"train.iterations": 2, "train.augment": True, "train.augment_recompute": False})
+    data = synthetic_dataset(cfg)
+    cache = compute_semantic_features(data, VoxelUNet3D(cfg.encoder), cfg)
+    data = data.exclude(K.POINT_MAP, K.POINT_MASK, K.RGB)  # no observation images: nothing to recompute from
+    data[K.SEMANTIC_FEATURES] = cache[K.SEMANTIC_FEATURES]
+    res = train_policy(cfg, data, tmp_path, encoder=None, progress=False)
+    assert res.metrics["loss"] > 0
+    torch.manual_seed(0)
+    aug = augment_batch(data[:3], cfg, keep_semantic_features=True)
+    assert torch.equal(aug[K.SEMANTIC_FEATURES], data[:3][K.SEMANTIC_FEATURES])
+    assert not torch.allclose(aug[K.POINTS], data[:3][K.POINTS])
