@@ -289,7 +289,7 @@ class PandaPlanner:
             world_pose = _entity_pose(obj.entity)
             for shape in obj.component.collision_shapes:
                 g = _shape_geometry(shape, padding=HELD_PADDING)
-                if g is None or isinstance(g[0], str):
+                if g is None:
                     continue
                 geom, local = g
                 rel = pose_multiply(inv, pose_multiply(world_pose, local))
@@ -631,8 +631,9 @@ def _shape_geometry(shape: Any, padding: float = 0.0):
         bvh.endModel()
         return bvh, local
     if isinstance(shape, px.PhysxCollisionShapePlane):
-        # PhysX planes: normal along the local +x axis through the local origin; FCL: n . x = d
-        return "plane", local
+        # PhysX planes: the half-space x <= 0 of the local frame. FCL's plane-mesh test crashes here,
+        # so: a 1 m thick, 20 m wide box just behind the plane.
+        return fcl.Box(np.array([1.0, 20.0, 20.0])), pose_multiply(local, np.array([-0.5, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]))
     log.debug("unsupported collision shape %s ignored by the planner", type(shape).__name__)
     return None
 
@@ -640,7 +641,6 @@ def _shape_geometry(shape: Any, padding: float = 0.0):
 def _scene_objects(env: Any) -> list[_SceneObject]:
     """Every non-robot actor and articulation link with collision shapes, as planner objects."""
     import sapien.physx as px
-    from mplib.pymp.collision_detection import fcl
 
     robot_names = {env.agent.robot.name} if env.agent is not None else set()
     hidden = {id(o) for o in getattr(env, "_hidden_objects", [])}
@@ -653,11 +653,7 @@ def _scene_objects(env: Any) -> list[_SceneObject]:
             g = _shape_geometry(shape)
             if g is None:
                 continue
-            geom, local = g
-            if isinstance(geom, str):  # plane → a 20 m × 20 m × 1 m box behind it (FCL's plane-mesh test crashes)
-                geom = fcl.Box(np.array([1.0, 20.0, 20.0]))
-                local = pose_multiply(local, np.array([-0.5, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]))
-            shapes.append((geom, local))
+            shapes.append(g)
         if shapes:
             out.append(_SceneObject(name, environment, shapes, entity, actor, comp))
 
