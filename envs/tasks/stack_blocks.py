@@ -48,7 +48,7 @@ class StackBlocksEnv(DNActTaskEnv):
         num_variations=len(COLOR_NAMES) * len(STACK_HEIGHTS),
         language_template="stack {n} {color} blocks",
         description="stack n blocks of the named colour among distractors",
-        expected_keyframes=6,
+        expected_keyframes=9,  # 6 for n = 2, 12 for n = 3
     )
     half = 0.02
 
