@@ -1,0 +1,74 @@
+"""The scripted experts solve their tasks when KeyframeSimulator (IK + RRT-Connect) executes them."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dnact_rl.config import EnvConfig
+from envs.tasks import GENERALIZATION, TASKS
+
+ALL_TASKS = {**TASKS, **GENERALIZATION}
+CONFIG = EnvConfig(camera_names=("front",), image_size=32)
+
+
+def run_expert(sim, seed: int, variation: int | None = None) -> tuple[bool, int, list[str]]:
+    """Reset, execute the expert's keyframes one by one; (success, keyframes, planner errors)."""
+    sim.reset(seed=seed, variation=variation)
+    env = sim.unwrapped
+    limit = 3 * env.SPEC.expected_keyframes + 3
+    n, errors = 0, []
+    for action in env.expert_keyframes():
+        result = sim.execute_keyframe(action)
+        n += 1
+        if result.planner_failed:
+            errors.append(f"keyframe {n}: {result.error}")
+        assert n <= limit, f"{env.SPEC.env_id}: expert did not stop after {limit} keyframes"
+    return sim.success(), n, errors
+
+
+@pytest.fixture(scope="module")
+def simulators():
+    from envs.simulator import KeyframeSimulator
+
+    made: dict[str, KeyframeSimulator] = {}
+
+    def get(env_id: str) -> KeyframeSimulator:
+        if env_id not in made:
+            made[env_id] = KeyframeSimulator(env_id, CONFIG, render=False)
+        return made[env_id]
+
+    yield get
+    for sim in made.values():
+        sim.close()
+
+
+@pytest.mark.parametrize("env_id", ["DNAct-TurnTap-v0", "DNAct-SlideBlock-v0"])
+def test_short_experts_succeed(simulators, env_id):
+    sim = simulators(env_id)
+    for variation in range(sim.unwrapped.SPEC.num_variations if env_id == "DNAct-TurnTap-v0" else 1):
+        ok, n, errors = run_expert(sim, seed=100 + variation, variation=variation)
+        assert ok, f"{env_id} variation {variation}: expert failed after {n} keyframes; planner errors: {errors}"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env_id", sorted(ALL_TASKS))
+def test_expert_succeeds_on_two_seeds(simulators, env_id):
+    sim = simulators(env_id)
+    for seed in (0, 1):
+        ok, n, errors = run_expert(sim, seed)
+        assert ok, f"{env_id} seed {seed} (variation {sim.variation}): expert failed after {n} keyframes; planner errors: {errors}"
+
+
+def test_expert_reads_the_current_state():
+    """SlideBlock's first keyframe follows the block when it is moved before the expert starts."""
+    env = TASKS["DNAct-SlideBlock-v0"](obs_mode="none", camera_names=("front",), image_size=32)
+    try:
+        env.reset(seed=3, options={"variation": 0})
+        first = next(iter(env.expert_keyframes()))
+        p, q = env.actor_pose(env.block)
+        env.set_actor_pose(env.block, p + np.array([0.03, -0.02, 0.0]), q)
+        moved = next(iter(env.expert_keyframes()))
+        np.testing.assert_allclose(moved[:2] - first[:2], [0.03, -0.02], atol=0.02)
+        assert not np.allclose(moved[:2], first[:2], atol=1e-3)
+    finally:
+        env.close()
