@@ -57,7 +57,7 @@ def stage_key(cfg: DNActConfig, stage: str) -> str:
         raise StageError(f"unknown stage {stage!r}; stages: {list(STAGES)}")
     up = UPSTREAM[stage]
     parts = {"stage": stage, "sections": cfg.section_hash(*STAGE_SECTIONS[stage]), "upstream": stage_key(cfg, up) if up else None}
-    if stage == "pretrain":  # which demos the encoder is pretrained on
+    if stage in ("collect", "pretrain"):  # the store also holds the pretraining tasks' demos
         parts["pretrain_tasks"] = list(cfg.pretrain.tasks)
     return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:12]
 
