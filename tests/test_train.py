@@ -32,7 +32,7 @@ ROOT = TESTS.parent
 def synthetic_dataset(cfg, num_tasks: int = 2, episodes_per_task: int = 2, keyframes: int = 3, seed: int = 0,
                       cameras: int = 2, image: int = 8) -> TensorDict:
     """Keyframe samples with every documented key, built with the demos part's point sampling and
-    action-sequence functions; scenes are random points in the workspace, targets random poses."""
+    action-sequence functions; scenes are random points near the workspace centre, targets random poses."""
     g = torch.Generator().manual_seed(seed)
     lo, hi = torch.tensor(cfg.env.bounds)
     n, T = cfg.pointnext.num_points, cfg.demos.action_seq_len
@@ -47,7 +47,8 @@ def synthetic_dataset(cfg, num_tasks: int = 2, episodes_per_task: int = 2, keyfr
             actions = torch.cat([trans, quat, flags], -1)
             seq = action_sequences(actions, T, cfg.env.bounds)
             for j in range(keyframes):
-                pm = lo + (hi - lo) * torch.rand(cameras, image, image, 3, generator=g)
+                # scene points in a 30 cm cube at the workspace centre: set-abstraction balls have neighbours
+                pm = (lo + hi) / 2 + 0.3 * (torch.rand(cameras, image, image, 3, generator=g) - 0.5)
                 mask = torch.rand(cameras, image, image, generator=g) > 0.1
                 rgb = torch.randint(0, 256, (cameras, image, image, 3), generator=g, dtype=torch.uint8)
                 pts, cols = sample_points(pm, mask, rgb, n, torch.Generator().manual_seed(seed * 1000 + task * 100 + ep * 10 + j))
