@@ -52,14 +52,14 @@ class PutInSafeEnv(DNActTaskEnv):
     stand_half = (0.035, 0.05, 0.02)
     stand_color = (0.72, 0.62, 0.46, 1.0)
     money_setback = 0.02  # note centre in front of the stand centre (so it overhangs by 3.5 cm)
-    safe = ShelfGeometry(inner_half=(0.06, 0.1), gap=0.055, board=0.012, num_shelves=3, lift=0.06)
+    safe = ShelfGeometry(inner_half=(0.06, 0.1), gap=0.05, board=0.012, num_shelves=3, lift=0.06)
     safe_color = (0.33, 0.36, 0.42, 1.0)
     safe_region = ((0.12, -0.15), (0.17, 0.15))
     max_safe_yaw = np.deg2rad(12)
     stand_distance = (0.13, 0.17)  # stand centre in front of the safe's opening
     stand_offset = 0.03  # max sideways offset of the stand from the safe's axis
     grip_depth = 0.018  # how far behind the note's near edge the TCP holds it, along the approach
-    insert_lift = 0.016  # note centre above the shelf floor while it is pushed in
+    insert_lift = 0.022  # note centre above the shelf floor while it is pushed in
     grasp_standoff = 0.08  # TCP distance behind the grasp pose for the approach
     insert_standoff = 0.13  # note distance in front of its final pose before it is pushed in (clears the opening)
 
@@ -107,10 +107,10 @@ class PutInSafeEnv(DNActTaskEnv):
         mp, mq = self.actor_pose(self.money)
         heading = quat_yaw(mq)
         fwd = np.array([np.cos(heading), np.sin(heading), 0.0])
-        quat = axes_quat(fwd, [-np.sin(heading), np.cos(heading), 0.0])
+        quat = axes_quat(fwd, [np.sin(heading), -np.cos(heading), 0.0])
         grasp = mp - fwd * (self.money_half[0] - self.grip_depth)
         yield keyframe(grasp - fwd * self.grasp_standoff, quat, 1, 0)
-        yield keyframe(grasp, quat, 0, 1)
+        yield keyframe(grasp, quat, 0, 0)  # collision-checked: a detour must not sweep through the note
         yield keyframe(grasp + np.array([0.0, 0.0, 0.04]), quat, 0, 1)
         sp, sq = self.actor_pose(self.safe_unit)
         c = self.safe.compartment_center(self.variation)
