@@ -42,8 +42,9 @@ from dnact_rl.tracking import MetricLogger
 
 log = logging.getLogger(__name__)
 
-#: Config sections that decide the network's shapes: a checkpoint is only resumed / loaded with equal ones.
-ARCHITECTURE_SECTIONS = ("env", "voxel", "encoder", "pointnext", "fusion", "diffusion", "policy", "variant", "demos")
+#: Config sections that decide the network's shapes: a checkpoint is only resumed with equal ones
+#: (plus ``env.bounds`` and ``demos.action_seq_len``, see :func:`_arch`).
+ARCHITECTURE_SECTIONS = ("voxel", "encoder", "pointnext", "fusion", "diffusion", "policy", "variant")
 CHECKPOINT_DIR = "checkpoints"
 LOSS_KEYS = ("loss_trans", "loss_rot", "loss_open", "loss_collision", "loss_diffusion")
 
@@ -247,7 +248,10 @@ def _checkpoint_dir(out_dir: Path) -> Path:
 
 
 def _arch(cfg: DNActConfig) -> dict[str, Any]:
-    return {s: getattr(cfg, s).to_dict() for s in ARCHITECTURE_SECTIONS}
+    arch = {s: getattr(cfg, s).to_dict() for s in ARCHITECTURE_SECTIONS}
+    arch["env.bounds"] = cfg.env.to_dict()["bounds"]
+    arch["demos.action_seq_len"] = cfg.demos.action_seq_len
+    return arch
 
 
 def _gather_rng(info: DistInfo, buffer: Any) -> list[dict[str, Any]]:
@@ -466,8 +470,9 @@ def _resume(path: Path, cfg: DNActConfig, model: DNActModel, optimizer: torch.op
 
     state, meta = load_checkpoint(path)
     saved = DNActConfig.from_dict(meta["config"])
-    if _arch(saved) != _arch(cfg):
-        diff = [s for s in ARCHITECTURE_SECTIONS if getattr(saved, s).to_dict() != getattr(cfg, s).to_dict()]
+    a, b = _arch(saved), _arch(cfg)
+    if a != b:
+        diff = [s for s in a if a[s] != b[s]]
         raise ValueError(f"cannot resume from {path}: its config differs in section(s) {diff}; use another out_dir or resume=False")
     model.load_state_dict(state["model"])
     optimizer.load_state_dict(state["optimizer"])
