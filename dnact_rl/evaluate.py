@@ -337,10 +337,15 @@ def default_tasks(cfg: DNActConfig) -> list[str]:
     return list(envs.list_tasks())
 
 
-def generalization_tasks() -> list[str]:
+def generalization_tasks(trained: Sequence[str] | None = None) -> list[str]:
+    """Generalization variants; with ``trained``, only those of the trained tasks."""
     import envs
 
-    return list(envs.list_generalization_tasks())
+    variants = list(envs.list_generalization_tasks())
+    if trained is None:
+        return variants
+    keep = set(trained)
+    return [v for v in variants if envs.task_spec(v).generalization_of in keep]
 
 
 def task_num_variations(task: str) -> int:

@@ -281,14 +281,17 @@ def eval_unit(unit: dict[str, Any]) -> str:
 
 def _units(cfg: DNActConfig, checkpoint: Path, tasks: Sequence[str], split: str, seeds: Sequence[int], folder: Path,
            frames_dir: Path | None = None) -> list[dict[str, Any]]:
+    """One unit per (checkpoint, task): all of a run's seeds in one env (building a simulator is the costly part)."""
     from dnact_rl.evaluate import checkpoint_step
 
     step = checkpoint_step(checkpoint)
     tag = f"{checkpoint.parent.parent.parent.name}-step{step}" if step is not None else checkpoint.name
-    return [{"config_json": cfg.to_json(), "checkpoint": str(checkpoint), "task": t, "split": split, "seeds": [s],
-             "out": str(folder / f"{split}-{tag}-{t}-seed{s}.json"),
-             "frames_dir": str(frames_dir / f"seed{s}") if frames_dir else None}
-            for t in tasks for s in seeds]
+    seeds = [int(s) for s in seeds]
+    stag = "-".join(map(str, seeds))
+    return [{"config_json": cfg.to_json(), "checkpoint": str(checkpoint), "task": t, "split": split, "seeds": seeds,
+             "out": str(folder / f"{split}-{tag}-{t}-seeds{stag}.json"),
+             "frames_dir": str(frames_dir) if frames_dir else None}
+            for t in tasks]
 
 
 def train_seeds(cfg: DNActConfig) -> list[int]:
@@ -329,7 +332,7 @@ def evaluate_stage(cfg: DNActConfig, workdir: str | Path, train_dirs: dict[int, 
     ``{final,best,generalization}/results.{md,csv,json}`` and ``evaluation.json``.
     """
     import envs
-    from dnact_rl.evaluate import EvalResult, best_checkpoint, checkpoint_step, write_results
+    from dnact_rl.evaluate import EvalResult, best_checkpoint, checkpoint_step, generalization_tasks, write_results
 
     if not isinstance(train_dirs, dict):
         train_dirs = {s: train_dirs for s in cfg.eval.seeds}
@@ -373,7 +376,7 @@ def evaluate_stage(cfg: DNActConfig, workdir: str | Path, train_dirs: dict[int, 
 
     # 2. test episodes: final and best of each run; 3. generalization of the final checkpoints
     frames = out / "frames"
-    gen_tasks = envs.list_generalization_tasks() if cfg.eval.generalization else []
+    gen_tasks = generalization_tasks(tasks) if cfg.eval.generalization else []
     groups: dict[str, list[dict[str, Any]]] = {"final": [], "best": [], "generalization": []}
     for d, seeds in runs.items():
         groups["final"] += _units(cfg, cks[d][-1], tasks, "test", seeds, units_dir, frames)
