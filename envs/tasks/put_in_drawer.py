@@ -41,7 +41,7 @@ class PutInDrawerEnv(DNActTaskEnv):
 
     **Randomizations:**
     - the side of the chest (left / right, the item on the other side)
-    - the chest's front-centre position: x in [0.04, 0.09], |y| in [0.09, 0.13]; yaw in [-10, 10] degrees
+    - the chest's front-centre position: x in [0.07, 0.11], |y| in [0.09, 0.13]; yaw in [-10, 10] degrees
     - the item's position: x in [-0.16, -0.04], |y| in [0.14, 0.22]; its yaw in [-20, 20] degrees
     - the variation (0 = top, 1 = middle, 2 = bottom) decides the drawer
 
@@ -140,7 +140,7 @@ class PutInDrawerEnv(DNActTaskEnv):
 
     def _init_task(self, rng: np.random.Generator, variation: int) -> None:
         side = rng.choice([-1.0, 1.0])
-        x, y = rng.uniform([0.04, 0.09], [0.09, 0.13])
+        x, y = rng.uniform([0.07, 0.09], [0.11, 0.13])
         y *= side
         yaw = rng.uniform(-np.deg2rad(10), np.deg2rad(10))
         self.set_actor_pose(self.chest, [x, y, 0.0], [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])

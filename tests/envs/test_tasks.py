@@ -159,6 +159,22 @@ def test_same_seed_and_variation_give_the_same_scene(task_env):
     assert not np.allclose(first, other, atol=1e-4), "different seeds gave the same scene: nothing is randomised"
 
 
+def test_robot_starts_clear_of_scene_objects(task_env):
+    """At reset no robot link penetrates a task object (the table under the base aside)."""
+    robot = {link.name for link in task_env.agent.robot.get_links()}
+    for seed in range(4):
+        task_env.reset(seed=seed)
+        task_env.scene.px.step()
+        for contact in task_env.scene.px.get_contacts():
+            a, b = (body.entity.name for body in contact.bodies)
+            if (a in robot) == (b in robot) or not contact.points:
+                continue
+            other = b if a in robot else a
+            depth = min(p.separation for p in contact.points)
+            assert other in ("table-workspace", "ground") or depth > -1e-3, (
+                f"{task_env.SPEC.env_id} seed {seed}: robot link touches {other!r} at reset (separation {depth:.4f} m)")
+
+
 def test_variation_without_option_is_a_function_of_the_seed(task_env):
     n = task_env.SPEC.num_variations
     from envs.base import variation_from_seed
