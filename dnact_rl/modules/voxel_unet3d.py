@@ -36,6 +36,24 @@ from torch import Tensor, nn
 from dnact_rl.config import EncoderConfig
 
 
+#: PyTorch sends a batch-1 CPU conv with ``N·C·X·Y`` at most this to its im2col path (a
+#: heuristic made for 2-D convs); for the tiny preset's 3-D convs that path measured ~4×
+#: slower than oneDNN here (encoder forward at 32³: 19 ms vs 5 ms, quiet machine), so
+#: :func:`conv3d` calls oneDNN directly for those inputs (same maths, autograd supported).
+NATIVE_CONV_LIMIT = 20480
+
+
+def conv3d(conv: nn.Conv3d, x: Tensor) -> Tensor:
+    """``conv(x)``, through oneDNN for small batch-1 float32 CPU inputs (see :data:`NATIVE_CONV_LIMIT`)."""
+    if (x.device.type == "cpu" and x.dtype == torch.float32 and conv.weight.dtype == torch.float32
+            and conv.padding_mode == "zeros" and isinstance(conv.padding, tuple)
+            and x.shape[0] * x.shape[1] * x.shape[2] * x.shape[3] <= NATIVE_CONV_LIMIT
+            and torch.backends.mkldnn.is_available() and torch.backends.mkldnn.enabled and hasattr(torch, "mkldnn_convolution")):
+        return torch.mkldnn_convolution(x.contiguous(), conv.weight, conv.bias, list(conv.padding), list(conv.stride),
+                                        list(conv.dilation), conv.groups)
+    return conv(x)
+
+
 class ConvBlock3d(nn.Module):
     """Conv3d (or ConvTranspose3d) → BatchNorm3d → LeakyReLU. (B, C_in, X, Y, Z) → (B, C_out, X', Y', Z')."""
 
@@ -51,7 +69,7 @@ class ConvBlock3d(nn.Module):
         if self.transposed:
             x = self.conv(x, output_size=output_size)
         else:
-            x = self.conv(x)
+            x = conv3d(self.conv, x)
         return self.act(self.norm(x))
 
 

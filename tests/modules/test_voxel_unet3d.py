@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from dnact_rl.config import EncoderConfig, paper_config, tiny_config
-from dnact_rl.modules.voxel_unet3d import VoxelUNet3D, count_parameters
+from dnact_rl.modules.voxel_unet3d import VoxelUNet3D, conv3d, count_parameters
 
 PAPER_PARAMETERS = 4.72e6
 
@@ -65,3 +65,16 @@ def test_wrong_input_channels_raise():
 def test_single_bottleneck_voxel_in_training_raises_clear_error():
     with pytest.raises(ValueError, match="resolution > 16"):
         VoxelUNet3D(tiny_config().encoder).train()(torch.randn(1, 10, 16, 16, 16))
+
+
+def test_onednn_fast_path_matches_nn_conv3d_values_and_gradients():
+    torch.manual_seed(0)
+    conv = torch.nn.Conv3d(4, 8, 3, stride=2, padding=1)
+    x = torch.randn(1, 4, 15, 16, 17, requires_grad=True)  # 1·4·15·16 ≤ limit: the oneDNN path
+    fast = conv3d(conv, x)
+    gx_fast, gw_fast = torch.autograd.grad(fast.square().sum(), (x, conv.weight))
+    ref = conv(x)
+    gx_ref, gw_ref = torch.autograd.grad(ref.square().sum(), (x, conv.weight))
+    torch.testing.assert_close(fast, ref, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(gx_fast, gx_ref, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(gw_fast, gw_ref, atol=1e-3, rtol=1e-4)
