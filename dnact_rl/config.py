@@ -359,6 +359,9 @@ class TrainConfig(_Section):
     # with augmentation: True = recompute v_s through the frozen encoder on the moved scene every step
     # (exact, as the baselines do); False = keep the cached v_s attached to the moved points (no encoder per step)
     augment_recompute: bool = True
+    # Each keyframe stores point_pool × pointnext.num_points sampled points (with their cached v_s);
+    # every step draws a fresh pointnext.num_points of them, so the policy never sees one fixed sample.
+    point_pool: int = 1
     buffer_storage: str = "memmap"  # "memmap" (LazyMemmapStorage) or "memory" (LazyTensorStorage)
 
     def __post_init__(self) -> None:
@@ -366,6 +369,7 @@ class TrainConfig(_Section):
         _non_negative(self, "weight_decay", "augment_translation", "augment_yaw_deg")
         for f in ("augment", "augment_recompute"):
             _check(isinstance(getattr(self, f), bool), f"train.{f}", "must be a bool", getattr(self, f))
+        _check(isinstance(self.point_pool, int) and self.point_pool >= 1, "train.point_pool", "must be an int >= 1", self.point_pool)
         _check(self.buffer_storage in ("memmap", "memory"), "train.buffer_storage", "must be 'memmap' or 'memory'", self.buffer_storage)
 
 

@@ -180,7 +180,9 @@ def collect_tasks(cfg: DNActConfig) -> list[str]:
 def collect_unit(unit: dict[str, Any]) -> dict[str, Any]:
     """Collect one task's demos into the store ``unit["store"]`` (resumes what is there)."""
     from dnact_rl.data.collect import collect_demos
+    from dnact_rl.runtime import keep_render_system_alive
 
+    keep_render_system_alive()
     cfg = DNActConfig.from_json(unit["config_json"])
     return collect_demos(cfg, unit["store"], tasks=[unit["task"]], progress=unit.get("progress", True)).to_dict()
 
@@ -229,9 +231,8 @@ def pretrain_stage(cfg: DNActConfig, workdir: str | Path, demos_dir: str | Path,
 def train_stage(cfg: DNActConfig, workdir: str | Path, demos_dir: str | Path, pretrain_dir: str | Path | None,
                 name: str = "dnact", logger: Any = None, progress: bool = True) -> Path:
     """The policy trained on the keyframe replay buffer; manifest outputs ``checkpoint`` and ``run``."""
-    from dnact_rl.data.replay import build_keyframe_dataset
     from dnact_rl.features.language import make_language_encoder
-    from dnact_rl.train import train_policy
+    from dnact_rl.train import train_policy, training_dataset
 
     key, out = stage_key(cfg, "train"), stage_dir(workdir, cfg, "train", name)
     if manifest_valid(out, key):
@@ -243,7 +244,7 @@ def train_stage(cfg: DNActConfig, workdir: str | Path, demos_dir: str | Path, pr
         from dnact_rl.pretrain import load_encoder
 
         encoder = load_encoder(read_manifest(pretrain_dir).path("checkpoint"))
-    dataset = build_keyframe_dataset(Path(demos_dir) / "store", cfg, make_language_encoder(cfg.features), progress=progress)
+    dataset = training_dataset(Path(demos_dir) / "store", cfg, make_language_encoder(cfg.features), progress=progress)
     result = train_policy(cfg, dataset, out / "run", encoder=encoder, logger=logger, resume=True, progress=progress)
     write_manifest(out, "train", key, {"checkpoint": result.checkpoint},
                    info={"metrics": result.metrics, "checkpoints": [str(p) for p in result.checkpoints],
@@ -268,9 +269,12 @@ def eval_unit(unit: dict[str, Any]) -> str:
     from dnact_rl.evaluate import evaluate_policy
     from dnact_rl.train import load_policy
 
+    from dnact_rl.runtime import keep_render_system_alive
+
     out = Path(unit["out"])
     if out.exists():
         return str(out)  # units are deterministic; a finished one is reused
+    keep_render_system_alive()
     cfg = DNActConfig.from_json(unit["config_json"])
     actor, _ = load_policy(unit["checkpoint"])
     res = evaluate_policy(actor, cfg, [unit["task"]], unit["split"], seeds=unit.get("seeds"), checkpoint=unit["checkpoint"],

@@ -48,3 +48,25 @@ def configure_process_env(offline: bool | None = None) -> None:
         icds = vulkan_icd_files()
         if icds and not any("nvidia" in p for p in icds):
             os.environ["VK_ICD_FILENAMES"] = os.pathsep.join(icds)
+
+
+_RENDER_SYSTEMS: list = []  # process-wide keep-alive, see keep_render_system_alive
+
+
+def keep_render_system_alive() -> None:
+    """Hold one SAPIEN render system for the life of the process (idempotent).
+
+    While any ``RenderSystem`` is alive, a new env's first render reuses lavapipe's compiled
+    pipelines (about 0.3 s); otherwise every env recompiles them (10-45 s on 2 cores). Demo
+    collection and evaluation create an env per task and unit, so they call this first. On a
+    machine without a usable Vulkan device it does nothing (the env reports that error itself).
+    """
+    if _RENDER_SYSTEMS:
+        return
+    try:
+        import sapien
+
+        device = "cuda" if any("nvidia" in p for p in vulkan_icd_files()) else "cpu"
+        _RENDER_SYSTEMS.append(sapien.render.RenderSystem(sapien.Device(device)))
+    except Exception:  # noqa: BLE001 - purely an optimisation
+        _RENDER_SYSTEMS.append(None)

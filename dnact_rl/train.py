@@ -131,6 +131,34 @@ def compute_semantic_features(dataset: TensorDictBase, encoder: nn.Module, cfg: 
     return TensorDict({K.SEMANTIC_FEATURES: torch.cat(out)}, batch_size=[n])
 
 
+# ----------------------------------------------------------------------------- point pool
+def training_dataset(store_dir: str | Path, cfg: DNActConfig, language_encoder: Any, **kwargs: Any) -> TensorDict:
+    """The keyframe dataset ``train_policy`` expects: ``train.point_pool × pointnext.num_points`` points
+    per keyframe (see :func:`subsample_points`); ``kwargs`` go to ``build_keyframe_dataset``."""
+    from dnact_rl.data.replay import build_keyframe_dataset
+
+    pooled = cfg.replace(**{"pointnext.num_points": cfg.pointnext.num_points * cfg.train.point_pool})
+    return build_keyframe_dataset(store_dir, pooled, language_encoder, **kwargs)
+
+
+def subsample_points(batch: TensorDictBase, num_points: int) -> TensorDictBase:
+    """Draw ``num_points`` of each sample's stored point pool (``train.point_pool``), the same indices for
+    ``POINTS``, ``POINT_RGB`` and the cached ``SEMANTIC_FEATURES``; uses the (checkpointed) global torch RNG."""
+    pool = batch[K.POINTS].shape[-2]
+    if pool == num_points:
+        return batch
+    if pool < num_points:
+        raise ValueError(f"batch has {pool} points per sample, fewer than pointnext.num_points={num_points}")
+    lead = batch[K.POINTS].shape[:-2]
+    idx = torch.rand(*lead, pool).argsort(dim=-1)[..., :num_points]
+    out = batch.clone(False)
+    for key in (K.POINTS, K.POINT_RGB, K.SEMANTIC_FEATURES):
+        if key in batch.keys():
+            v = batch[key]
+            out.set(key, torch.gather(v, -2, idx.unsqueeze(-1).expand(*idx.shape, v.shape[-1])))
+    return out
+
+
 # ----------------------------------------------------------------------------- augmentation
 def augment_batch(batch: TensorDictBase, cfg: DNActConfig, max_tries: int = 10,
                   keep_semantic_features: bool = False) -> TensorDictBase:
@@ -311,9 +339,10 @@ def _check_dataset(dataset: TensorDictBase, cfg: DNActConfig, need_obs: bool) ->
     missing = [k for k in need if k not in dataset.keys()]
     if missing:
         raise KeyError(f"train_policy: the dataset lacks {missing}; it has {sorted(dataset.keys())}")
-    n = dataset[K.POINTS].shape[-2]
-    if n != cfg.pointnext.num_points:
-        raise ValueError(f"dataset POINTS has {n} points per sample, cfg.pointnext.num_points={cfg.pointnext.num_points}")
+    n, want = dataset[K.POINTS].shape[-2], cfg.pointnext.num_points * cfg.train.point_pool
+    if n != want:
+        raise ValueError(f"dataset POINTS has {n} points per sample, expected train.point_pool × pointnext.num_points = "
+                         f"{cfg.train.point_pool} × {cfg.pointnext.num_points} = {want} (build it with training_dataset)")
 
 
 def train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path, encoder: nn.Module | None = None,
@@ -409,7 +438,7 @@ def train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path,
     saved_any = resumed_from is not None
     for step in range(start + 1, iterations + 1):
         t0 = time.perf_counter()
-        batch = buffer.sample()
+        batch = subsample_points(buffer.sample(), cfg.pointnext.num_points)
         if augment:
             batch = augment_batch(batch, cfg, keep_semantic_features=not recompute)
         batch = batch.to(device)

@@ -87,7 +87,7 @@ def _store_dir(path: Path) -> Path:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from dnact_rl.data.replay import build_keyframe_dataset
+    from dnact_rl.train import training_dataset
     from dnact_rl.features.language import make_language_encoder
     from dnact_rl.train import train_policy
 
@@ -109,7 +109,7 @@ def _train(args: argparse.Namespace) -> int:
         sys.stderr.write("dnact train: --encoder is not used with --lfs\n")
         return 2
     store = _store_dir(args.demos)
-    dataset = build_keyframe_dataset(store, cfg, make_language_encoder(cfg.features), include_images=True,
+    dataset = training_dataset(store, cfg, make_language_encoder(cfg.features), include_images=True,
                                      progress=not args.no_progress)
     result = train_policy(cfg, dataset, args.out, encoder=encoder, resume=not args.no_resume, progress=not args.no_progress)
     if args.json:

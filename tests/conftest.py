@@ -11,3 +11,15 @@ os.environ.setdefault("DO_NOT_TRACK", "true")
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 
 import dnact_rl  # noqa: E402,F401  (sets the Vulkan ICD and the rest)
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _render_system_alive():
+    """One SAPIEN render system for the session: later envs skip recompiling lavapipe's pipelines."""
+    from dnact_rl.runtime import keep_render_system_alive
+
+    keep_render_system_alive()
+    yield
