@@ -348,6 +348,18 @@ def generalization_tasks(trained: Sequence[str] | None = None) -> list[str]:
     return [v for v in variants if envs.task_spec(v).generalization_of in keep]
 
 
+def keyframe_budget(cfg: DNActConfig, task: str) -> int:
+    """Keyframe actions an episode of ``task`` may take: twice the expert's (``SPEC.expected_keyframes``),
+    at least 4, at most ``env.max_keyframes``. Unknown (non-suite) tasks get ``env.max_keyframes``."""
+    try:
+        import envs
+
+        expected = int(envs.task_spec(task).expected_keyframes)
+    except (KeyError, ImportError):
+        return int(cfg.env.max_keyframes)
+    return int(min(cfg.env.max_keyframes, max(4, 2 * expected)))
+
+
 def task_num_variations(task: str) -> int:
     """Number of variations of a suite (or generalization) task, from its ``SPEC``."""
     import envs
@@ -759,7 +771,7 @@ def evaluate_policy(actor: TensorDictModuleBase, cfg: DNActConfig, tasks: Sequen
             specs = [s for s in schedule if s.task == task]
             env = env_factory(task)
             keep = (lambda sp: sp.seed == first and sp.episode == 0) if frames_dir is not None else None
-            for outcome, frames in run_episodes(actor, env, specs, cfg.env.max_keyframes, keep):
+            for outcome, frames in run_episodes(actor, env, specs, keyframe_budget(cfg, task), keep):
                 outcomes.append(outcome)
                 if bar is not None:
                     bar.update(1)
