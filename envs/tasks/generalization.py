@@ -140,7 +140,7 @@ class PutInSafeDistractorEnv(_Distractors, PutInSafeEnv):
         safe_r = float(np.hypot(*self.safe.outer_half))
         # the corridor from behind the stand (where the hand approaches) to the safe's opening,
         # as wide as the hand (0.1 m either side of the note's path)
-        corridor = [(local_to_world(sp, sq, [x, 0.0, 0.0]), 0.12) for x in np.arange(-0.42, 0.0, 0.05)]
+        corridor = [(local_to_world(sp, sq, [x, 0.0, 0.0]), 0.12) for x in np.arange(-0.55, 0.0, 0.05)]
         region = ((-0.2, -0.32), (0.2, 0.32))
         self._place_distractors(rng, [region] * self.num_distractors, [(sp, safe_r), *corridor])
 
