@@ -36,12 +36,6 @@ def matrix_to_quat(m: np.ndarray) -> np.ndarray:
     return q if q[0] >= 0 else -q
 
 
-def yaw_of(q: Sequence[float]) -> float:
-    """Heading (radians) of the local +x axis of a wxyz orientation, projected on the table."""
-    m = quat_to_matrix(q)
-    return float(np.arctan2(m[1, 0], m[0, 0]))
-
-
 def pose_matrix(p: Sequence[float], q: Sequence[float]) -> np.ndarray:
     """(4, 4) homogeneous transform of position ``p`` and wxyz orientation ``q``."""
     t = np.eye(4)
