@@ -52,7 +52,7 @@ class PutInSafeEnv(DNActTaskEnv):
     stand_half = (0.035, 0.05, 0.02)
     stand_color = (0.72, 0.62, 0.46, 1.0)
     money_setback = 0.02  # note centre in front of the stand centre (so it overhangs by 3.5 cm)
-    safe = ShelfGeometry(inner_half=(0.06, 0.1), gap=0.05, board=0.012, num_shelves=3, lift=0.06)
+    safe = ShelfGeometry(inner_half=(0.06, 0.1), gap=0.045, board=0.012, num_shelves=3, lift=0.058)
     safe_color = (0.33, 0.36, 0.42, 1.0)
     safe_region = ((0.12, -0.15), (0.17, 0.15))
     max_safe_yaw = np.deg2rad(12)
