@@ -16,7 +16,7 @@ from flows.train import train
 DEFAULT_WORKDIR = "runs/{preset}"
 #: Tasks each preset runs when ``--tasks`` is not given (empty = the whole suite).
 PRESET_TASKS: dict[str, tuple[str, ...]] = {
-    "tiny": (),
+    "tiny": ("DNAct-TurnTap-v0", "DNAct-LiftCylinder-v0", "DNAct-SlideBlock-v0"),
     "smoke": (),
     "paper": (),
 }

@@ -63,7 +63,7 @@ def test_bad_enum_value_names_field():
 
 def test_section_hash_changes_only_with_section():
     a = make_config("tiny")
-    b = a.replace(**{"train.lr": 1e-3})
+    b = a.replace(**{"train.lr": a.train.lr * 2})
     assert a.section_hash("demos", "env") == b.section_hash("demos", "env")
     assert a.section_hash("train") != b.section_hash("train")
 
