@@ -506,7 +506,7 @@ def tiny_config() -> DNActConfig:
         fusion=FusionConfig(language_dim=32, proprio_dim=16, fused_dim=128, sa_points=(64, 16), sa_widths=(64, 128), sa_radius=(0.15, 0.3), num_neighbors=8),
         diffusion=DiffusionConfig(down_dims=(32, 64), kernel_size=3, step_embed_dim=32, cond_embed_dim=64, num_inference_steps=100),
         policy=PolicyConfig(hidden_dim=128),
-        train=TrainConfig(batch_size=16, lr=1e-3, iterations=1500, checkpoint_every=750, log_every=25, augment=False,
+        train=TrainConfig(batch_size=16, lr=1e-3, iterations=3000, checkpoint_every=1000, log_every=25, augment=False,
                           point_pool=4, buffer_storage="memory"),
         # one trained policy evaluated on 2 seeds (the paper preset trains one policy per seed)
         eval=EvalConfig(episodes_per_task=5, seeds=(0, 1), validation_episodes=2, train_per_seed=False),

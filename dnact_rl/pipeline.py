@@ -338,8 +338,9 @@ def evaluate_stage(cfg: DNActConfig, workdir: str | Path, train_dirs: dict[int, 
     import envs
     from dnact_rl.evaluate import EvalResult, best_checkpoint, checkpoint_step, generalization_tasks, write_results
 
-    if not isinstance(train_dirs, dict):
-        train_dirs = {s: train_dirs for s in cfg.eval.seeds}
+    if not isinstance(train_dirs, dict) or (not cfg.eval.train_per_seed and len(train_dirs) == 1):
+        only = next(iter(train_dirs.values())) if isinstance(train_dirs, dict) else train_dirs
+        train_dirs = {s: only for s in cfg.eval.seeds}  # one policy serves every evaluation seed
     key, out = stage_key(cfg, "evaluate"), stage_dir(workdir, cfg, "evaluate", name)
     if manifest_valid(out, key):
         return out
