@@ -1,0 +1,68 @@
+"""Stage keys and manifests: what makes the pipeline's caching correct."""
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from dnact_rl.config import make_config
+from dnact_rl.pipeline import STAGES, StageError, manifest_valid, read_manifest, stage_key, train_seeds, write_manifest
+
+
+def _keys(cfg):
+    return {s: stage_key(cfg, s) for s in STAGES}
+
+
+@pytest.mark.parametrize("override, first_changed", [
+    ({"train.lr": 3e-3}, "train"),
+    ({"eval.episodes_per_task": 7}, "evaluate"),
+    ({"features.extractor": "clip"}, "features"),
+    ({"render.ray_batch": 128}, "pretrain"),
+    ({"demos.demos_per_task": 3}, "collect"),
+    ({"pretrain.tasks": ("DNAct-TurnTap-v0",)}, "collect"),
+])
+def test_changed_config_changes_exactly_the_downstream_stage_keys(override, first_changed):
+    base = make_config("tiny")
+    a, b = _keys(base), _keys(base.replace(**override))
+    i = STAGES.index(first_changed)
+    assert all(a[s] == b[s] for s in STAGES[:i]), (a, b)
+    assert all(a[s] != b[s] for s in STAGES[i:]), (a, b)
+
+
+def test_unknown_stage_is_rejected():
+    with pytest.raises(StageError, match="unknown stage 'deploy'"):
+        stage_key(make_config("tiny"), "deploy")
+
+
+def test_manifest_is_invalid_when_an_output_or_an_upstream_changes(tmp_path):
+    up, down = tmp_path / "up", tmp_path / "down"
+    (up / "data").mkdir(parents=True)
+    (up / "data" / "a.bin").write_bytes(b"1234")
+    write_manifest(up, "collect", "k1", {"store": up / "data"})
+    (down).mkdir()
+    (down / "ck.bin").write_bytes(b"weights")
+    write_manifest(down, "features", "k2", {"cache": down / "ck.bin"}, upstream=[up])
+    assert manifest_valid(up, "k1") and manifest_valid(down, "k2")
+    assert not manifest_valid(down, "other-key")
+    (down / "ck.bin").write_bytes(b"weightz")  # same size, different content
+    assert not manifest_valid(down, "k2")
+    (down / "ck.bin").write_bytes(b"weights")
+    assert manifest_valid(down, "k2")
+    time.sleep(0.01)
+    write_manifest(up, "collect", "k1", {"store": up / "data"})  # the upstream stage ran again
+    assert not manifest_valid(down, "k2")
+
+
+def test_missing_or_corrupt_manifest_names_the_path(tmp_path):
+    with pytest.raises(StageError, match=str(tmp_path)):
+        read_manifest(tmp_path)
+    (tmp_path / "stage.json").write_text("{not json")
+    with pytest.raises(StageError, match="corrupt"):
+        read_manifest(tmp_path)
+    assert not manifest_valid(tmp_path, "k")
+
+
+def test_train_seeds_follow_the_protocol():
+    paper, tiny = make_config("paper"), make_config("tiny")
+    assert train_seeds(paper) == list(paper.eval.seeds)  # one policy per evaluation seed
+    assert train_seeds(tiny) == [tiny.train.seed]
