@@ -11,9 +11,15 @@ from flows._runner import call_stage, resolve_config, stage_logger, tracking_ids
 @task(name="pretrain-encoder", cache_key_fn=cache_key_from_params, persist_result=True)
 def pretrain_stage_task(config_json: str, workdir: str, stage: str, key: str, demos_dir: str, features_dir: str,
                         tracking: dict | None = None) -> str:
+    from pathlib import Path
+
     cfg = resolve_config(config_json, "tiny")
     with stage_logger(tracking, "pretrain", cfg) as logger:
-        return str(pipeline.pretrain_stage(cfg, workdir, demos_dir, features_dir, logger=logger))
+        out = pipeline.pretrain_stage(cfg, workdir, demos_dir, features_dir, logger=logger)
+        if logger is not None:  # rendered views + feature PCA next to ground truth, loss / PSNR curves
+            for png in sorted((Path(out) / "run").glob("*.png")):
+                logger.log_artifact(png, "pretrain")
+    return str(out)
 
 
 def pretrain(cfg, workdir, demos_dir: str, features_dir: str, tracking: dict | None = None) -> str:
