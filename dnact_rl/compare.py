@@ -7,7 +7,7 @@ stages — ``collect_demos`` → ``build_feature_cache`` → ``pretrain_encoder`
 ``train.seed`` = that seed, when ``cfg.eval.train_per_seed``) → :func:`dnact_rl.evaluate.evaluate_run`
 — on the same demos, with the same seeds, and reuses every stage output two methods share:
 stage outputs live in folders named by a hash of exactly the config they depend on
-(:func:`method_stage_keys`), and a finished stage leaves a ``flows.stages`` manifest that is
+(:func:`method_stage_keys`), and a finished stage leaves a ``dnact_rl.pipeline`` manifest that is
 checked (outputs present, sizes and checksums unchanged) before reuse. So the ablations that change only training flags share the pretrained encoder,
 LfS skips pretraining, the feature-extractor ablations share the demos, and "actions from
 diffusion" (an inference-time switch) shares DNAct's trained weights.
