@@ -41,7 +41,9 @@ def test_resolve_methods_rejects_unknown_names():
 def test_methods_share_exactly_the_stages_their_configs_share():
     cfg = make_config("smoke")
     k = {m: method_stage_keys(cfg, m, tasks=SUITE[:1], suite=SUITE) for m in METHODS}
-    assert len({v["collect"] for v in k.values()}) == 1  # the same demos for every method
+    # the same demos for every method; task-agnostic's store holds its pretraining tasks' demos as well
+    assert len({v["collect"] for m, v in k.items() if m != "task-agnostic"}) == 1
+    assert k["task-agnostic"]["collect"] != k["dnact"]["collect"]
     # training flags only: the pretrained encoder is shared, training is not
     assert k["no-diffusion"]["pretrain"] == k["dnact"]["pretrain"] and k["no-diffusion"]["train"] != k["dnact"]["train"]
     # an inference-time switch shares the trained weights too

@@ -35,7 +35,7 @@ def synthetic_dataset(cfg, num_tasks: int = 2, episodes_per_task: int = 2, keyfr
     action-sequence functions; scenes are random points near the workspace centre, targets random poses."""
     g = torch.Generator().manual_seed(seed)
     lo, hi = torch.tensor(cfg.env.bounds)
-    n, T = cfg.pointnext.num_points, cfg.demos.action_seq_len
+    n, T = cfg.pointnext.num_points * cfg.train.point_pool, cfg.demos.action_seq_len  # the stored point pool
     rows = []
     for task in range(num_tasks):
         lang = torch.randn(cfg.features.language_dim, generator=g)
@@ -207,7 +207,7 @@ def test_cached_and_recomputed_semantic_features_agree():
                 m.running_mean.uniform_(-0.1, 0.1)
                 m.running_var.uniform_(0.5, 1.5)
     cache = compute_semantic_features(data, enc, cfg, batch_size=5)
-    assert cache[K.SEMANTIC_FEATURES].shape == (len(data), cfg.pointnext.num_points, cfg.encoder.out_channels)
+    assert cache[K.SEMANTIC_FEATURES].shape == (len(data), data[K.POINTS].shape[-2], cfg.encoder.out_channels)
     recompute = SemanticFeatures(enc, cfg.env.bounds, cfg.voxel.resolution, chunk=1)
     recompute.train()  # the training-mode call must not switch the frozen encoder to batch statistics
     rows = torch.tensor([7, 0, 3])
