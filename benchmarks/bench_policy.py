@@ -31,7 +31,7 @@ import torch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
 from dnact_rl import keys as K  # noqa: E402
-from dnact_rl.agent import (ActionDecoder, DiffusionActionSampler, DNActModel, SemanticFeatures, make_actor,  # noqa: E402
+from dnact_rl.agent import (ActionDecoder, DiffusionActionSampler, DNActModel, SemanticFeatures, head_in_keys, make_actor,  # noqa: E402
                             make_network)
 from dnact_rl.config import make_config  # noqa: E402
 from dnact_rl.data.points import sample_points  # noqa: E402
@@ -118,13 +118,15 @@ def main(argv: list[str] | None = None) -> int:
     model.eval()
     obs = batch[0].select(K.POINT_MAP, K.POINT_MASK, K.RGB, K.PROPRIO, K.LANG_EMB)
     with torch.no_grad():
-        fused = make_network(cfg, model)(cached[:1])[K.FUSED_FEATURE]
+        net_out = make_network(cfg, model)(cached[:1])
+    fused = net_out[K.FUSED_FEATURE]
+    head_inputs = [net_out[k] for k in head_in_keys(cfg)]
     decoder = ActionDecoder(cfg.policy.rotation_bins)
     sampler = DiffusionActionSampler(model.noise_predictor, cfg)
 
     @torch.no_grad()
     def head():
-        return decoder(*model.heads(fused))
+        return decoder(*model.heads(*head_inputs))
 
     @torch.no_grad()
     def diffuse():

@@ -161,7 +161,9 @@ class DNActModel(nn.Module):
         self.semantic_dim = semantic_dim
         self.point_encoder = PointEncoder(PointNeXt(cfg.pointnext, in_dim=6), cfg.env.bounds)
         self.fusion = FusionDecoder(cfg.fusion, semantic_dim, cfg.pointnext.width, self.language_dim, PROPRIO_DIM)
-        self.heads = PolicyMLP(cfg.fusion.fused_dim, cfg.policy.hidden_dim, cfg.policy.rotation_bins, cfg.env.bounds)
+        self.heads = PolicyMLP(cfg.fusion.fused_dim, cfg.policy.hidden_dim, cfg.policy.rotation_bins, cfg.env.bounds,
+                               translation=cfg.policy.translation, point_dim=cfg.pointnext.width,
+                               semantic_dim=semantic_dim, vote_offset=cfg.policy.vote_offset)
         self.noise_predictor = ConditionalUnet1D(ACTION_DIM, cfg.fusion.fused_dim, cfg.diffusion) if cfg.variant.use_diffusion else None
         horizon = cfg.demos.action_seq_len
         if self.noise_predictor is not None and horizon % self.noise_predictor.horizon_multiple:
@@ -260,8 +262,16 @@ def make_network(cfg: DNActConfig, model: DNActModel, encoder: nn.Module | None 
     if cfg.variant.use_pretrained_encoder:
         fusion_in.append(K.SEMANTIC_FEATURES)
     parts.append(TensorDictModule(model.fusion, in_keys=fusion_in, out_keys=[K.FUSED_FEATURE]))
-    parts.append(TensorDictModule(model.heads, in_keys=[K.FUSED_FEATURE], out_keys=[K.Q_TRANS, K.Q_ROT, K.Q_OPEN, K.Q_COLLISION]))
+    parts.append(TensorDictModule(model.heads, in_keys=head_in_keys(cfg), out_keys=[K.Q_TRANS, K.Q_ROT, K.Q_OPEN, K.Q_COLLISION]))
     return TensorDictSequential(*parts)
+
+
+def head_in_keys(cfg: DNActConfig) -> list[str]:
+    """Keys the policy MLP reads: v_f, plus the points and their features for ``policy.translation="point_vote"``."""
+    if cfg.policy.translation == "mlp":
+        return [K.FUSED_FEATURE]
+    keys = [K.FUSED_FEATURE, K.POINTS, K.POINT_FEATURES]
+    return keys + [K.SEMANTIC_FEATURES] if cfg.variant.use_pretrained_encoder else keys
 
 
 def semantic_module(cfg: DNActConfig, encoder: nn.Module) -> TensorDictModule:

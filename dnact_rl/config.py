@@ -304,9 +304,14 @@ class PolicyConfig(_Section):
     _section = "policy"
     hidden_dim: int = 256
     rotation_bins: int = 72  # 360 / 5
+    # "mlp": translation regressed from v_f (paper); "point_vote": softmax-weighted point + offset votes
+    # from per-point features joined with v_f (see dnact_rl.modules.q_heads)
+    translation: str = "mlp"
+    vote_offset: float = 0.1  # metres, largest offset a point may vote for
 
     def __post_init__(self) -> None:
-        _positive(self, "hidden_dim", "rotation_bins")
+        _positive(self, "hidden_dim", "rotation_bins", "vote_offset")
+        _check(self.translation in ("mlp", "point_vote"), "policy.translation", "must be 'mlp' or 'point_vote'", self.translation)
         _check(360 % self.rotation_bins == 0, "policy.rotation_bins", "must divide 360", self.rotation_bins)
 
 

@@ -36,8 +36,9 @@ def _check_action(a: torch.Tensor) -> None:
     assert set(a[..., 7:].flatten().tolist()) <= {0.0, 1.0}
 
 
-def test_actor_reads_the_env_observation_keys_and_writes_action_and_q_outputs():
-    cfg = make_config("smoke")
+@pytest.mark.parametrize("translation", ["mlp", "point_vote"])
+def test_actor_reads_the_env_observation_keys_and_writes_action_and_q_outputs(translation):
+    cfg = make_config("smoke", **{"policy.translation": translation})
     actor = make_actor(cfg, encoder=VoxelUNet3D(cfg.encoder))
     assert isinstance(actor, TensorDictSequential)
     assert set(actor.in_keys) == OBS_KEYS
@@ -52,6 +53,18 @@ def test_actor_reads_the_env_observation_keys_and_writes_action_and_q_outputs():
         batched = actor(_obs(cfg, 3))
     assert batched[K.ACTION].shape == (3, 9)
     _check_action(batched[K.ACTION])
+
+
+def test_point_vote_actor_learning_from_scratch_votes_from_point_features_only():
+    cfg = make_config("smoke", **{"policy.translation": "point_vote", "variant.use_pretrained_encoder": False})
+    actor = make_actor(cfg)
+    with torch.no_grad():
+        out = actor(_obs(cfg, 2))
+    assert out[K.Q_TRANS].shape == (2, 3) and K.SEMANTIC_FEATURES not in out.keys()
+    # the vote lands within policy.vote_offset of the sampled points
+    lo, hi = out[K.POINTS].amin(-2), out[K.POINTS].amax(-2)
+    off = cfg.policy.vote_offset + 1e-5
+    assert ((out[K.Q_TRANS] >= lo - off) & (out[K.Q_TRANS] <= hi + off)).all()
 
 
 def test_action_decoder_takes_argmax_bins_and_flags():
