@@ -353,6 +353,8 @@ class TrainConfig(_Section):
     _section = "train"
     batch_size: int = 32
     lr: float = 5e-4
+    lr_schedule: str = "constant"  # paper: no scheduler; "cosine" decays lr to lr_min_ratio × lr at the last step
+    lr_min_ratio: float = 0.05
     weight_decay: float = 1e-6
     iterations: int = 50000
     checkpoint_every: int = 5000
@@ -371,7 +373,9 @@ class TrainConfig(_Section):
 
     def __post_init__(self) -> None:
         _positive(self, "batch_size", "lr", "iterations", "checkpoint_every", "log_every")
-        _non_negative(self, "weight_decay", "augment_translation", "augment_yaw_deg")
+        _non_negative(self, "weight_decay", "augment_translation", "augment_yaw_deg", "lr_min_ratio")
+        _check(self.lr_schedule in ("constant", "cosine"), "train.lr_schedule", "must be 'constant' or 'cosine'", self.lr_schedule)
+        _check(self.lr_min_ratio <= 1.0, "train.lr_min_ratio", "must be <= 1", self.lr_min_ratio)
         for f in ("augment", "augment_recompute"):
             _check(isinstance(getattr(self, f), bool), f"train.{f}", "must be a bool", getattr(self, f))
         _check(isinstance(self.point_pool, int) and self.point_pool >= 1, "train.point_pool", "must be an int >= 1", self.point_pool)

@@ -131,6 +131,16 @@ def compute_semantic_features(dataset: TensorDictBase, encoder: nn.Module, cfg: 
     return TensorDict({K.SEMANTIC_FEATURES: torch.cat(out)}, batch_size=[n])
 
 
+def learning_rate(cfg: DNActConfig, step: int) -> float:
+    """The learning rate of training step ``step`` (1-based): ``train.lr``, or its cosine decay to
+    ``lr_min_ratio × lr`` at ``train.iterations``. A function of the step alone, so resumed runs match."""
+    t = cfg.train
+    if t.lr_schedule == "constant":
+        return t.lr
+    frac = min(max(step - 1, 0) / max(t.iterations - 1, 1), 1.0)
+    return t.lr * (t.lr_min_ratio + (1.0 - t.lr_min_ratio) * 0.5 * (1.0 + math.cos(math.pi * frac)))
+
+
 # ----------------------------------------------------------------------------- point pool
 def training_dataset(store_dir: str | Path, cfg: DNActConfig, language_encoder: Any, **kwargs: Any) -> TensorDict:
     """The keyframe dataset ``train_policy`` expects: ``train.point_pool × pointnext.num_points`` points
@@ -442,7 +452,10 @@ def train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path,
         if augment:
             batch = augment_batch(batch, cfg, keep_semantic_features=not recompute)
         batch = batch.to(device)
-        losses = train_step(train_module, optimizer, batch)
+        lr = learning_rate(cfg, step)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+        losses = train_step(train_module, optimizer, batch) | {"lr": lr}
         step_times.append(time.perf_counter() - t0)
         for k, v in losses.items():
             window.setdefault(k, []).append(v)

@@ -342,3 +342,16 @@ def test_augmentation_can_keep_the_cached_features_without_the_encoder(tmp_path)
     aug = augment_batch(data[:3], cfg, keep_semantic_features=True)
     assert torch.equal(aug[K.SEMANTIC_FEATURES], data[:3][K.SEMANTIC_FEATURES])
     assert not torch.allclose(aug[K.POINTS], data[:3][K.POINTS])
+
+
+def test_cosine_learning_rate_decays_from_lr_to_its_floor_and_constant_stays():
+    from dnact_rl.train import learning_rate
+
+    cfg = smoke_cfg(**{"train.lr": 1e-3, "train.iterations": 101, "train.lr_schedule": "cosine", "train.lr_min_ratio": 0.1})
+    lrs = [learning_rate(cfg, s) for s in range(1, 102)]
+    assert lrs[0] == pytest.approx(1e-3) and lrs[-1] == pytest.approx(1e-4) and lrs[50] == pytest.approx(5.5e-4)
+    assert all(a >= b for a, b in zip(lrs, lrs[1:]))
+    const = smoke_cfg(**{"train.lr": 1e-3, "train.lr_schedule": "constant"})
+    assert {learning_rate(const, s) for s in (1, 7, 10_000)} == {1e-3}
+    with pytest.raises(ValueError, match="train.lr_schedule"):
+        smoke_cfg(**{"train.lr_schedule": "step"})
