@@ -270,7 +270,7 @@ def head_in_keys(cfg: DNActConfig) -> list[str]:
     """Keys the policy MLP reads: v_f, plus the points and their features for ``policy.translation="point_vote"``."""
     if cfg.policy.translation == "mlp":
         return [K.FUSED_FEATURE]
-    keys = [K.FUSED_FEATURE, K.POINTS, K.POINT_FEATURES]
+    keys = [K.FUSED_FEATURE, K.POINTS, K.POINT_RGB, K.POINT_FEATURES]
     return keys + [K.SEMANTIC_FEATURES] if cfg.variant.use_pretrained_encoder else keys
 
 

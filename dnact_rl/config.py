@@ -307,7 +307,7 @@ class PolicyConfig(_Section):
     # "mlp": translation regressed from v_f (paper); "point_vote": softmax-weighted point + offset votes
     # from per-point features joined with v_f (see dnact_rl.modules.q_heads)
     translation: str = "mlp"
-    vote_offset: float = 0.1  # metres, largest offset a point may vote for
+    vote_offset: float = 0.25  # metres, largest offset a point may vote for (pre-grasp poses sit ~10 cm above objects)
 
     def __post_init__(self) -> None:
         _positive(self, "hidden_dim", "rotation_bins", "vote_offset")

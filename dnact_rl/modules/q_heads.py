@@ -9,7 +9,7 @@ Two translation heads (``policy.translation``):
 
 * ``"mlp"`` (paper) — :class:`TranslationHead`, an MLP regressing xyz from the global v_f.
 * ``"point_vote"`` — :class:`PointVoteTranslationHead`: every sampled point scores itself and
-  proposes an offset from its own features joined with v_f; the translation is the
+  proposes an offset from its own features (colour, v_p, v_s) joined with v_f; the translation is the
   softmax-weighted mean of ``point + offset``. The same L1 loss trains it. A global regressor
   has to learn the map from a pooled feature to metres from few scenes; voting reads the
   coordinates off the points themselves, so it is exact under translation of the scene and
@@ -103,12 +103,12 @@ class DiscreteActionHead(nn.Module):
 
 
 class PolicyMLP(nn.Module):
-    """The Q heads: ``v_f (..., D_f)[, xyz (..., N, 3), v_p (..., N, D_p)[, v_s (..., N, D_s)]]
+    """The Q heads: ``v_f (..., D_f)[, xyz (..., N, 3), rgb (..., N, 3), v_p (..., N, D_p)[, v_s (..., N, D_s)]]
     → (q_trans (..., 3), q_rot (..., 3, R), q_open (..., 2), q_collision (..., 2))``.
 
     Args:
         translation: ``"mlp"`` (paper, reads v_f only) or ``"point_vote"`` (also reads the
-            points and their features: v_p, and v_s when ``semantic_dim > 0``).
+            points and their features: colour, v_p, and v_s when ``semantic_dim > 0``).
         point_dim, semantic_dim: D_p and D_s for ``"point_vote"``.
         vote_offset: largest offset (m) a point may propose.
     """
@@ -123,21 +123,23 @@ class PolicyMLP(nn.Module):
         if translation == "mlp":
             self.translation = TranslationHead(in_dim, hidden_dim, bounds)
         else:
-            self.translation = PointVoteTranslationHead(in_dim, point_dim + semantic_dim, hidden_dim, vote_offset)
+            self.translation = PointVoteTranslationHead(in_dim, 3 + point_dim + semantic_dim, hidden_dim, vote_offset)
         self.discrete = DiscreteActionHead(in_dim, hidden_dim, rotation_bins)
 
-    def forward(self, fused: Tensor, xyz: Tensor | None = None, point_features: Tensor | None = None,
-                semantic_features: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def forward(self, fused: Tensor, xyz: Tensor | None = None, point_rgb: Tensor | None = None,
+                point_features: Tensor | None = None, semantic_features: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         if fused.shape[-1] != self.in_dim:
             raise ValueError(f"expected fused_feature of shape (..., {self.in_dim}), got {tuple(fused.shape)}")
         q_rot, q_open, q_collision = self.discrete(fused)
         if self.mode == "mlp":
             return self.translation(fused), q_rot, q_open, q_collision
-        if xyz is None or point_features is None:
-            raise ValueError("point_vote translation needs the points and their point features (got None)")
-        feats = point_features
+        if xyz is None or point_rgb is None or point_features is None:
+            raise ValueError("point_vote translation needs the points, their colours and their point features (got None)")
+        if point_rgb.shape != xyz.shape:
+            raise ValueError(f"expected point_rgb of shape {tuple(xyz.shape)} (like the points), got {tuple(point_rgb.shape)}")
+        parts = [point_rgb.to(point_features.dtype), point_features]
         if self.semantic_dim:
             if semantic_features is None:
                 raise ValueError(f"point_vote translation built with semantic_dim={self.semantic_dim} needs semantic_features (got None)")
-            feats = torch.cat([point_features, semantic_features.to(point_features.dtype)], dim=-1)
-        return self.translation(fused, xyz, feats), q_rot, q_open, q_collision
+            parts.append(semantic_features.to(point_features.dtype))
+        return self.translation(fused, xyz, torch.cat(parts, dim=-1)), q_rot, q_open, q_collision

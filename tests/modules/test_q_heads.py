@@ -49,8 +49,8 @@ def _vote_head(semantic_dim: int = 0) -> PolicyMLP:
 
 def test_point_vote_shapes_and_any_leading_batch():
     head = _vote_head(semantic_dim=4)
-    q_trans, q_rot, q_open, q_col = head(torch.randn(2, 3, 16), torch.rand(2, 3, 50, 3), torch.randn(2, 3, 50, 8),
-                                         torch.randn(2, 3, 50, 4))
+    q_trans, q_rot, q_open, q_col = head(torch.randn(2, 3, 16), torch.rand(2, 3, 50, 3), torch.rand(2, 3, 50, 3),
+                                         torch.randn(2, 3, 50, 8), torch.randn(2, 3, 50, 4))
     assert q_trans.shape == (2, 3, 3) and q_rot.shape == (2, 3, 3, 72) and q_open.shape == (2, 3, 2)
 
 
@@ -58,9 +58,9 @@ def test_point_vote_moves_exactly_with_the_points():
     """Same features, shifted points → the translation shifts by the same vector."""
     torch.manual_seed(0)
     head = _vote_head()
-    fused, xyz, feats = torch.randn(4, 16), torch.rand(4, 30, 3), torch.randn(4, 30, 8)
+    fused, xyz, rgb, feats = torch.randn(4, 16), torch.rand(4, 30, 3), torch.rand(4, 30, 3), torch.randn(4, 30, 8)
     shift = torch.tensor([0.3, -0.2, 0.1])
-    a, b = head(fused, xyz, feats)[0], head(fused, xyz + shift, feats)[0]
+    a, b = head(fused, xyz, rgb, feats)[0], head(fused, xyz + shift, rgb, feats)[0]
     assert torch.allclose(b - a, shift.expand(4, 3), atol=1e-5)
 
 
@@ -68,7 +68,7 @@ def test_point_vote_stays_within_offset_of_the_points():
     torch.manual_seed(1)
     head = _vote_head()
     xyz = torch.rand(8, 20, 3)
-    q = head(torch.randn(8, 16) * 10, xyz, torch.randn(8, 20, 8) * 10)[0]
+    q = head(torch.randn(8, 16) * 10, xyz, torch.rand(8, 20, 3), torch.randn(8, 20, 8) * 10)[0]
     assert (q >= xyz.amin(1) - 0.05 - 1e-6).all() and (q <= xyz.amax(1) + 0.05 + 1e-6).all()
 
 
@@ -76,7 +76,7 @@ def test_point_vote_gradients_reach_points_features_and_fused():
     head = _vote_head(semantic_dim=4)
     fused = torch.randn(2, 16, requires_grad=True)
     feats, sem = torch.randn(2, 10, 8, requires_grad=True), torch.randn(2, 10, 4, requires_grad=True)
-    head(fused, torch.rand(2, 10, 3), feats, sem)[0].sum().backward()
+    head(fused, torch.rand(2, 10, 3), torch.rand(2, 10, 3), feats, sem)[0].sum().backward()
     assert all(t.grad is not None and t.grad.abs().sum() > 0 for t in (fused, feats, sem))
 
 
@@ -85,8 +85,10 @@ def test_point_vote_missing_or_wrong_inputs_are_named():
     with pytest.raises(ValueError, match="needs the points"):
         head(torch.randn(2, 16))
     with pytest.raises(ValueError, match="needs semantic_features"):
-        head(torch.randn(2, 16), torch.rand(2, 10, 3), torch.randn(2, 10, 8))
-    with pytest.raises(ValueError, match=r"expected point features of shape \(2, 10, 12\)"):
-        head(torch.randn(2, 16), torch.rand(2, 10, 3), torch.randn(2, 10, 7), torch.randn(2, 10, 4))
+        head(torch.randn(2, 16), torch.rand(2, 10, 3), torch.rand(2, 10, 3), torch.randn(2, 10, 8))
+    with pytest.raises(ValueError, match=r"expected point features of shape \(2, 10, 15\)"):
+        head(torch.randn(2, 16), torch.rand(2, 10, 3), torch.rand(2, 10, 3), torch.randn(2, 10, 7), torch.randn(2, 10, 4))
+    with pytest.raises(ValueError, match="expected point_rgb"):
+        head(torch.randn(2, 16), torch.rand(2, 10, 3), torch.rand(2, 9, 3), torch.randn(2, 10, 8), torch.randn(2, 10, 4))
     with pytest.raises(ValueError, match="translation must be"):
         PolicyMLP(16, 32, 72, BOUNDS, translation="voxel")
