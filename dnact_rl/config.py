@@ -505,7 +505,7 @@ def tiny_config() -> DNActConfig:
     return DNActConfig(
         preset="tiny",
         env=EnvConfig(image_size=64, max_keyframes=12),
-        demos=DemoConfig(demos_per_task=15, action_seq_len=4),
+        demos=DemoConfig(demos_per_task=25, action_seq_len=4),
         features=FeatureConfig(feature_dim=64, batch_size=8, input_size=128),
         voxel=VoxelConfig(resolution=32),
         encoder=EncoderConfig(widths=(4, 8, 16, 32, 32, 64), out_channels=16),
@@ -514,8 +514,9 @@ def tiny_config() -> DNActConfig:
         pointnext=PointNeXtConfig(num_points=512, width=16, num_stages=2, stride=4, radius=0.08, num_neighbors=8),
         fusion=FusionConfig(language_dim=32, proprio_dim=16, fused_dim=128, sa_points=(64, 16), sa_widths=(64, 128), sa_radius=(0.15, 0.3), num_neighbors=8),
         diffusion=DiffusionConfig(down_dims=(32, 64), kernel_size=3, step_embed_dim=32, cond_embed_dim=64, num_inference_steps=100),
-        policy=PolicyConfig(hidden_dim=128),
-        train=TrainConfig(batch_size=16, lr=1e-3, iterations=3000, checkpoint_every=1000, log_every=25, augment=False,
+        # point-vote translation: a global xyz regressor fits these few demos to only ~2.4 cm in 3000 CPU steps
+        policy=PolicyConfig(hidden_dim=128, translation="point_vote"),
+        train=TrainConfig(batch_size=16, lr=1e-3, lr_schedule="cosine", iterations=3000, checkpoint_every=1000, log_every=25, augment=False,
                           point_pool=4, buffer_storage="memory"),
         # one trained policy evaluated on 2 seeds (the paper preset trains one policy per seed)
         eval=EvalConfig(episodes_per_task=5, seeds=(0, 1), validation_episodes=2, train_per_seed=False),

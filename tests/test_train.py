@@ -114,8 +114,10 @@ def test_training_n_then_resuming_n_equals_2n_straight(tmp_path, one_thread):
     data = synthetic_dataset(smoke_cfg())
     enc = VoxelUNet3D(smoke_cfg().encoder)
     n = 3
-    cfg_n = smoke_cfg(**{"train.iterations": n, "train.checkpoint_every": 100})
-    cfg_2n = smoke_cfg(**{"train.iterations": 2 * n, "train.checkpoint_every": 100})
+    # constant lr: a cosine schedule depends on train.iterations, so extending a run changes it
+    # (an interrupted run resumed with the same config is exact either way: the SIGKILL test, cosine)
+    cfg_n = smoke_cfg(**{"train.iterations": n, "train.checkpoint_every": 100, "train.lr_schedule": "constant"})
+    cfg_2n = smoke_cfg(**{"train.iterations": 2 * n, "train.checkpoint_every": 100, "train.lr_schedule": "constant"})
     first = train_policy(cfg_n, data, tmp_path / "a", encoder=enc, progress=False)
     assert first.checkpoint.name == f"step_{n:06d}" and first.resumed_from is None
     resumed = train_policy(cfg_2n, data, tmp_path / "a", encoder=enc, progress=False)
@@ -129,6 +131,23 @@ def test_training_n_then_resuming_n_equals_2n_straight(tmp_path, one_thread):
     for k, v in b["optimizer"]["state"].items():
         assert torch.allclose(a["optimizer"]["state"][k]["exp_avg"], v["exp_avg"], atol=1e-7)
     assert resumed.metrics["loss"] == pytest.approx(straight.metrics["loss"], rel=1e-5)
+
+
+def test_cosine_schedule_resumes_exactly_from_an_earlier_checkpoint(tmp_path, one_thread):
+    import shutil
+
+    cfg = smoke_cfg(**{"train.iterations": 6, "train.checkpoint_every": 3, "train.lr_schedule": "cosine"})
+    data = synthetic_dataset(cfg)
+    enc = VoxelUNet3D(cfg.encoder)
+    straight = train_policy(cfg, data, tmp_path / "b", encoder=enc, progress=False)
+    first = train_policy(cfg, data, tmp_path / "a", encoder=enc, progress=False)
+    shutil.rmtree(first.checkpoint)  # as if killed between step 3 and step 6
+    resumed = train_policy(cfg, data, tmp_path / "a", encoder=enc, progress=False)
+    assert resumed.resumed_from.name == "step_000003"
+    a, _ = load_checkpoint(resumed.checkpoint)
+    b, _ = load_checkpoint(straight.checkpoint)
+    for k in b["model"]:
+        assert torch.allclose(a["model"][k], b["model"][k], atol=1e-6, rtol=0), k
 
 
 def test_resume_refuses_a_different_architecture(tmp_path):
@@ -146,7 +165,7 @@ import torch
 from test_train import synthetic_dataset, smoke_cfg
 from dnact_rl.modules.voxel_unet3d import VoxelUNet3D
 from dnact_rl.train import train_policy
-cfg = smoke_cfg(**{{"train.iterations": 100000, "train.checkpoint_every": 2}})
+cfg = smoke_cfg(**{{"train.iterations": 100000, "train.checkpoint_every": 2, "train.lr_schedule": "constant"}})
 torch.manual_seed(0)
 enc = VoxelUNet3D(cfg.encoder)
 torch.save(enc.state_dict(), {enc_path!r})
@@ -182,7 +201,8 @@ def test_sigkilled_training_resumes_from_its_last_complete_checkpoint(tmp_path, 
         assert state["step"] == meta["step"] == int(p.name[5:])
         steps.append(state["step"])
     last = max(steps)
-    cfg = smoke_cfg(**{"train.iterations": last + 2, "train.checkpoint_every": 2})
+    # constant lr: the killed run was configured for 100000 iterations, this one for last + 2
+    cfg = smoke_cfg(**{"train.iterations": last + 2, "train.checkpoint_every": 2, "train.lr_schedule": "constant"})
     enc = VoxelUNet3D(cfg.encoder)
     enc.load_state_dict(torch.load(tmp_path / "enc.pt"))
     data = synthetic_dataset(cfg)
@@ -253,8 +273,9 @@ def test_train_policy_logs_counts_writes_checkpoints_and_loads_back_as_an_actor(
     assert act.shape == (2, 9)
     state, _ = load_checkpoint(res.checkpoint)
     loaded = dict(actor.named_parameters())
-    name = next(k for k in loaded if k.endswith("module.translation.mlp.0.weight"))
-    assert torch.equal(loaded[name], state["model"]["heads.translation.mlp.0.weight"])
+    for key in [k for k in state["model"] if k.startswith("heads.translation.") and k.endswith(".weight")]:
+        name = next(k for k in loaded if k.endswith("module." + key[len("heads."):]))
+        assert torch.equal(loaded[name], state["model"][key]), key
 
 
 def test_learning_from_scratch_trains_without_an_encoder(tmp_path):
