@@ -12,8 +12,8 @@ Two translation heads (``policy.translation``):
   proposes an offset from its own features (colour, v_p, v_s) joined with v_f; the translation is the
   softmax-weighted mean of ``point + offset``. The same L1 loss trains it. A global regressor
   has to learn the map from a pooled feature to metres from few scenes; voting reads the
-  coordinates off the points themselves, so it is exact under translation of the scene and
-  needs far fewer demos and steps (the tiny preset uses it; the paper preset keeps ``"mlp"``).
+  coordinates off the points themselves and is exact under translation of the scene (the tiny
+  preset uses it; the paper preset keeps ``"mlp"``; README gives the measured difference).
 """
 from __future__ import annotations
 
