@@ -505,7 +505,8 @@ def tiny_config() -> DNActConfig:
     return DNActConfig(
         preset="tiny",
         env=EnvConfig(image_size=64, max_keyframes=12),
-        demos=DemoConfig(demos_per_task=25, action_seq_len=4),
+        demos=DemoConfig(demos_per_task=25, action_seq_len=4,
+                         tasks=("DNAct-TurnTap-v0", "DNAct-LiftCylinder-v0", "DNAct-SlideBlock-v0")),
         features=FeatureConfig(feature_dim=64, batch_size=8, input_size=128),
         voxel=VoxelConfig(resolution=32),
         encoder=EncoderConfig(widths=(4, 8, 16, 32, 32, 64), out_channels=16),
@@ -532,6 +533,7 @@ def smoke_config() -> DNActConfig:
         "env.camera_names": ("front", "wrist"),
         "env.max_keyframes": 4,
         "demos.demos_per_task": 1,
+        "demos.tasks": (),  # every task (tests pass the ones they use)
         "voxel.resolution": 20,  # > 16: the UNet's 1/16 level must keep > 1 voxel for BatchNorm
         "pretrain.iterations": 4,
         "pretrain.log_every": 2,

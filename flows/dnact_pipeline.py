@@ -14,12 +14,6 @@ from flows.pretrain import pretrain
 from flows.train import train
 
 DEFAULT_WORKDIR = "runs/{preset}"
-#: Tasks each preset runs when ``--tasks`` is not given (empty = the whole suite).
-PRESET_TASKS: dict[str, tuple[str, ...]] = {
-    "tiny": ("DNAct-TurnTap-v0", "DNAct-LiftCylinder-v0", "DNAct-SlideBlock-v0"),
-    "smoke": (),
-    "paper": (),
-}
 
 
 def pipeline_config(preset: str = "tiny", tasks: list[str] | None = None, features: str | None = None,
@@ -28,7 +22,7 @@ def pipeline_config(preset: str = "tiny", tasks: list[str] | None = None, featur
     """The config a pipeline run uses: a preset, the CLI's options, then dotted overrides."""
     from dnact_rl.config import make_config
 
-    o: dict[str, Any] = {"demos.tasks": tuple(tasks) if tasks else PRESET_TASKS.get(preset, ())}
+    o: dict[str, Any] = {"demos.tasks": tuple(tasks)} if tasks else {}  # default: the preset's demos.tasks
     if features:
         o["features.extractor"] = features
     if lfs:
