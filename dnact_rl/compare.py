@@ -231,7 +231,7 @@ class _Stages:
         from dnact_rl import pipeline
 
         out = self.run("train", cfg, pipeline.train_stage, demos, pretrain_dir, run_name=f"train/seed{cfg.train.seed}",
-                       name=cfg.preset, logger=self.tracker, progress=self.progress)
+                       name=pipeline.method_name(cfg), logger=self.tracker, progress=self.progress)
         return out, pipeline.train_checkpoints(out)
 
 

@@ -62,6 +62,22 @@ def stage_key(cfg: DNActConfig, stage: str) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:12]
 
 
+def method_name(cfg: DNActConfig) -> str:
+    """A readable name for the method a config trains (train/evaluate folders and MLflow run names)."""
+    parts = []
+    if not cfg.variant.use_pretrained_encoder:
+        parts.append("lfs")
+    if not cfg.variant.use_diffusion:
+        parts.append("no-diffusion")
+    if cfg.variant.actions_from_diffusion:
+        parts.append("actions-from-diffusion")
+    if cfg.variant.use_pretrained_encoder and cfg.features.extractor != "efficientnet":
+        parts.append(cfg.features.extractor)
+    if cfg.variant.use_pretrained_encoder and cfg.pretrain.tasks:
+        parts.append("task-agnostic")
+    return "-".join(parts) or "dnact"
+
+
 def stage_dir(workdir: str | Path, cfg: DNActConfig, stage: str, name: str | None = None) -> Path:
     """``<workdir>/<stage>/<name>-<key>`` (name defaults to the preset)."""
     return Path(workdir) / stage / f"{name or cfg.preset}-{stage_key(cfg, stage)}"

@@ -37,22 +37,6 @@ def pipeline_config(preset: str = "tiny", tasks: list[str] | None = None, featur
     return make_config(preset, **o)
 
 
-def method_name(cfg) -> str:
-    """A readable name for the method a config trains (folders and MLflow run names)."""
-    parts = []
-    if not cfg.variant.use_pretrained_encoder:
-        parts.append("lfs")
-    if not cfg.variant.use_diffusion:
-        parts.append("no-diffusion")
-    if cfg.variant.actions_from_diffusion:
-        parts.append("actions-from-diffusion")
-    if cfg.variant.use_pretrained_encoder and cfg.features.extractor != "efficientnet":
-        parts.append(cfg.features.extractor)
-    if cfg.variant.use_pretrained_encoder and cfg.pretrain.tasks:
-        parts.append("task-agnostic")
-    return "-".join(parts) or "dnact"
-
-
 @flow(name="dnact_pipeline", task_runner=task_runner_for())
 def dnact_pipeline(preset: str = "tiny", tasks: list[str] | None = None, workdir: str | None = None,
                    tracking_uri: str | None = None, features: str | None = None, lfs: bool = False,
@@ -64,6 +48,7 @@ def dnact_pipeline(preset: str = "tiny", tasks: list[str] | None = None, workdir
     ``config_json`` (a full config) takes precedence over ``preset`` and the option flags.
     """
     from dnact_rl.config import DNActConfig
+    from dnact_rl.pipeline import method_name
 
     cfg = DNActConfig.from_json(config_json) if config_json else pipeline_config(
         preset, tasks, features, lfs, no_diffusion, actions_from_diffusion, pretrain_tasks, overrides)
