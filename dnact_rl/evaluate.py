@@ -35,6 +35,7 @@ import dataclasses
 import json
 import logging
 import math
+import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -724,6 +725,14 @@ def _outcome(traj: TensorDictBase, spec: EpisodeSpec, wall_s: float) -> EpisodeO
                           truncated=bool(_flag(traj, ("next", keys.TRUNCATED))[-1]) and not success, wall_s=wall_s)
 
 
+#: Rollouts in one process run one at a time: each episode reseeds the process-wide torch RNG
+#: (``SeededPolicy``) and steps SAPIEN, so episodes of two threads interleaving would no longer be a
+#: function of their seeds (measured: the same checkpoint scored 1/10 vs 2/10 on a task with the
+#: pipeline's thread-pool fan-out vs sequentially). Processes (Prefect's process runner, Dask, Ray)
+#: still evaluate in parallel.
+_ROLLOUT_LOCK = threading.Lock()
+
+
 def evaluate_policy(actor: TensorDictModuleBase, cfg: DNActConfig, tasks: Sequence[str] | None = None,
                     split: str = "test", logger: Any = None, *, seeds: Sequence[int] | None = None,
                     episodes: int | None = None, env_factory: EnvFactory | None = None,
@@ -766,7 +775,10 @@ def evaluate_policy(actor: TensorDictModuleBase, cfg: DNActConfig, tasks: Sequen
         bar = tqdm(total=len(schedule), desc=f"evaluate ({split})", unit="episode")
     first = schedule[0].seed
     t0 = time.perf_counter()
+    locked = False
     try:
+        locked = _ROLLOUT_LOCK.acquire()
+        t0 = time.perf_counter()  # the wall time of this evaluation's own rollouts, not of the wait
         for task in tasks:
             specs = [s for s in schedule if s.task == task]
             env = env_factory(task)
@@ -787,6 +799,8 @@ def evaluate_policy(actor: TensorDictModuleBase, cfg: DNActConfig, tasks: Sequen
                         title=f"{task} v{outcome.variation} env seed {outcome.env_seed}: {verdict}"))
                     frames_written.append(save_gif(frames, Path(frames_dir) / f"{task}.gif"))
     finally:
+        if locked:
+            _ROLLOUT_LOCK.release()
         if bar is not None:
             bar.close()
         if was_training and hasattr(actor, "train"):

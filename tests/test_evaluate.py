@@ -217,6 +217,20 @@ def test_evaluation_is_deterministic_for_a_fixed_seed():
     assert [e.planner_failures for e in c.episodes] != [e.planner_failures for e in a.episodes]
 
 
+def test_evaluations_in_concurrent_threads_match_sequential_ones():
+    """The pipeline fans evaluation units out over a thread pool: the outcomes must not depend on it."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    bounds = make_config("smoke").env.bounds
+    strip = lambda r: [(e.task, e.env_seed, e.success, e.keyframes, e.planner_failures) for e in r.episodes]  # noqa: E731
+    seed_sets = [(0, 1), (2, 3)]
+    alone = [strip(_evaluate(RandomKeyframePolicy(bounds), cfg=_cfg(**{"eval.seeds": s}))) for s in seed_sets]
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        futures = [pool.submit(_evaluate, RandomKeyframePolicy(bounds), cfg=_cfg(**{"eval.seeds": s})) for s in seed_sets]
+        together = [strip(f.result()) for f in futures]
+    assert together == alone
+
+
 def test_env_receives_the_scheduled_seed_and_variation():
     factory = RecordingFactory()
     res = _evaluate(OraclePolicy(), env_factory=factory, split="validation")
