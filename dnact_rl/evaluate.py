@@ -774,33 +774,29 @@ def evaluate_policy(actor: TensorDictModuleBase, cfg: DNActConfig, tasks: Sequen
 
         bar = tqdm(total=len(schedule), desc=f"evaluate ({split})", unit="episode")
     first = schedule[0].seed
-    t0 = time.perf_counter()
-    locked = False
     try:
-        locked = _ROLLOUT_LOCK.acquire()
-        t0 = time.perf_counter()  # the wall time of this evaluation's own rollouts, not of the wait
-        for task in tasks:
-            specs = [s for s in schedule if s.task == task]
-            env = env_factory(task)
-            keep = (lambda sp: sp.seed == first and sp.episode == 0) if frames_dir is not None else None
-            for outcome, frames in run_episodes(actor, env, specs, keyframe_budget(cfg, task), keep):
-                outcomes.append(outcome)
-                if bar is not None:
-                    bar.update(1)
-                log.debug("%s seed %d episode %d (v%d, env seed %d): success=%s keyframes=%d planner_failures=%d",
-                          task, outcome.seed, outcome.episode, outcome.variation, outcome.env_seed, outcome.success,
-                          outcome.keyframes, outcome.planner_failures)
-                if frames:
-                    from dnact_rl.plots import save_frame_strip, save_gif
+        with _ROLLOUT_LOCK:
+            t0 = time.perf_counter()  # the wall time of this evaluation's own rollouts, not of the wait
+            for task in tasks:
+                specs = [s for s in schedule if s.task == task]
+                env = env_factory(task)
+                keep = (lambda sp: sp.seed == first and sp.episode == 0) if frames_dir is not None else None
+                for outcome, frames in run_episodes(actor, env, specs, keyframe_budget(cfg, task), keep):
+                    outcomes.append(outcome)
+                    if bar is not None:
+                        bar.update(1)
+                    log.debug("%s seed %d episode %d (v%d, env seed %d): success=%s keyframes=%d planner_failures=%d",
+                              task, outcome.seed, outcome.episode, outcome.variation, outcome.env_seed, outcome.success,
+                              outcome.keyframes, outcome.planner_failures)
+                    if frames:
+                        from dnact_rl.plots import save_frame_strip, save_gif
 
-                    verdict = "success" if outcome.success else "failure"
-                    frames_written.append(save_frame_strip(
-                        frames, Path(frames_dir) / f"{task}.png",
-                        title=f"{task} v{outcome.variation} env seed {outcome.env_seed}: {verdict}"))
-                    frames_written.append(save_gif(frames, Path(frames_dir) / f"{task}.gif"))
+                        verdict = "success" if outcome.success else "failure"
+                        frames_written.append(save_frame_strip(
+                            frames, Path(frames_dir) / f"{task}.png",
+                            title=f"{task} v{outcome.variation} env seed {outcome.env_seed}: {verdict}"))
+                        frames_written.append(save_gif(frames, Path(frames_dir) / f"{task}.gif"))
     finally:
-        if locked:
-            _ROLLOUT_LOCK.release()
         if bar is not None:
             bar.close()
         if was_training and hasattr(actor, "train"):

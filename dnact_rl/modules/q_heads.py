@@ -118,8 +118,7 @@ class PolicyMLP(nn.Module):
         super().__init__()
         if translation not in ("mlp", "point_vote"):
             raise ValueError(f"translation must be 'mlp' or 'point_vote', got {translation!r}")
-        self.in_dim, self.mode = in_dim, translation
-        self.point_dim, self.semantic_dim = point_dim, semantic_dim
+        self.in_dim, self.mode, self.semantic_dim = in_dim, translation, semantic_dim
         if translation == "mlp":
             self.translation = TranslationHead(in_dim, hidden_dim, bounds)
         else:
