@@ -21,6 +21,7 @@ REGISTRARS = (
     "dnact_rl.pretrain_cli",
     "dnact_rl.train_cli",
     "dnact_rl.evaluate_cli",
+    "dnact_rl.diagnose_cli",
     "flows.cli",
 )
 

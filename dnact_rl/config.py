@@ -112,6 +112,10 @@ class EnvConfig(_Section):
         _check(self.sim_backend in ("cpu", "gpu"), "env.sim_backend", "must be 'cpu' or 'gpu'", self.sim_backend)
 
 
+#: Held-out demo seeds stay below this: evaluation env seeds start at ``eval.seed_base >= 10_000``.
+HOLDOUT_SEED_LIMIT = 10_000
+
+
 @dataclass
 class DemoConfig(_Section):
     """Expert demonstrations and keyframe extraction."""
@@ -128,11 +132,24 @@ class DemoConfig(_Section):
     # (exact where contact holds the hand back, e.g. a door handle); "measured" = the TCP pose at
     # the keyframe frame (PerAct / the paper on RLBench; used for imports, which have no commands)
     target_pose: str = "commanded"
+    # held-out demos (``<collect stage>/holdout``, never read by training) for the offline diagnostic
+    # ``dnact diagnose``: seeds holdout_seed_offset + i, above every training attempt's seed and below
+    # the evaluation seeds (eval.seed_base >= 10_000); 0 = collect none
+    holdout_per_task: int = 10
+    holdout_seed_offset: int = 5_000
 
     def __post_init__(self) -> None:
         _positive(self, "demos_per_task", "velocity_threshold", "action_seq_len", "max_attempts_factor")
         _check(self.target_pose in ("commanded", "measured"), "demos.target_pose", "must be 'commanded' or 'measured'", self.target_pose)
-        _non_negative(self, "seed_offset", "stopped_buffer")
+        _non_negative(self, "seed_offset", "stopped_buffer", "holdout_per_task")
+        attempts = 1 + self.max_attempts_factor  # a task makes at most demos × (1 + factor) attempts, one seed each
+        _check(self.holdout_seed_offset >= self.seed_offset + self.demos_per_task * attempts, "demos.holdout_seed_offset",
+               f"must be >= demos.seed_offset + demos_per_task × (1 + max_attempts_factor) = "
+               f"{self.seed_offset + self.demos_per_task * attempts} so held-out seeds never overlap training seeds",
+               self.holdout_seed_offset)
+        _check(self.holdout_seed_offset + self.holdout_per_task * attempts <= HOLDOUT_SEED_LIMIT, "demos.holdout_seed_offset",
+               f"+ holdout_per_task × (1 + max_attempts_factor) must be <= {HOLDOUT_SEED_LIMIT} (evaluation seeds start there)",
+               self.holdout_seed_offset)
 
 
 @dataclass

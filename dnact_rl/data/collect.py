@@ -18,7 +18,10 @@ variation ``i % num_variations`` (so demos are spread evenly over the variations
    and at every keyframe but the last, each with the next keyframe as target;
 4. **render only the kept frames**: restore each sample frame's recorded sim state with
    ``set_state`` and ``observe(render=True)`` (RGB, depth, intrinsics, extrinsics);
-5. write the episode atomically to the :class:`storage.demo_store.DemoStore`.
+5. **candidate targets** for the offline diagnostic (``dnact diagnose``): in each sample frame's
+   restored state, the translation of the keyframe the task's expert would command for *every*
+   variation (:func:`expert_candidates`; stored as ``extra.candidate_trans``);
+6. write the episode atomically to the :class:`storage.demo_store.DemoStore`.
 
 A target action is ``(pose (wxyz, w ≥ 0), commanded gripper state at the keyframe,
 ignore_collisions of the executed keyframe action that brought the arm there)``; the pose is
@@ -47,10 +50,13 @@ from dnact_rl.data.keyframes import arrival_frames, extract_keyframes
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CollectReport", "ExpertRun", "TaskCollectStats", "build_episode", "collect_demos", "episode_png", "keyframe_targets", "run_expert_episode"]
+__all__ = ["CANDIDATES_EXTRA", "CollectReport", "ExpertRun", "TaskCollectStats", "build_episode", "collect_demos", "episode_png",
+           "expert_candidates", "keyframe_targets", "run_expert_episode"]
 
 ARM_JOINTS = 7
 _STEP_FIELDS = ("qpos", "qvel", "gripper_open", "tcp_pose", "action", "state")
+#: ``extra.<name>`` of an episode holding :func:`expert_candidates` ``(K, V, 3)`` float32.
+CANDIDATES_EXTRA = "candidate_trans"
 
 
 @dataclass
@@ -214,6 +220,49 @@ def build_episode(sim: Any, run: ExpertRun, cfg: Any, meta: dict[str, Any]) -> t
     return keyframes, render_s
 
 
+# ----------------------------------------------------------------------------- candidate targets
+def expert_candidates(sim: Any, states: np.ndarray, num_variations: int) -> np.ndarray:
+    """Where the expert would go next for every variation of the task, in the same scene.
+
+    For sample ``j`` (``states[j]``, the flat sim state of its observation frame) and variation
+    ``v``: restore the state, let the task's scripted expert act as if the instruction named
+    variation ``v`` (the scene's geometry does not depend on the variation; only which object
+    the expert targets does) and take the translation of its ``j``-th keyframe action — each
+    action of ``expert_keyframes()`` is computed from the current state, so keyframes before
+    ``j`` need not be executed. The env's own variation is restored afterwards.
+
+    Args:
+        sim: a :class:`envs.simulator.KeyframeSimulator` reset to the episode's ``(seed, variation)``.
+        states: ``(K, D)`` flat sim states of the K keyframe samples' observation frames.
+        num_variations: V, the task's number of variations.
+
+    Returns:
+        ``(K, V, 3)`` float32 translations; NaN where the expert has no ``j``-th keyframe or raises.
+    """
+    env = sim.unwrapped
+    states = np.asarray(states)
+    if states.ndim != 2:
+        raise ValueError(f"expected states of shape (K, D), got {states.shape}")
+    own = env.variation
+    out = np.full((states.shape[0], int(num_variations), 3), np.nan, np.float32)
+    try:
+        for j, state in enumerate(states):
+            for v in range(int(num_variations)):
+                sim.set_state(state)
+                env._variation = v  # noqa: SLF001 - the instruction's variation, nothing else changes (see docstring)
+                try:
+                    expert = env.expert_keyframes()
+                    for _ in range(j + 1):
+                        a = np.asarray(next(expert), dtype=np.float32).reshape(-1)
+                except Exception as e:  # noqa: BLE001 - an expert that cannot act here has no candidate
+                    log.debug("%s: no candidate for sample %d, variation %d: %s", type(env).__name__, j, v, e)
+                    continue
+                out[j, v] = a[:3]
+    finally:
+        env._variation = own  # noqa: SLF001
+    return out
+
+
 # ----------------------------------------------------------------------------- collection
 def collect_demos(cfg: Any, out_dir: str | Path, tasks: Sequence[str] | None = None, progress: bool = True,
                   retry_failed: bool = False) -> CollectReport:
@@ -291,7 +340,9 @@ def collect_demos(cfg: Any, out_dir: str | Path, tasks: Sequence[str] | None = N
                     }
                     keyframes, render_s = build_episode(sim, run, cfg, meta)
                     stats.render_seconds += render_s
-                    store.write_episode(eid, meta, run.steps, keyframes, extra={"expert_actions": run.expert_actions})
+                    candidates = expert_candidates(sim, run.steps["state"][keyframes["frame"]], spec.num_variations)
+                    store.write_episode(eid, meta, run.steps, keyframes,
+                                        extra={"expert_actions": run.expert_actions, CANDIDATES_EXTRA: candidates})
                     stats.collected += 1
                     stats.keyframe_samples += int(keyframes[keys.ACTION].shape[0])
                     if bar is not None:
