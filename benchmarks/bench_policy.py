@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     with torch.no_grad():
         net_out = make_network(cfg, model)(cached[:1])
     fused = net_out[K.FUSED_FEATURE]
-    head_inputs = [net_out[k] for k in head_in_keys(cfg)]
+    head_inputs = {arg: net_out[k] for k, arg in head_in_keys(cfg).items()}
     decoder = ActionDecoder(cfg.policy.rotation_bins)
     sampler = DiffusionActionSampler(model.noise_predictor, cfg)
 

@@ -31,7 +31,7 @@ from dnact_rl.config import DNActConfig
 from dnact_rl.modules.fusion import FusionDecoder
 from dnact_rl.modules.noise_predictor import ConditionalUnet1D
 from dnact_rl.modules.pointnext import PointNeXt, num_parameters
-from dnact_rl.modules.q_heads import PolicyMLP
+from dnact_rl.modules.q_heads import InstructionWhitening, PolicyMLP
 
 #: P, size of ``keys.PROPRIO``.
 PROPRIO_DIM = 18
@@ -150,7 +150,8 @@ class DNActModel(nn.Module):
 
     Attributes: ``point_encoder`` (PointNeXt, v_p), ``fusion`` (fusion decoder, v_f),
     ``heads`` (policy MLP, Q outputs), ``noise_predictor`` (ε_θ; ``None`` without the
-    diffusion objective).
+    diffusion objective), ``instruction_whitening`` (``None`` unless
+    ``policy.instruction_whitening``; fitted on the training instructions by ``train_policy``).
     """
 
     def __init__(self, cfg: DNActConfig, language_dim: int | None = None, semantic_dim: int | None = None) -> None:
@@ -161,9 +162,12 @@ class DNActModel(nn.Module):
         self.semantic_dim = semantic_dim
         self.point_encoder = PointEncoder(PointNeXt(cfg.pointnext, in_dim=6), cfg.env.bounds)
         self.fusion = FusionDecoder(cfg.fusion, semantic_dim, cfg.pointnext.width, self.language_dim, PROPRIO_DIM)
+        self.instruction_whitening = InstructionWhitening(self.language_dim) if cfg.policy.instruction_whitening else None
         self.heads = PolicyMLP(cfg.fusion.fused_dim, cfg.policy.hidden_dim, cfg.policy.rotation_bins, cfg.env.bounds,
                                translation=cfg.policy.translation, point_dim=cfg.pointnext.width,
-                               semantic_dim=semantic_dim, vote_offset=cfg.policy.vote_offset)
+                               semantic_dim=semantic_dim, vote_offset=cfg.policy.vote_offset,
+                               language_dim=self.language_dim if cfg.policy.language_film else 0,
+                               pooled_heads=cfg.policy.pooled_heads)
         self.noise_predictor = ConditionalUnet1D(ACTION_DIM, cfg.fusion.fused_dim, cfg.diffusion) if cfg.variant.use_diffusion else None
         horizon = cfg.demos.action_seq_len
         if self.noise_predictor is not None and horizon % self.noise_predictor.horizon_multiple:
@@ -257,21 +261,35 @@ def make_network(cfg: DNActConfig, model: DNActModel, encoder: nn.Module | None 
     parts: list[TensorDictModule] = []
     if encoder is not None and cfg.variant.use_pretrained_encoder:
         parts.append(semantic_module(cfg, encoder))
+    if model.instruction_whitening is not None:
+        parts.append(TensorDictModule(model.instruction_whitening, in_keys=[K.LANG_EMB], out_keys=[K.INSTRUCTION_CODE]))
     parts.append(TensorDictModule(model.point_encoder, in_keys=[K.POINTS, K.POINT_RGB], out_keys=[K.POINT_FEATURES]))
-    fusion_in = [K.POINTS, K.POINT_FEATURES, K.LANG_EMB, K.PROPRIO]
+    fusion_in = [K.POINTS, K.POINT_FEATURES, instruction_key(cfg), K.PROPRIO]
     if cfg.variant.use_pretrained_encoder:
         fusion_in.append(K.SEMANTIC_FEATURES)
     parts.append(TensorDictModule(model.fusion, in_keys=fusion_in, out_keys=[K.FUSED_FEATURE]))
-    parts.append(TensorDictModule(model.heads, in_keys=head_in_keys(cfg), out_keys=[K.Q_TRANS, K.Q_ROT, K.Q_OPEN, K.Q_COLLISION]))
+    parts.append(TensorDictModule(model.heads, in_keys=head_in_keys(cfg), out_to_in_map=False,  # {td key: forward argument}
+                                  out_keys=[K.Q_TRANS, K.Q_ROT, K.Q_OPEN, K.Q_COLLISION]))
     return TensorDictSequential(*parts)
 
 
-def head_in_keys(cfg: DNActConfig) -> list[str]:
-    """Keys the policy MLP reads: v_f, plus the points and their features for ``policy.translation="point_vote"``."""
+def instruction_key(cfg: DNActConfig) -> str:
+    """The key the network reads the instruction from: the whitened code or the raw embedding."""
+    return K.INSTRUCTION_CODE if cfg.policy.instruction_whitening else K.LANG_EMB
+
+
+def head_in_keys(cfg: DNActConfig) -> dict[str, str]:
+    """Keys the policy MLP reads, mapped to its ``forward`` arguments: v_f, plus for
+    ``policy.translation="point_vote"`` the points and their features (and the instruction for FiLM)."""
+    keys = {K.FUSED_FEATURE: "fused"}
     if cfg.policy.translation == "mlp":
-        return [K.FUSED_FEATURE]
-    keys = [K.FUSED_FEATURE, K.POINTS, K.POINT_RGB, K.POINT_FEATURES]
-    return keys + [K.SEMANTIC_FEATURES] if cfg.variant.use_pretrained_encoder else keys
+        return keys
+    keys |= {K.POINTS: "xyz", K.POINT_RGB: "point_rgb", K.POINT_FEATURES: "point_features"}
+    if cfg.variant.use_pretrained_encoder:
+        keys[K.SEMANTIC_FEATURES] = "semantic_features"
+    if cfg.policy.language_film:
+        keys[instruction_key(cfg)] = "lang"
+    return keys
 
 
 def semantic_module(cfg: DNActConfig, encoder: nn.Module) -> TensorDictModule:

@@ -226,11 +226,25 @@ class RenderConfig(_Section):
     far: float = 2.0
     feature_weight: float = 0.01  # lambda_feat
     extra_views: int = 0  # extra rendered supervision views per keyframe (GNFactor used 21)
+    # start-up of the density, not given by the paper: the density head's initial bias b, so each voxel
+    # length of empty space starts with optical depth softplus(b) (-3: 0.049, ~50-80 % opacity across the
+    # box, "fog"; -6: 0.0025, transparent)
+    density_bias_init: float = -3.0
+    # departure from the paper (off at the paper preset): standardise the 2D feature targets per channel
+    # with the training features' mean / std (saved with the encoder) before the lambda_feat-weighted
+    # loss; the paper's lambda_feat = 0.01 was set for Stable Diffusion features, not another extractor's scale
+    normalize_features: bool = False
+    # departure from the paper (0 at the paper preset): weight of an L1 term on the rendered depth
+    # against the observed depth of each ray (metres), as DS-NeRF / GNFactor-style depth supervision
+    depth_weight: float = 0.0
 
     def __post_init__(self) -> None:
         _positive(self, "hidden_dim", "num_layers", "ray_batch", "num_samples", "near", "far")
-        _non_negative(self, "pos_freqs", "dir_freqs", "num_importance", "feature_weight", "extra_views")
+        _non_negative(self, "pos_freqs", "dir_freqs", "num_importance", "feature_weight", "extra_views", "depth_weight")
         _check(self.far > self.near, "render.far", f"must be > render.near={self.near}", self.far)
+        _check(isinstance(self.density_bias_init, (int, float)) and not isinstance(self.density_bias_init, bool)
+               and -20.0 <= self.density_bias_init <= 20.0, "render.density_bias_init", "must be a number in [-20, 20]", self.density_bias_init)
+        _check(isinstance(self.normalize_features, bool), "render.normalize_features", "must be a bool", self.normalize_features)
 
 
 @dataclass
@@ -248,9 +262,11 @@ class PretrainConfig(_Section):
     seed: int = 0
     eval_keyframes: int = 8  # held-out keyframes measured at every evaluation (PSNR before/after)
     eval_rays: int = 1024  # fixed rays per evaluated keyframe
+    feature_stats_keyframes: int = 64  # training keyframes (evenly spaced) whose features give render.normalize_features' statistics
 
     def __post_init__(self) -> None:
-        _positive(self, "iterations", "lr", "log_every", "eval_every", "checkpoint_every", "eval_keyframes", "eval_rays")
+        _positive(self, "iterations", "lr", "log_every", "eval_every", "checkpoint_every", "eval_keyframes", "eval_rays",
+                  "feature_stats_keyframes")
         _check(0 <= self.holdout_fraction < 1, "pretrain.holdout_fraction", "must be in [0, 1)", self.holdout_fraction)
 
 
@@ -325,10 +341,20 @@ class PolicyConfig(_Section):
     # from per-point features joined with v_f (see dnact_rl.modules.q_heads)
     translation: str = "mlp"
     vote_offset: float = 0.25  # metres, largest offset a point may vote for (pre-grasp poses sit ~10 cm above objects)
+    # language that selects (departures from the paper, off at the paper preset; dnact_rl.modules.q_heads):
+    instruction_whitening: bool = False  # LANG_EMB whitened over the distinct training instructions, for every consumer
+    language_film: bool = False  # the instruction FiLM-modulates every point's feature in the point vote
+    pooled_heads: bool = False  # rotation / open / collision also read the vote-pooled point feature
 
     def __post_init__(self) -> None:
         _positive(self, "hidden_dim", "rotation_bins", "vote_offset")
         _check(self.translation in ("mlp", "point_vote"), "policy.translation", "must be 'mlp' or 'point_vote'", self.translation)
+        for f in ("instruction_whitening", "language_film", "pooled_heads"):
+            _check(isinstance(getattr(self, f), bool), f"policy.{f}", "must be a bool", getattr(self, f))
+        for f in ("language_film", "pooled_heads"):
+            _check(not getattr(self, f) or self.translation == "point_vote", f"policy.{f}",
+                   f"needs policy.translation='point_vote' (it acts on the point vote; with 'mlp' set policy.{f}=false)",
+                   getattr(self, f))
         _check(360 % self.rotation_bins == 0, "policy.rotation_bins", "must divide 360", self.rotation_bins)
 
 
@@ -383,6 +409,10 @@ class TrainConfig(_Section):
     # with augmentation: True = recompute v_s through the frozen encoder on the moved scene every step
     # (exact, as the baselines do); False = keep the cached v_s attached to the moved points (no encoder per step)
     augment_recompute: bool = True
+    # departure (the tiny preset's augmentation): this many SE(3)-augmented copies of every keyframe sample are
+    # made once, before the v_s cache, and their v_s is computed through the frozen encoder on the moved scene —
+    # augmentation consistent with the cached v_s at no per-step encoder cost. 0 = off (paper).
+    augment_copies: int = 0
     # Each keyframe stores point_pool × pointnext.num_points sampled points (with their cached v_s);
     # every step draws a fresh pointnext.num_points of them, so the policy never sees one fixed sample.
     point_pool: int = 1
@@ -396,6 +426,8 @@ class TrainConfig(_Section):
         for f in ("augment", "augment_recompute"):
             _check(isinstance(getattr(self, f), bool), f"train.{f}", "must be a bool", getattr(self, f))
         _check(isinstance(self.point_pool, int) and self.point_pool >= 1, "train.point_pool", "must be an int >= 1", self.point_pool)
+        _check(isinstance(self.augment_copies, int) and not isinstance(self.augment_copies, bool) and self.augment_copies >= 0,
+               "train.augment_copies", "must be an int >= 0", self.augment_copies)
         _check(self.buffer_storage in ("memmap", "memory"), "train.buffer_storage", "must be 'memmap' or 'memory'", self.buffer_storage)
 
 
@@ -533,7 +565,8 @@ def tiny_config() -> DNActConfig:
         fusion=FusionConfig(language_dim=32, proprio_dim=16, fused_dim=128, sa_points=(64, 16), sa_widths=(64, 128), sa_radius=(0.15, 0.3), num_neighbors=8),
         diffusion=DiffusionConfig(down_dims=(32, 64), kernel_size=3, step_embed_dim=32, cond_embed_dim=64, num_inference_steps=100),
         # point-vote translation: a global xyz regressor fits these few demos to only ~2.4 cm in 3000 CPU steps
-        policy=PolicyConfig(hidden_dim=128, translation="point_vote"),
+        # language that selects: whitened instruction codes FiLM the vote; rotation reads the voted points
+        policy=PolicyConfig(hidden_dim=128, translation="point_vote", instruction_whitening=True, language_film=True, pooled_heads=True),
         train=TrainConfig(batch_size=16, lr=1e-3, lr_schedule="cosine", iterations=3000, checkpoint_every=1000, log_every=25, augment=False,
                           point_pool=4, buffer_storage="memory"),
         # one trained policy evaluated on 2 seeds (the paper preset trains one policy per seed)

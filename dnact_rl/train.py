@@ -239,6 +239,29 @@ def augment_batch(batch: TensorDictBase, cfg: DNActConfig, max_tries: int = 10,
     return td
 
 
+def augmented_copies(dataset: TensorDictBase, cfg: DNActConfig) -> TensorDictBase:
+    """``dataset`` followed by ``train.augment_copies`` SE(3)-augmented copies of every row (:func:`augment_batch`).
+
+    The copies move the full point cloud (``POINT_MAP``) with the points and targets, so the v_s
+    computed afterwards from the moved scene matches the moved points — augmentation
+    consistent with the cached v_s. Drawn from a private RNG stream seeded by ``train.seed``
+    (the global RNG is left as it was), so the same config gives the same copies.
+    """
+    copies = int(cfg.train.augment_copies)
+    if copies == 0:
+        return dataset
+    if K.POINT_MAP not in dataset.keys():
+        raise KeyError("train.augment_copies > 0 needs the full point clouds (POINT_MAP) in the dataset "
+                       "(build it with include_images=True)")
+    if K.SEMANTIC_FEATURES in dataset.keys():
+        raise ValueError("train.augment_copies > 0: augment the dataset before its v_s cache is computed, not after")
+    base = dataset.to_tensordict() if hasattr(dataset, "to_tensordict") else dataset
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(cfg.train.seed) + 104_729)
+        moved = [augment_batch(base, cfg) for _ in range(copies)]
+    return torch.cat([base, *moved])
+
+
 # ----------------------------------------------------------------------------- distributed
 @dataclass
 class DistInfo:
@@ -385,6 +408,10 @@ def train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path,
     _check_dataset(dataset, cfg, need_obs=recompute)
     if use_vs and encoder is not None:
         check_encoder(encoder, cfg)
+    if cfg.train.augment_copies and K.SEMANTIC_FEATURES not in dataset.keys():
+        n_rows = dataset.shape[0]
+        dataset = augmented_copies(dataset, cfg)
+        log.info("%d keyframe samples + %d augmented copies each", n_rows, cfg.train.augment_copies)
     if use_vs and not recompute and K.SEMANTIC_FEATURES not in dataset.keys():
         encoder.to(device)
         t0 = time.perf_counter()
@@ -397,6 +424,8 @@ def train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path,
     model = DNActModel(cfg, language_dim=dataset[K.LANG_EMB].shape[-1],
                        semantic_dim=getattr(encoder, "out_channels", None) if encoder is not None else
                        (dataset[K.SEMANTIC_FEATURES].shape[-1] if use_vs else None))
+    if model.instruction_whitening is not None:  # statistics of this dataset's instructions (a resume restores the saved ones)
+        model.instruction_whitening.fit(dataset[K.LANG_EMB])
     semantic = None
     if use_vs and encoder is not None:
         semantic = encoder if isinstance(encoder, SemanticFeatures) else SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution)

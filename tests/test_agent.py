@@ -36,9 +36,16 @@ def _check_action(a: torch.Tensor) -> None:
     assert set(a[..., 7:].flatten().tolist()) <= {0.0, 1.0}
 
 
-@pytest.mark.parametrize("translation", ["mlp", "point_vote"])
-def test_actor_reads_the_env_observation_keys_and_writes_action_and_q_outputs(translation):
-    cfg = make_config("smoke", **{"policy.translation": translation})
+HEADS = {
+    "mlp": {"policy.translation": "mlp", "policy.language_film": False, "policy.pooled_heads": False},
+    "point_vote": {"policy.translation": "point_vote", "policy.language_film": False, "policy.pooled_heads": False},
+    "point_vote+language": {"policy.translation": "point_vote", "policy.language_film": True, "policy.pooled_heads": True},
+}
+
+
+@pytest.mark.parametrize("head", sorted(HEADS))
+def test_actor_reads_the_env_observation_keys_and_writes_action_and_q_outputs(head):
+    cfg = make_config("smoke", **HEADS[head])
     actor = make_actor(cfg, encoder=VoxelUNet3D(cfg.encoder))
     assert isinstance(actor, TensorDictSequential)
     assert set(actor.in_keys) == OBS_KEYS

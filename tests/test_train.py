@@ -376,3 +376,62 @@ def test_cosine_learning_rate_decays_from_lr_to_its_floor_and_constant_stays():
     assert {learning_rate(const, s) for s in (1, 7, 10_000)} == {1e-3}
     with pytest.raises(ValueError, match="train.lr_schedule"):
         smoke_cfg(**{"train.lr_schedule": "step"})
+
+
+def test_augmented_copies_move_every_row_rigidly_and_deterministically():
+    from dnact_rl.train import augmented_copies
+
+    cfg = smoke_cfg(**{"train.augment_copies": 2})
+    data = synthetic_dataset(cfg, num_tasks=1, episodes_per_task=2, keyframes=2)
+    state = torch.get_rng_state()
+    out = augmented_copies(data, cfg)
+    assert torch.equal(torch.get_rng_state(), state)  # a private stream: the training RNG is untouched
+    n = data.shape[0]
+    assert out.shape[0] == 3 * n
+    assert torch.equal(out[:n][K.POINTS], data[K.POINTS])
+    for c in (1, 2):
+        copy = out[c * n:(c + 1) * n]
+        assert not torch.allclose(copy[K.POINT_MAP], data[K.POINT_MAP])
+        # the full cloud moved with the target: the v_s computed from it belongs to the moved scene
+        d0 = (data[K.POINT_MAP] - data[K.TARGET_TRANS][:, None, None, None]).norm(dim=-1)
+        d1 = (copy[K.POINT_MAP] - copy[K.TARGET_TRANS][:, None, None, None]).norm(dim=-1)
+        assert torch.allclose(d0, d1, atol=1e-4)
+    assert not torch.allclose(out[n:2 * n][K.POINTS], out[2 * n:][K.POINTS])  # two different moves
+    assert torch.equal(augmented_copies(data, cfg)[K.POINTS], out[K.POINTS])  # same config → same copies
+    assert augmented_copies(data, smoke_cfg()) is data  # 0 copies: unchanged
+
+
+def test_augmented_copies_need_the_point_clouds_and_come_before_the_cache():
+    from dnact_rl.train import augmented_copies
+
+    cfg = smoke_cfg(**{"train.augment_copies": 1})
+    data = synthetic_dataset(cfg, num_tasks=1, episodes_per_task=1, keyframes=2)
+    with pytest.raises(KeyError, match="POINT_MAP"):
+        augmented_copies(data.exclude(K.POINT_MAP), cfg)
+    data[K.SEMANTIC_FEATURES] = torch.zeros(*data[K.POINTS].shape[:-1], 4)
+    with pytest.raises(ValueError, match="before its v_s cache"):
+        augmented_copies(data, cfg)
+    with pytest.raises(Exception, match="train.augment_copies must be an int >= 0"):
+        smoke_cfg(**{"train.augment_copies": -1})
+
+
+def test_training_runs_with_augmented_copies_and_their_v_s_cache(tmp_path):
+    cfg = smoke_cfg(**{"train.iterations": 2, "train.augment_copies": 2})
+    data = synthetic_dataset(cfg, num_tasks=1, episodes_per_task=1, keyframes=2)
+    res = train_policy(cfg, data, tmp_path, encoder=VoxelUNet3D(cfg.encoder), progress=False)
+    assert res.metrics["loss"] > 0
+
+
+def test_training_fits_the_instruction_whitening_and_the_checkpoint_keeps_it(tmp_path):
+    from dnact_rl.train import load_model
+
+    cfg = smoke_cfg(**{"train.iterations": 2})
+    assert cfg.policy.instruction_whitening
+    data = synthetic_dataset(cfg, num_tasks=3, episodes_per_task=1, keyframes=2)
+    res = train_policy(cfg, data, tmp_path, encoder=VoxelUNet3D(cfg.encoder), progress=False)
+    model, _, _ = load_model(res.checkpoint)
+    white = model.instruction_whitening
+    assert bool(white.fitted)
+    codes = white(torch.unique(data[K.LANG_EMB], dim=0))
+    d = torch.cdist(codes, codes)[~torch.eye(3, dtype=torch.bool)]
+    assert torch.allclose(d, d[0].expand_as(d), rtol=1e-3)  # three instructions, equally distinct

@@ -92,3 +92,76 @@ def test_point_vote_missing_or_wrong_inputs_are_named():
         head(torch.randn(2, 16), torch.rand(2, 10, 3), torch.rand(2, 9, 3), torch.randn(2, 10, 8), torch.randn(2, 10, 4))
     with pytest.raises(ValueError, match="translation must be"):
         PolicyMLP(16, 32, 72, BOUNDS, translation="voxel")
+
+
+# ----------------------------------------------------------------------------- language that selects
+def test_instruction_whitening_makes_near_parallel_instructions_equally_distinct():
+    """Three embeddings at cosine ≈ 0.96 map to codes at equal pairwise distance with unit mean squared norm."""
+    from dnact_rl.modules.q_heads import InstructionWhitening
+
+    torch.manual_seed(0)
+    base = torch.nn.functional.normalize(torch.randn(32), dim=0)
+    raw = torch.nn.functional.normalize(base + 0.2 * torch.nn.functional.normalize(torch.randn(3, 32), dim=-1), dim=-1)
+    assert (raw @ raw.T).min() > 0.9
+    white = InstructionWhitening(32).fit(torch.cat([raw, raw[:1]]))  # a repeated row counts once
+    codes = white(raw)
+    d = torch.cdist(codes, codes)
+    off = d[~torch.eye(3, dtype=torch.bool)]
+    assert torch.allclose(off, off[0].expand_as(off), rtol=1e-4)
+    assert torch.allclose(codes.pow(2).sum(-1).mean(), torch.tensor(1.0), rtol=1e-4)
+    assert bool(white.fitted) and white(raw[0]).shape == (32,)  # any leading shape
+
+
+def test_instruction_whitening_statistics_round_trip_through_the_state_dict():
+    from dnact_rl.modules.q_heads import InstructionWhitening
+
+    a = InstructionWhitening(8).fit(torch.randn(4, 8))
+    b = InstructionWhitening(8)
+    x = torch.randn(5, 8)
+    assert torch.allclose(b(x), x)  # unfitted: identity
+    b.load_state_dict(a.state_dict())
+    assert torch.allclose(a(x), b(x))
+
+
+def test_instruction_whitening_rejects_wrong_shapes():
+    from dnact_rl.modules.q_heads import InstructionWhitening
+
+    with pytest.raises(ValueError, match=r"expected instruction embeddings of shape \(n, 8\)"):
+        InstructionWhitening(8).fit(torch.randn(3, 7))
+    with pytest.raises(ValueError, match=r"expected lang_emb of shape \(\.\.\., 8\)"):
+        InstructionWhitening(8)(torch.randn(2, 9))
+
+
+def _film_head() -> PolicyMLP:
+    return PolicyMLP(16, 32, 72, BOUNDS, translation="point_vote", point_dim=8, vote_offset=0.05, language_dim=6, pooled_heads=True)
+
+
+def test_language_film_starts_neutral_and_then_lets_the_instruction_move_the_vote():
+    torch.manual_seed(2)
+    head = _film_head()
+    fused, xyz, rgb, feats = torch.randn(2, 16), torch.rand(2, 30, 3), torch.rand(2, 30, 3), torch.randn(2, 30, 8)
+    l1, l2 = torch.randn(2, 6), torch.randn(2, 6)
+    assert torch.allclose(head(fused, xyz, rgb, feats, lang=l1)[0], head(fused, xyz, rgb, feats, lang=l2)[0])  # zero-init FiLM
+    with torch.no_grad():
+        head.translation.film.weight.normal_()
+    assert not torch.allclose(head(fused, xyz, rgb, feats, lang=l1)[0], head(fused, xyz, rgb, feats, lang=l2)[0])
+    q = head(fused, xyz, rgb, feats, lang=l1)
+    q[0].sum().backward()
+    assert head.translation.film.weight.grad.abs().sum() > 0
+
+
+def test_pooled_heads_make_rotation_depend_on_the_voted_points():
+    torch.manual_seed(3)
+    head = _film_head()
+    fused, xyz, rgb = torch.randn(2, 16), torch.rand(2, 30, 3), torch.rand(2, 30, 3)
+    lang = torch.randn(2, 6)
+    a = head(fused, xyz, rgb, torch.randn(2, 30, 8), lang=lang)[1]
+    b = head(fused, xyz, rgb, torch.randn(2, 30, 8), lang=lang)[1]
+    assert not torch.allclose(a, b)  # same v_f, other point features → other rotation logits
+
+
+def test_language_film_needs_the_instruction_and_the_vote():
+    with pytest.raises(ValueError, match="language code of shape"):
+        _film_head()(torch.randn(2, 16), torch.rand(2, 10, 3), torch.rand(2, 10, 3), torch.randn(2, 10, 8))
+    with pytest.raises(ValueError, match="need translation='point_vote'"):
+        PolicyMLP(16, 32, 72, BOUNDS, language_dim=6)
