@@ -368,9 +368,11 @@ class LossConfig(_Section):
     open: float = 1.0
     collision: float = 1.0
     diffusion: float = 5.0
+    # departure (0 at the paper preset): width in bins of a circular Gaussian replacing the one-hot rotation target
+    rot_smoothing: float = 0.0
 
     def __post_init__(self) -> None:
-        _non_negative(self, "trans", "rot", "open", "collision", "diffusion")
+        _non_negative(self, "trans", "rot", "open", "collision", "diffusion", "rot_smoothing")
 
 
 @dataclass

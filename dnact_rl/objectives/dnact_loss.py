@@ -12,6 +12,10 @@ the three Euler axes of the batch-mean CE (PerAct); open / collision CE are batc
 the diffusion MSE is the mean over batch, horizon and action dims. Each ``loss_*`` is
 already multiplied by its weight (``cfg.loss``: 300 / 1 / 1 / 1 / 5), so the training
 loss is their sum.
+
+``loss.rot_smoothing = σ > 0`` (a departure, off at the paper preset) replaces each rotation
+bin's one-hot target by a circular Gaussian over the bins (σ in bins): a prediction one bin
+(5°) off then costs little more than an exact one, instead of as much as one 180° off.
 """
 from __future__ import annotations
 
@@ -27,6 +31,17 @@ from torchrl.objectives.common import LossModule
 
 from dnact_rl import keys as K
 from dnact_rl.config import DiffusionConfig, LossConfig
+
+
+def rotation_targets(bins: torch.Tensor, num_bins: int, sigma: float) -> torch.Tensor:
+    """Cross-entropy targets of rotation bins ``(n,)``: the bins themselves (``sigma = 0``) or
+    ``(n, num_bins)`` circular Gaussians of width ``sigma`` bins centred on them (rows sum to 1)."""
+    if sigma <= 0:
+        return bins
+    d = (torch.arange(num_bins, device=bins.device).unsqueeze(0) - bins.unsqueeze(1)).abs()
+    d = torch.minimum(d, num_bins - d).to(torch.float32)
+    p = torch.exp(-0.5 * (d / sigma) ** 2)
+    return p / p.sum(-1, keepdim=True)
 
 
 class DNActLoss(LossModule):
@@ -142,7 +157,8 @@ class DNActLoss(LossModule):
         w = self.weights
         out = {
             "loss_trans": w.trans * F.l1_loss(q_trans, y_trans),
-            "loss_rot": w.rot * F.cross_entropy(q_rot.reshape(-1, q_rot.shape[-1]), y_rot.reshape(-1)) * q_rot.shape[-2],
+            "loss_rot": w.rot * F.cross_entropy(q_rot.reshape(-1, q_rot.shape[-1]),
+                                                rotation_targets(y_rot.reshape(-1), q_rot.shape[-1], w.rot_smoothing)) * q_rot.shape[-2],
             "loss_open": w.open * F.cross_entropy(q_open, td.get(tk.target_open).long().reshape(-1)),
             "loss_collision": w.collision * F.cross_entropy(q_collision, td.get(tk.target_collision).long().reshape(-1)),
         }

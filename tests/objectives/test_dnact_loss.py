@@ -161,3 +161,26 @@ def test_fixed_noise_makes_the_diffusion_loss_deterministic_and_random_noise_var
     del td["diffusion_noise"], td["diffusion_timestep"]
     c, d = loss(td.clone())["loss_diffusion"], loss(td.clone())["loss_diffusion"]
     assert not torch.equal(c, d)
+
+
+def test_rotation_smoothing_targets_are_circular_gaussians_and_zero_keeps_the_bins():
+    from dnact_rl.objectives.dnact_loss import rotation_targets
+
+    bins = torch.tensor([0, 36, 71])
+    assert torch.equal(rotation_targets(bins, 72, 0.0), bins)
+    p = rotation_targets(bins, 72, 1.5)
+    assert p.shape == (3, 72) and torch.allclose(p.sum(-1), torch.ones(3))
+    assert torch.equal(p.argmax(-1), bins)
+    assert torch.allclose(p[0, 1], p[0, 71]) and p[0, 1] > p[0, 2] > p[0, 36]  # wraps around 0 / 71, decays with distance
+    assert torch.allclose(p[2, 0], p[2, 70])
+
+
+def test_rotation_smoothing_makes_a_one_bin_miss_cheaper_than_a_far_miss():
+    from dnact_rl.objectives.dnact_loss import rotation_targets
+
+    y = torch.tensor([10])
+    near, far = torch.zeros(1, 72), torch.zeros(1, 72)
+    near[0, 11], far[0, 46] = 5.0, 5.0
+    ce = lambda q, s: torch.nn.functional.cross_entropy(q, rotation_targets(y, 72, s))  # noqa: E731
+    assert torch.allclose(ce(near, 0.0), ce(far, 0.0))  # one-hot: every miss costs the same
+    assert ce(near, 1.5) < ce(far, 1.5) - 0.5
