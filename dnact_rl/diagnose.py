@@ -62,6 +62,7 @@ __all__ = [
     "metric_dict",
     "plot_diagnosis",
     "predict_actions",
+    "select_episodes",
     "selection_hits",
     "summarise",
     "swap_variations",
@@ -362,22 +363,15 @@ def _store_envs(store: Any) -> dict[str, list[str]]:
     return out
 
 
-def diagnostic_set(store_dir: str | Path, cfg: Any, language_encoder: Callable[[list[str]], torch.Tensor],
-                   tasks: Sequence[str] | None = None, max_episodes: int | None = None, simulate: bool = True) -> DiagnosticSet:
-    """The keyframe samples of a demo store with their candidate targets.
+def select_episodes(store_dir: str | Path, cfg: Any, tasks: Sequence[str] | None = None,
+                    max_episodes: int | None = None) -> list[str]:
+    """The episodes of a demo store the diagnostic reads, checked readable (sorted ids).
 
-    Args:
-        store_dir: a demo store folder.
-        cfg: the checkpoint's ``DNActConfig`` (points, bounds, bins, ``env`` for the simulator).
-        tasks: env ids (default: ``cfg.demos.tasks`` found in the store, else every env in it);
-            one the store lacks is a :class:`DiagnoseError`.
-        max_episodes: at most this many episodes per task (the first by seed; None = all).
-        simulate: recompute missing candidates through the simulator (suite tasks only); without
-            it (or outside the suite) a sample's only candidate is its own target.
+    ``tasks`` default to ``cfg.demos.tasks`` found in the store, else every env in it; a task the
+    store lacks is a :class:`DiagnoseError`, a corrupt episode the store's ``DemoStoreError``.
+    ``max_episodes``: at most this many per task, the first by seed (None = all).
     """
-    from dnact_rl.data.collect import CANDIDATES_EXTRA
-    from dnact_rl.data.replay import build_keyframe_dataset
-    from storage.demo_store import DemoStore
+    from storage.demo_store import DemoStore, DemoStoreError
 
     store_dir = Path(store_dir)
     if not store_dir.is_dir():
@@ -396,6 +390,31 @@ def diagnostic_set(store_dir: str | Path, cfg: Any, language_encoder: Callable[[
     if max_episodes is not None and max_episodes < 1:
         raise DiagnoseError(f"max_episodes must be >= 1 (or None for all), got {max_episodes}")
     ids = sorted(e for t in wanted for e in (by_env[t] if max_episodes is None else by_env[t][:max_episodes]))
+    bad = store.verify(ids)
+    if bad:
+        raise DemoStoreError(next(iter(bad.values())) + (f" (and {len(bad) - 1} more corrupt episode(s))" if len(bad) > 1 else ""))
+    return ids
+
+
+def diagnostic_set(store_dir: str | Path, cfg: Any, language_encoder: Callable[[list[str]], torch.Tensor],
+                   tasks: Sequence[str] | None = None, max_episodes: int | None = None, simulate: bool = True,
+                   episode_ids: Sequence[str] | None = None) -> DiagnosticSet:
+    """The keyframe samples of a demo store with their candidate targets.
+
+    Args:
+        store_dir: a demo store folder.
+        cfg: the checkpoint's ``DNActConfig`` (points, bounds, bins, ``env`` for the simulator).
+        tasks, max_episodes: which episodes (:func:`select_episodes`), unless ``episode_ids`` names them.
+        simulate: recompute missing candidates through the simulator (suite tasks only); without
+            it (or outside the suite) a sample's only candidate is its own target.
+    """
+    from dnact_rl.data.collect import CANDIDATES_EXTRA
+    from dnact_rl.data.replay import build_keyframe_dataset
+    from storage.demo_store import DemoStore
+
+    store_dir = Path(store_dir)
+    ids = sorted(episode_ids) if episode_ids is not None else select_episodes(store_dir, cfg, tasks, max_episodes)
+    store = DemoStore(store_dir)
     data = build_keyframe_dataset(store_dir, cfg, language_encoder, episode_ids=ids, include_images=True)
 
     per_episode: list[np.ndarray] = []
@@ -557,11 +576,12 @@ def diagnose_checkpoint(checkpoint: str | Path, splits: Mapping[str, str | Path]
     if not splits:
         raise DiagnoseError("diagnose_checkpoint needs at least one split (name → demo store)")
     model, encoder, cfg = load_model(checkpoint)
+    ids = {name: select_episodes(path, cfg, tasks, max_episodes) for name, path in splits.items()}  # bad input fails fast
     if language_encoder is None:
         from dnact_rl.features.language import make_language_encoder
 
         language_encoder = make_language_encoder(cfg.features)
-    sets = {name: diagnostic_set(path, cfg, language_encoder, tasks=tasks, max_episodes=max_episodes, simulate=simulate)
+    sets = {name: diagnostic_set(path, cfg, language_encoder, simulate=simulate, episode_ids=ids[name])
             for name, path in splits.items()}
     rows: list[dict[str, Any]] = []
     result = DiagnoseResult(rows)

@@ -28,6 +28,10 @@ from dnact_rl.config import DNActConfig
 from storage.atomic import atomic_write_text, sha256_file
 
 MANIFEST = "stage.json"
+#: the collect stage's sub-folder of held-out demos (``demos.holdout_*``): read by the diagnostic, never by training
+HOLDOUT = "holdout"
+#: the train stage's sub-folder of the offline diagnostic's CSV / PNG (:mod:`dnact_rl.diagnose`)
+DIAGNOSE = "diagnose"
 
 #: Config sections each stage reads (beyond what its upstream stage already hashed).
 STAGE_SECTIONS: dict[str, tuple[str, ...]] = {
@@ -194,23 +198,43 @@ def collect_tasks(cfg: DNActConfig) -> list[str]:
 
 
 def collect_unit(unit: dict[str, Any]) -> dict[str, Any]:
-    """Collect one task's demos into the store ``unit["store"]`` (resumes what is there)."""
+    """Collect one task's demos into the store ``unit["store"]`` (resumes what is there); optional
+    ``seed_offset`` / ``demos_per_task`` override the config's (held-out units)."""
     from dnact_rl.data.collect import collect_demos
     from dnact_rl.runtime import keep_render_system_alive
 
     keep_render_system_alive()
     cfg = DNActConfig.from_json(unit["config_json"])
-    return collect_demos(cfg, unit["store"], tasks=[unit["task"]], progress=unit.get("progress", True)).to_dict()
+    return collect_demos(cfg, unit["store"], tasks=[unit["task"]], progress=unit.get("progress", True),
+                         seed_offset=unit.get("seed_offset"), demos_per_task=unit.get("demos_per_task")).to_dict()
+
+
+def collect_units(cfg: DNActConfig, out: str | Path) -> list[dict[str, Any]]:
+    """The collect stage's units: every task of :func:`collect_tasks` into ``out/store``, and
+    ``demos.holdout_per_task`` held-out demos of every training task from seeds
+    ``demos.holdout_seed_offset + i`` into ``out/holdout`` (:data:`HOLDOUT`; training never reads it)."""
+    import envs
+
+    out = Path(out)
+    units = [{"config_json": cfg.to_json(), "store": str(out / "store"), "task": t} for t in collect_tasks(cfg)]
+    if cfg.demos.holdout_per_task > 0:
+        units += [{"config_json": cfg.to_json(), "store": str(out / HOLDOUT), "task": t,
+                   "seed_offset": int(cfg.demos.holdout_seed_offset), "demos_per_task": int(cfg.demos.holdout_per_task)}
+                  for t in (list(cfg.demos.tasks) or envs.list_tasks())]
+    return units
 
 
 def collect_stage(cfg: DNActConfig, workdir: str | Path, run_units: RunUnits | None = None) -> Path:
-    """Expert demos of :func:`collect_tasks` into ``<stage dir>/store``; returns the stage folder."""
+    """Expert demos of :func:`collect_tasks` into ``<stage dir>/store`` and the held-out demos into
+    ``<stage dir>/holdout`` (:func:`collect_units`); returns the stage folder."""
     key, out = stage_key(cfg, "collect"), stage_dir(workdir, cfg, "collect")
     if manifest_valid(out, key):
         return out
-    units = [{"config_json": cfg.to_json(), "store": str(out / "store"), "task": t} for t in collect_tasks(cfg)]
-    reports = (run_units or run_units_locally(collect_unit))(units)
-    write_manifest(out, "collect", key, {"store": out / "store"}, info={"reports": reports})
+    reports = (run_units or run_units_locally(collect_unit))(collect_units(cfg, out))
+    outputs = {"store": out / "store"}
+    if cfg.demos.holdout_per_task > 0:
+        outputs["holdout"] = out / HOLDOUT
+    write_manifest(out, "collect", key, outputs, info={"reports": reports})
     return out
 
 
@@ -260,13 +284,30 @@ def train_stage(cfg: DNActConfig, workdir: str | Path, demos_dir: str | Path, pr
         from dnact_rl.pretrain import load_encoder
 
         encoder = load_encoder(read_manifest(pretrain_dir).path("checkpoint"))
-    dataset = training_dataset(Path(demos_dir) / "store", cfg, make_language_encoder(cfg.features), progress=progress)
+    language = make_language_encoder(cfg.features)
+    dataset = training_dataset(Path(demos_dir) / "store", cfg, language, progress=progress)
     result = train_policy(cfg, dataset, out / "run", encoder=encoder, logger=logger, resume=True, progress=progress)
-    write_manifest(out, "train", key, {"checkpoint": result.checkpoint},
+    del dataset
+    diag = diagnose_final(result.checkpoint, demos_dir, out / DIAGNOSE, language, logger=logger)
+    write_manifest(out, "train", key, {"checkpoint": result.checkpoint, "diagnosis": diag.files["csv"]},
                    info={"metrics": result.metrics, "checkpoints": [str(p) for p in result.checkpoints],
-                         "parameter_counts": result.parameter_counts},
+                         "parameter_counts": result.parameter_counts,
+                         "diagnosis": [r for r in diag.rows if r["keyframe"] == "all"]},
                    upstream=[demos_dir] + ([pretrain_dir] if encoder is not None else []))
     return out
+
+
+def diagnose_final(checkpoint: str | Path, demos_dir: str | Path, out_dir: str | Path, language_encoder: Any = None,
+                   logger: Any = None) -> Any:
+    """The offline diagnostic (:func:`dnact_rl.diagnose.diagnose_checkpoint`) of a trained checkpoint on the
+    collect stage's training keyframes (``fit``) and held-out demos (``heldout``, when collected); CSV / PNG
+    into ``out_dir``, metrics ``diag/...`` and the files to ``logger`` (the train stage's MLflow run)."""
+    from dnact_rl.diagnose import diagnose_checkpoint
+
+    splits = {"fit": Path(demos_dir) / "store"}
+    if (Path(demos_dir) / HOLDOUT).is_dir():
+        splits["heldout"] = Path(demos_dir) / HOLDOUT
+    return diagnose_checkpoint(checkpoint, splits, language_encoder=language_encoder, out_dir=out_dir, logger=logger)
 
 
 def train_checkpoints(train_dir: str | Path) -> list[Path]:

@@ -265,10 +265,12 @@ def expert_candidates(sim: Any, states: np.ndarray, num_variations: int) -> np.n
 
 # ----------------------------------------------------------------------------- collection
 def collect_demos(cfg: Any, out_dir: str | Path, tasks: Sequence[str] | None = None, progress: bool = True,
-                  retry_failed: bool = False) -> CollectReport:
+                  retry_failed: bool = False, seed_offset: int | None = None, demos_per_task: int | None = None) -> CollectReport:
     """Collect ``cfg.demos.demos_per_task`` successful expert demos of every task into ``out_dir``.
 
     ``tasks`` defaults to ``cfg.demos.tasks`` or, when that is empty, ``envs.list_tasks()``.
+    ``seed_offset`` / ``demos_per_task`` override ``cfg.demos``'s (the held-out demos use
+    ``demos.holdout_seed_offset`` / ``demos.holdout_per_task``).
     Resumes: existing episodes and known failed attempts are skipped (see the module docstring);
     ``retry_failed=True`` attempts the known failures again (e.g. after fixing a task's expert).
     """
@@ -284,7 +286,10 @@ def collect_demos(cfg: Any, out_dir: str | Path, tasks: Sequence[str] | None = N
     if unknown:
         raise KeyError(f"unknown task(s) {unknown}; tasks: {suite}; generalization tasks: {envs.list_generalization_tasks()}")
     store = DemoStore(out_dir)
-    N = int(cfg.demos.demos_per_task)
+    N = int(cfg.demos.demos_per_task if demos_per_task is None else demos_per_task)
+    first_seed = int(cfg.demos.seed_offset if seed_offset is None else seed_offset)
+    if N < 1 or first_seed < 0:
+        raise ValueError(f"collect_demos needs demos_per_task >= 1 and seed_offset >= 0, got {N} and {first_seed}")
     max_failed = N * int(cfg.demos.max_attempts_factor)
     report = CollectReport(Path(out_dir), {})
     for env_id in task_list:
@@ -304,7 +309,7 @@ def collect_demos(cfg: Any, out_dir: str | Path, tasks: Sequence[str] | None = N
         try:
             i = 0
             while stats.collected + stats.existing < N and stats.failed + stats.failed_before < max_failed:
-                seed = int(cfg.demos.seed_offset) + i
+                seed = first_seed + i
                 variation = i % spec.num_variations
                 i += 1
                 eid = expert_episode_id(env_id, seed)
