@@ -132,6 +132,10 @@ class DemoConfig(_Section):
     # (exact where contact holds the hand back, e.g. a door handle); "measured" = the TCP pose at
     # the keyframe frame (PerAct / the paper on RLBench; used for imports, which have no commands)
     target_pose: str = "commanded"
+    # PerAct's demo augmentation: every k-th recorded frame between two keyframe samples is stored as an extra
+    # sample with the next keyframe as its target (training reads them; the diagnostic and pretraining do not);
+    # 0 = none (the paper's keyframe samples only)
+    intermediate_every: int = 0
     # held-out demos (``<collect stage>/holdout``, never read by training) for the offline diagnostic
     # ``dnact diagnose``: seeds holdout_seed_offset + i, above every training attempt's seed and below
     # the evaluation seeds (eval.seed_base >= 10_000); 0 = collect none
@@ -141,7 +145,9 @@ class DemoConfig(_Section):
     def __post_init__(self) -> None:
         _positive(self, "demos_per_task", "velocity_threshold", "action_seq_len", "max_attempts_factor")
         _check(self.target_pose in ("commanded", "measured"), "demos.target_pose", "must be 'commanded' or 'measured'", self.target_pose)
-        _non_negative(self, "seed_offset", "stopped_buffer", "holdout_per_task")
+        _non_negative(self, "seed_offset", "stopped_buffer", "holdout_per_task", "intermediate_every")
+        _check(isinstance(self.intermediate_every, int) and not isinstance(self.intermediate_every, bool), "demos.intermediate_every",
+               "must be an int (0 = no intermediate samples)", self.intermediate_every)
         attempts = 1 + self.max_attempts_factor  # a task makes at most demos × (1 + factor) attempts, one seed each
         _check(self.holdout_seed_offset >= self.seed_offset + self.demos_per_task * attempts, "demos.holdout_seed_offset",
                f"must be >= demos.seed_offset + demos_per_task × (1 + max_attempts_factor) = "

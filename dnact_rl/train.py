@@ -144,10 +144,12 @@ def learning_rate(cfg: DNActConfig, step: int) -> float:
 # ----------------------------------------------------------------------------- point pool
 def training_dataset(store_dir: str | Path, cfg: DNActConfig, language_encoder: Any, **kwargs: Any) -> TensorDict:
     """The keyframe dataset ``train_policy`` expects: ``train.point_pool × pointnext.num_points`` points
-    per keyframe (see :func:`subsample_points`); ``kwargs`` go to ``build_keyframe_dataset``."""
+    per keyframe (see :func:`subsample_points`) and the store's intermediate samples; ``kwargs`` go to
+    ``build_keyframe_dataset``."""
     from dnact_rl.data.replay import build_keyframe_dataset
 
     pooled = cfg.replace(**{"pointnext.num_points": cfg.pointnext.num_points * cfg.train.point_pool})
+    kwargs.setdefault("intermediate", True)  # PerAct's demo augmentation, where the store has it (demos.intermediate_every)
     return build_keyframe_dataset(store_dir, pooled, language_encoder, **kwargs)
 
 

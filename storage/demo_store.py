@@ -42,6 +42,11 @@ Tensors (``S`` control steps, ``K`` keyframe samples, ``C`` cameras):
   observation), ``action (K, 9)`` (target: the next keyframe's pose — commanded by the expert
   action that reached it, or measured there, see ``meta.target_pose`` — gripper open state and
   ignore_collisions flag);
+* ``intermediate.<key>`` — optional (``demos.intermediate_every > 0``, PerAct's "demo
+  augmentation"): observations of frames *between* two keyframe samples, with the same keys as
+  ``keyframes``; row ``e`` is paired with the target of the keyframe sample it follows
+  (``keyframe_index[e]``), so ``action`` repeats that sample's target. ``meta`` then holds
+  ``num_intermediate_samples``;
 * ``extra.<name>`` — anything else (e.g. the expert's commanded keyframe actions).
 
 The point cloud is **derived on load** (``POINT_MAP``/``POINT_MASK`` from depth + intrinsics +
@@ -115,7 +120,9 @@ class Episode:
 
     ``keyframes`` (batch ``[K]``) holds :data:`dnact_rl.keys.OBSERVATION_KEYS`,
     :data:`dnact_rl.keys.TARGET_KEYS` and ``ACTION`` (plus ``frame``); ``steps`` (batch ``[S]``)
-    the per-control-step records; ``meta`` the JSON metadata (see the module docstring).
+    the per-control-step records; ``meta`` the JSON metadata (see the module docstring);
+    ``intermediate`` (batch ``[E]``, the same keys; ``None`` when none were stored) the frames
+    between keyframe samples, each with the targets of the sample it follows.
     """
 
     episode_id: str
@@ -124,6 +131,28 @@ class Episode:
     steps: TensorDict
     extra: dict[str, torch.Tensor] = field(default_factory=dict)
     path: Path | None = None
+    intermediate: TensorDict | None = None
+
+
+def _put_rows(tensors: dict[str, torch.Tensor], episode_id: str, group: str, rows: Mapping[str, Any] | TensorDict) -> int:
+    """Validate one group of observation rows (``keyframes`` / ``intermediate``), add them to ``tensors``; returns the row count."""
+    rows = dict(rows.items()) if isinstance(rows, TensorDict) else dict(rows)
+    missing = [k for k in STORED_KEYFRAME_KEYS if k not in rows]
+    if missing:
+        raise ValueError(f"episode {episode_id}: {group} are missing {missing}")
+    n = None
+    for k in STORED_KEYFRAME_KEYS:
+        t = _to_tensor(rows[k], f"{group}.{k}")
+        n = t.shape[0] if n is None and t.ndim else n
+        if t.ndim == 0 or t.shape[0] != n:
+            raise ValueError(f"episode {episode_id}: {group}.{k} has shape {tuple(t.shape)}, expected leading dim {n}")
+        tensors[f"{group}.{k}"] = t
+    if tensors[f"{group}.{keys.RGB}"].dtype != torch.uint8:
+        raise ValueError(f"episode {episode_id}: {group}.rgb must be uint8, got {tensors[f'{group}.{keys.RGB}'].dtype}")
+    a = tensors[f"{group}.{keys.ACTION}"]
+    if a.shape[1:] != (9,):
+        raise ValueError(f"episode {episode_id}: {group}.action must be ({'K' if group == 'keyframes' else 'E'}, 9), got {tuple(a.shape)}")
+    return int(n)
 
 
 def _to_tensor(v: Any, name: str) -> torch.Tensor:
@@ -139,6 +168,23 @@ def _to_tensor(v: Any, name: str) -> torch.Tensor:
     if t.dtype == torch.float64:
         t = t.to(torch.float32)
     return t.contiguous()
+
+
+def _observation_rows(rows: dict[str, torch.Tensor], bounds: Any, path: Path) -> dict[str, torch.Tensor]:
+    """Stored observation rows plus the derived ``POINT_MAP`` / ``POINT_MASK`` (depth → world points, cropped to ``bounds``)."""
+    from envs.observation import crop_mask, depth_to_point_map
+
+    n = rows[keys.ACTION].shape[0]
+    try:
+        depth = rows[keys.DEPTH].numpy()
+        pm = np.stack([depth_to_point_map(depth[i], rows[keys.INTRINSICS][i].numpy(), rows[keys.EXTRINSICS][i].numpy()) for i in range(n)])
+        mask = np.stack([crop_mask(pm[i], depth[i], bounds.tolist()) for i in range(n)])
+    except ValueError as e:
+        raise DemoStoreError(f"episode file {path}: inconsistent camera tensors: {e}") from e
+    out = dict(rows)
+    out[keys.POINT_MAP] = torch.from_numpy(pm)
+    out[keys.POINT_MASK] = torch.from_numpy(mask)
+    return out
 
 
 class DemoStore:
@@ -218,8 +264,11 @@ class DemoStore:
         keyframes: Mapping[str, Any] | TensorDict,
         extra: Mapping[str, Any] | None = None,
         overwrite: bool = False,
+        intermediate: Mapping[str, Any] | TensorDict | None = None,
     ) -> Path:
-        """Write one episode atomically; an existing id is an error unless ``overwrite``."""
+        """Write one episode atomically; an existing id is an error unless ``overwrite``.
+
+        ``intermediate``: optional rows with the keyframe keys (see the module docstring)."""
         from safetensors.torch import save_file
 
         path = self.path_of(episode_id)
@@ -241,31 +290,23 @@ class DemoStore:
             if t.shape[0] != S:
                 raise ValueError(f"episode {episode_id}: steps.{k} has {t.shape[0]} steps, expected {S}")
             tensors[f"steps.{k}"] = t
-        kf = dict(keyframes.items()) if isinstance(keyframes, TensorDict) else dict(keyframes)
-        missing = [k for k in STORED_KEYFRAME_KEYS if k not in kf]
-        if missing:
-            raise ValueError(f"episode {episode_id}: keyframes are missing {missing}")
-        K = None
-        for k in STORED_KEYFRAME_KEYS:
-            t = _to_tensor(kf[k], f"keyframes.{k}")
-            K = t.shape[0] if K is None else K
-            if t.ndim == 0 or t.shape[0] != K:
-                raise ValueError(f"episode {episode_id}: keyframes.{k} has shape {tuple(t.shape)}, expected leading dim {K}")
-            tensors[f"keyframes.{k}"] = t
+        K = _put_rows(tensors, episode_id, "keyframes", keyframes)
         if K == 0:
             raise ValueError(f"episode {episode_id}: no keyframe samples")
-        if tensors[f"keyframes.{keys.RGB}"].dtype != torch.uint8:
-            raise ValueError(f"episode {episode_id}: keyframes.rgb must be uint8, got {tensors[f'keyframes.{keys.RGB}'].dtype}")
-        a = tensors[f"keyframes.{keys.ACTION}"]
-        if a.shape[1:] != (9,):
-            raise ValueError(f"episode {episode_id}: keyframes.action must be (K, 9), got {tuple(a.shape)}")
+        counts = {"num_steps": int(S), "num_keyframe_samples": int(K)}
+        if intermediate is not None:
+            E = _put_rows(tensors, episode_id, "intermediate", intermediate)
+            index = tensors[f"intermediate.{keys.KEYFRAME_INDEX}"]
+            if E and (int(index.min()) < 0 or int(index.max()) >= K):
+                raise ValueError(f"episode {episode_id}: intermediate.keyframe_index must lie in [0, {K}), got {index.tolist()}")
+            counts["num_intermediate_samples"] = int(E)
         for k, v in (extra or {}).items():
             tensors[f"extra.{k}"] = _to_tensor(v, f"extra.{k}")
         doc = {
             "format": EPISODE_FORMAT,
             "version": FORMAT_VERSION,
             "episode_id": episode_id,
-            "meta": json.loads(json.dumps({**dict(meta), "num_steps": int(S), "num_keyframe_samples": int(K)}, default=_json_default)),
+            "meta": json.loads(json.dumps({**dict(meta), **counts}, default=_json_default)),
             "checksums": {k: _sha256(t) for k, t in tensors.items()},
         }
         self._ensure_marker()
@@ -323,7 +364,6 @@ class DemoStore:
         """
         from dnact_rl.data.actions import action_sequences, as_bounds
         from dnact_rl.data.rotation import quaternion_to_bins
-        from envs.observation import crop_mask, depth_to_point_map
 
         doc, tensors = self.load_raw(episode_id, verify=verify)
         path = self.path_of(episode_id)
@@ -331,19 +371,12 @@ class DemoStore:
         bounds = as_bounds(meta["bounds"] if bounds is None else bounds)
         T = int(meta["action_seq_len"] if action_seq_len is None else action_seq_len)
         kf = {k[len("keyframes."):]: v for k, v in tensors.items() if k.startswith("keyframes.")}
+        mid = {k[len("intermediate."):]: v for k, v in tensors.items() if k.startswith("intermediate.")}
         steps = {k[len("steps."):]: v for k, v in tensors.items() if k.startswith("steps.")}
         extra = {k[len("extra."):]: v for k, v in tensors.items() if k.startswith("extra.")}
         K = kf[keys.ACTION].shape[0]
-        try:
-            depth = kf[keys.DEPTH].numpy()
-            pm = np.stack([depth_to_point_map(depth[i], kf[keys.INTRINSICS][i].numpy(), kf[keys.EXTRINSICS][i].numpy()) for i in range(K)])
-            mask = np.stack([crop_mask(pm[i], depth[i], bounds.tolist()) for i in range(K)])
-        except ValueError as e:
-            raise DemoStoreError(f"episode file {path}: inconsistent camera tensors: {e}") from e
         action = kf[keys.ACTION].to(torch.float32)
-        out = dict(kf)
-        out[keys.POINT_MAP] = torch.from_numpy(pm)
-        out[keys.POINT_MASK] = torch.from_numpy(mask)
+        out = _observation_rows(kf, bounds, path)
         out[keys.TASK_ID] = torch.full((K,), int(meta["task_id"]), dtype=torch.int64)
         out[keys.VARIATION] = torch.full((K,), int(meta["variation"]), dtype=torch.int64)
         out[keys.KEYFRAME_INDEX] = kf[keys.KEYFRAME_INDEX].to(torch.int64)
@@ -352,14 +385,24 @@ class DemoStore:
         out[keys.TARGET_OPEN] = (action[:, 7] > 0.5).to(torch.int64)
         out[keys.TARGET_COLLISION] = (action[:, 8] > 0.5).to(torch.int64)
         out[keys.ACTION_SEQ] = action_sequences(action, T, bounds)
+        keyframes = TensorDict(out, batch_size=[K])
+        intermediate = None
+        if mid:
+            E = mid[keys.ACTION].shape[0]
+            rows = _observation_rows(mid, bounds, path)
+            follows = mid[keys.KEYFRAME_INDEX].to(torch.int64)
+            for k in (keys.TASK_ID, keys.VARIATION, keys.KEYFRAME_INDEX, *keys.TARGET_KEYS):
+                rows[k] = keyframes[k][follows]  # the targets of the keyframe sample each row follows
+            intermediate = TensorDict(rows, batch_size=[E])
         S = next(iter(steps.values())).shape[0] if steps else 0
         return Episode(
             episode_id=episode_id,
             meta=meta,
-            keyframes=TensorDict(out, batch_size=[K]),
+            keyframes=keyframes,
             steps=TensorDict(steps, batch_size=[S]),
             extra=extra,
             path=path,
+            intermediate=intermediate,
         )
 
     def verify(self, episode_ids: Iterable[str] | None = None) -> dict[str, str]:

@@ -158,3 +158,40 @@ def test_demos_info_cli_reports_counts_and_corrupt_files(tmp_path, capsys):
     bad.write_bytes(bad.read_bytes()[:-7])
     assert main(["demos-info", str(tmp_path)]) == 1
     assert f"CORRUPT Synthetic-A-v0/seed000001: episode file {bad}" in capsys.readouterr().out
+
+
+def _with_intermediate(ep: dict, follows: list[int]) -> dict:
+    """``ep`` plus intermediate rows (random observations) following the keyframe samples ``follows``."""
+    rng = np.random.default_rng(7)
+    kf, E = ep["keyframes"], len(follows)
+    rows = {k: np.repeat(v[:1], E, axis=0).copy() for k, v in kf.items()}
+    rows[keys.RGB] = rng.integers(0, 256, rows[keys.RGB].shape, dtype=np.uint8)
+    rows[keys.KEYFRAME_INDEX] = np.asarray(follows, np.int64)
+    rows[keys.ACTION] = kf[keys.ACTION][follows]
+    rows["frame"] = kf["frame"][follows] + 2
+    return {**ep, "intermediate": rows}
+
+
+def test_intermediate_rows_round_trip_with_the_targets_of_the_sample_they_follow(tmp_path):
+    store = DemoStore(tmp_path)
+    ep = _with_intermediate(synthetic_episode(num_keyframes=3), [0, 0, 2])
+    store.write_episode(**ep)
+    assert store.read_header(ep["episode_id"])["meta"]["num_intermediate_samples"] == 3
+    got = store.load_episode(ep["episode_id"])
+    mid, kf = got.intermediate, got.keyframes
+    assert mid.batch_size == torch.Size([3]) and set(kf.keys()) <= set(mid.keys())
+    assert np.array_equal(mid[keys.RGB].numpy(), ep["intermediate"][keys.RGB])
+    for k in keys.TARGET_KEYS + (keys.TASK_ID, keys.VARIATION, keys.KEYFRAME_INDEX):
+        assert torch.equal(mid[k], kf[k][torch.tensor([0, 0, 2])]), k
+    assert mid[keys.POINT_MAP].shape == (3, 2, 16, 16, 3)
+    plain = synthetic_episode(seed=1)
+    store.write_episode(**plain)
+    assert store.load_episode(plain["episode_id"]).intermediate is None
+
+
+def test_intermediate_rows_naming_a_missing_sample_are_rejected(tmp_path):
+    ep = _with_intermediate(synthetic_episode(num_keyframes=3), [0, 2])
+    ep["intermediate"][keys.KEYFRAME_INDEX] = np.asarray([0, 3], np.int64)
+    with pytest.raises(ValueError, match=r"intermediate.keyframe_index must lie in \[0, 3\)"):
+        DemoStore(tmp_path).write_episode(**ep)
+    assert DemoStore(tmp_path).episode_ids() == []  # nothing half-written
