@@ -62,6 +62,7 @@ __all__ = [
     "metric_dict",
     "plot_diagnosis",
     "predict_actions",
+    "read_csv",
     "select_episodes",
     "selection_hits",
     "summarise",
@@ -283,6 +284,18 @@ def write_csv(rows: Sequence[Mapping[str, Any]], path: str | Path) -> Path:
         for r in rows:
             w.writerow({c: r.get(c, "") for c in _COLUMNS})
     return path
+
+
+def read_csv(path: str | Path) -> list[dict[str, Any]]:
+    """Summary rows back from :func:`write_csv` (numbers as floats / ints)."""
+    rows = []
+    with Path(path).open(newline="") as f:
+        for r in csv.DictReader(f):
+            row: dict[str, Any] = {"split": r["split"], "task": r["task"], "keyframe": r["keyframe"],
+                                   "n": int(r["n"]), "swap_n": int(r["swap_n"] or 0)}
+            row.update({name: float(r[name]) if r.get(name) not in (None, "") else float("nan") for name in METRICS})
+            rows.append(row)
+    return rows
 
 
 def plot_diagnosis(rows: Sequence[Mapping[str, Any]], path: str | Path, title: str | None = None) -> Path:

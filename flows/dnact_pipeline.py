@@ -62,7 +62,21 @@ def dnact_pipeline(preset: str = "tiny", tasks: list[str] | None = None, workdir
         ev = evaluate(cfg, workdir, trained, name=name, tracking=tracking)
         _log_summary(tracking, ev["results_dir"])
     return {"demos": demos, "features": feats, "pretrain": pre, "train": trained, "results_dir": str(ev["results_dir"]),
-            "table": ev["table"], "tracking_uri": tracking["tracking_uri"], "parent_run_id": tracking["parent_run_id"]}
+            "table": ev["table"], "diagnosis": _diagnosis_table(trained),
+            "tracking_uri": tracking["tracking_uri"], "parent_run_id": tracking["parent_run_id"]}
+
+
+def _diagnosis_table(trained: dict) -> str:
+    """The offline diagnostic of each trained policy's final checkpoint (:mod:`dnact_rl.diagnose`), as text."""
+    from dnact_rl.diagnose import format_table, read_csv
+    from dnact_rl.pipeline import read_manifest
+
+    parts = []
+    for seed, folder in sorted(trained.items()):
+        m = read_manifest(folder)
+        if "diagnosis" in m.outputs:
+            parts.append(f"offline diagnostic, train seed {seed} ({m.path('diagnosis')}):\n{format_table(read_csv(m.path('diagnosis')))}")
+    return "\n\n".join(parts)
 
 
 def _log_summary(tracking: dict, results_dir) -> None:

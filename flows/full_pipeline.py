@@ -69,6 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     out = run_pipeline(cfg, workdir, args.tracking_uri)
     minutes = (time.time() - start) / 60
     sys.stdout.write("\n" + out["table"] + "\n\n")
+    if out.get("diagnosis"):
+        sys.stdout.write(out["diagnosis"] + "\n\n")
     sys.stdout.write(f"pipeline finished in {minutes:.1f} min; results in {out['results_dir']}\n")
     uri = out.get("tracking_uri")
     if uri:

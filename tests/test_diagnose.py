@@ -238,6 +238,10 @@ def test_cli_prints_the_table_and_writes_csv_and_png_for_fit_and_heldout(tmp_pat
     assert ("heldout", "Synthetic-A-v0", "0") in cells and ("fit", "all", "all") in cells
     assert all(r["swap_n"] != "0" for r in rows if r["keyframe"] != "all"), "every sample has another variation to swap to"
     assert (out / "diagnosis.png").stat().st_size > 0
+    from dnact_rl.diagnose import read_csv
+
+    assert [(r["split"], r["task"], r["keyframe"], r["n"]) for r in read_csv(out / "diagnosis.csv")] == \
+        [(r["split"], r["task"], r["keyframe"], int(r["n"])) for r in rows]
 
     rc = main(["diagnose", "--checkpoint", str(small_checkpoint), "--demos", str(fit), "--tasks", "Synthetic-B-v0",
                "--out", str(tmp_path / "d2"), "--json"])
@@ -267,6 +271,22 @@ def test_cli_bad_input_gives_one_line_and_exit_code_1(tmp_path, small_checkpoint
         err = capsys.readouterr().err.strip().splitlines()
         assert rc == 1, name
         assert len(err) == 1 and err[0].startswith("dnact diagnose: ") and named in err[0], (name, err)
+
+
+def test_train_stage_diagnostic_logs_heldout_metrics_and_the_png_to_its_run(tmp_path, small_checkpoint):
+    from dnact_rl.pipeline import DIAGNOSE, HOLDOUT, diagnose_final
+    from dnact_rl.tracking import MemoryLogger
+
+    stage = tmp_path / "collect"
+    _write_store(stage / "store", range(0, 2))
+    _write_store(stage / HOLDOUT, range(5000, 5002))
+    logger = MemoryLogger()
+    res = diagnose_final(small_checkpoint, stage, tmp_path / "train" / DIAGNOSE, logger=logger)
+    assert {r["split"] for r in res.rows} == {"fit", "heldout"}
+    names = {k for _, m in logger.metrics for k in m}
+    assert "diag/heldout/selection/Synthetic-A-v0/k0" in names and "diag/fit/trans_err_cm/all/all" in names
+    assert res.files["png"].parent == tmp_path / "train" / DIAGNOSE
+    assert [(p.name, where) for p, where in logger.artifacts] == [("diagnosis.csv", "diagnose"), ("diagnosis.png", "diagnose")]
 
 
 # ----------------------------------------------------------------------------- held-out demos in the pipeline
