@@ -190,34 +190,57 @@ def keyframe_targets(steps: dict[str, np.ndarray], velocity_threshold: float = 0
     return samples, kfs, targets
 
 
-def build_episode(sim: Any, run: ExpertRun, cfg: Any, meta: dict[str, Any]) -> tuple[dict[str, Any], float]:
-    """Render the sample frames of ``run`` and assemble ``write_episode``'s keyframes dict.
+def intermediate_frames(samples: Sequence[int], keyframes: Sequence[int], every: int) -> list[tuple[int, int]]:
+    """``(frame, sample j)`` of PerAct's demo augmentation: every ``every``-th frame strictly between
+    sample ``j``'s observation frame and keyframe ``j`` (where its target is reached); ``every = 0`` → none."""
+    if every <= 0:
+        return []
+    return [(f, j) for j, (s, k) in enumerate(zip(samples, keyframes)) for f in range(int(s) + every, int(k), every)]
 
-    Returns ``(keyframes, render_seconds)``; ``sim`` is left at the last rendered state.
-    """
+
+def _render_rows(sim: Any, run: ExpertRun, cfg: Any, frames: Sequence[int], index: Sequence[int]) -> dict[str, np.ndarray]:
+    """Observation rows (``write_episode``'s stored keys but ``action``) of the recorded ``frames``;
+    ``index[i]`` is the keyframe sample row ``i`` belongs to (its proprio keyframe index)."""
     from envs.observation import proprio_vector
 
-    samples, kfs, targets = keyframe_targets(run.steps, cfg.demos.velocity_threshold, cfg.demos.stopped_buffer, cfg.demos.target_pose)
-    t0 = time.perf_counter()
     obs_rows: dict[str, list[np.ndarray]] = {k: [] for k in (keys.RGB, keys.DEPTH, keys.INTRINSICS, keys.EXTRINSICS)}
     proprio = []
-    for j, f in enumerate(samples):
+    for f, j in zip(frames, index):
         sim.set_state(run.steps["state"][f])
         obs = sim.observe(render=True)
         for k in obs_rows:
             obs_rows[k].append(np.asarray(obs[k]))
-        proprio.append(proprio_vector(run.steps["tcp_pose"][f], float(run.steps["gripper_open"][f]), run.steps["qpos"][f], j,
+        proprio.append(proprio_vector(run.steps["tcp_pose"][f], float(run.steps["gripper_open"][f]), run.steps["qpos"][f], int(j),
                                       int(cfg.env.max_keyframes)))
-    render_s = time.perf_counter() - t0
-    keyframes = {k: np.stack(v) for k, v in obs_rows.items()}
-    keyframes[keys.RGB] = keyframes[keys.RGB].astype(np.uint8)
-    keyframes[keys.DEPTH] = keyframes[keys.DEPTH].astype(np.float32)
-    keyframes[keys.PROPRIO] = np.stack(proprio).astype(np.float32)
-    keyframes[keys.KEYFRAME_INDEX] = np.arange(len(samples), dtype=np.int64)
+    rows = {k: np.stack(v) for k, v in obs_rows.items()}
+    rows[keys.RGB] = rows[keys.RGB].astype(np.uint8)
+    rows[keys.DEPTH] = rows[keys.DEPTH].astype(np.float32)
+    rows[keys.PROPRIO] = np.stack(proprio).astype(np.float32)
+    rows[keys.KEYFRAME_INDEX] = np.asarray(index, dtype=np.int64)
+    rows["frame"] = np.asarray(frames, dtype=np.int64)
+    return rows
+
+
+def build_episode(sim: Any, run: ExpertRun, cfg: Any, meta: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any] | None, float]:
+    """Render the sample frames of ``run`` and assemble ``write_episode``'s keyframes dict, and with
+    ``cfg.demos.intermediate_every > 0`` its ``intermediate`` rows (:func:`intermediate_frames`, each with
+    the target of the sample it follows).
+
+    Returns ``(keyframes, intermediate or None, render_seconds)``; ``sim`` is left at the last rendered state.
+    """
+    samples, kfs, targets = keyframe_targets(run.steps, cfg.demos.velocity_threshold, cfg.demos.stopped_buffer, cfg.demos.target_pose)
+    t0 = time.perf_counter()
+    keyframes = _render_rows(sim, run, cfg, samples, range(len(samples)))
     keyframes[keys.ACTION] = targets
-    keyframes["frame"] = np.asarray(samples, dtype=np.int64)
+    intermediate = None
+    extra = intermediate_frames(samples, kfs, int(cfg.demos.intermediate_every))
+    if extra:
+        frames, index = zip(*extra)
+        intermediate = _render_rows(sim, run, cfg, frames, index)
+        intermediate[keys.ACTION] = targets[np.asarray(index)]
+    render_s = time.perf_counter() - t0
     meta["keyframe_frames"] = [int(k) for k in kfs]
-    return keyframes, render_s
+    return keyframes, intermediate, render_s
 
 
 # ----------------------------------------------------------------------------- candidate targets
@@ -343,10 +366,10 @@ def collect_demos(cfg: Any, out_dir: str | Path, tasks: Sequence[str] | None = N
                         "target_pose": cfg.demos.target_pose,
                         "num_expert_keyframes": int(len(run.expert_actions)),
                     }
-                    keyframes, render_s = build_episode(sim, run, cfg, meta)
+                    keyframes, intermediate, render_s = build_episode(sim, run, cfg, meta)
                     stats.render_seconds += render_s
                     candidates = expert_candidates(sim, run.steps["state"][keyframes["frame"]], spec.num_variations)
-                    store.write_episode(eid, meta, run.steps, keyframes,
+                    store.write_episode(eid, meta, run.steps, keyframes, intermediate=intermediate,
                                         extra={"expert_actions": run.expert_actions, CANDIDATES_EXTRA: candidates})
                     stats.collected += 1
                     stats.keyframe_samples += int(keyframes[keys.ACTION].shape[0])
