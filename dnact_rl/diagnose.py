@@ -64,6 +64,7 @@ __all__ = [
     "predict_actions",
     "read_csv",
     "select_episodes",
+    "simulate_candidates",
     "selection_hits",
     "summarise",
     "swap_variations",
@@ -444,7 +445,7 @@ def diagnostic_set(store_dir: str | Path, cfg: Any, language_encoder: Callable[[
             need_sim.setdefault(eid.split("/")[0], []).append(i)
     simulated = []
     for env_id, idx in need_sim.items():
-        got = _simulate_candidates(env_id, [metas[i] for i in idx], [raws[i] for i in idx], cfg) if simulate else None
+        got = simulate_candidates(env_id, [metas[i] for i in idx], [raws[i] for i in idx], cfg) if simulate else None
         for n, i in enumerate(idx):
             if got is not None:
                 per_episode[i] = got[n]
@@ -470,7 +471,7 @@ def diagnostic_set(store_dir: str | Path, cfg: Any, language_encoder: Callable[[
     return DiagnosticSet(data, env_of, simulated)
 
 
-def _simulate_candidates(env_id: str, metas: list[dict[str, Any]], raws: list[dict[str, torch.Tensor]], cfg: Any) -> list[np.ndarray] | None:
+def simulate_candidates(env_id: str, metas: list[dict[str, Any]], raws: list[dict[str, torch.Tensor]], cfg: Any) -> list[np.ndarray] | None:
     """:func:`expert_candidates` of stored episodes of a suite task, replayed from their sim states (None outside the suite)."""
     import envs
     from dnact_rl.data.collect import expert_candidates

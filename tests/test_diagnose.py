@@ -100,6 +100,12 @@ def test_expert_keyframes_score_full_selection_and_the_other_variations_targets_
     assert cand.shape == (len(samples), 2, 3) and np.isfinite(cand).all()
     # replaying the stored states reproduces the executed targets for the episode's own variation
     np.testing.assert_allclose(cand[:, 1], targets[:, :3], atol=5e-3)
+    # a store without cached candidates gets the same ones replayed from a fresh reset (what `dnact diagnose` does)
+    from dnact_rl.diagnose import simulate_candidates
+
+    raw = {"keyframes.frame": torch.as_tensor(samples), "steps.state": torch.as_tensor(run.steps["state"])}
+    again = simulate_candidates("DNAct-LiftCylinder-v0", [{"seed": 3, "variation": 1}], [raw], cfg)
+    np.testing.assert_allclose(again[0], cand, atol=1e-4)
     data = _keyframe_rows(targets, cand, variation=1)
 
     own = keyframe_metrics(torch.as_tensor(targets), data, 72)
