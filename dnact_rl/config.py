@@ -591,6 +591,7 @@ def smoke_config() -> DNActConfig:
         "env.camera_names": ("front", "wrist"),
         "env.max_keyframes": 4,
         "demos.demos_per_task": 1,
+        "demos.holdout_per_task": 1,
         "demos.tasks": (),  # every task (tests pass the ones they use)
         "voxel.resolution": 20,  # > 16: the UNet's 1/16 level must keep > 1 voxel for BatchNorm
         "pretrain.iterations": 4,
