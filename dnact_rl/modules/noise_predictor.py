@@ -131,7 +131,11 @@ class ConditionalUnet1D(nn.Module):
         if timesteps.shape != lead:
             raise ValueError(f"expected timesteps of shape {tuple(lead)}, got {tuple(timesteps.shape)}")
         x = noisy_actions.reshape(-1, T, self.action_dim).transpose(1, 2)  # (B, D_a, T)
-        c = self.cond_encoder(torch.cat([self.step_encoder(timesteps.reshape(-1)), cond.reshape(-1, self.cond_dim)], dim=-1))
+        embedding, *step_mlp = self.step_encoder  # sinusoids in float32, then the parameters' dtype
+        step = embedding(timesteps.reshape(-1)).to(cond.dtype)
+        for layer in step_mlp:
+            step = layer(step)
+        c = self.cond_encoder(torch.cat([step, cond.reshape(-1, self.cond_dim)], dim=-1))
         skips = []
         for res1, res2, downsample in self.down:
             x = res2(res1(x, c), c)

@@ -12,6 +12,18 @@ Building blocks shared with the fusion decoder:
 * :class:`FeaturePropagation` — inverse-distance 3-NN interpolation back to the finer set,
   concatenated with the skip features, then an MLP.
 
+Speed (profiled on a 2-core CPU at the tiny preset, where a training step is many small ops):
+FPS and neighbour indices are computed without autograd; on CPU the sequential FPS loop runs
+in NumPy (same float32 arithmetic, same first-index argmax, so the same indices, at a fraction
+of torch's per-op overhead); :class:`PointNeXt` hands each set abstraction's centroid × point
+distance matrix, transposed, to the feature propagation that interpolates back onto those
+points (the same values bit for bit, so the same neighbours, without recomputing them);
+:func:`group` is an ``index_select`` on the flattened points (its backward is one
+``index_add_`` instead of advanced indexing's ``index_put_``); the neighbour max pool is
+``max`` (a scatter backward instead of ``amax``'s mask-and-divide; where a padded ball repeats
+its nearest point the gradient goes to one copy instead of being split over identical ones,
+which sums to the same gradient of the shared source point).
+
 Normalisation is ``LayerNorm`` over channels rather than PointNeXt's BatchNorm: every
 sample's output then depends on that sample only, so a batch of 1 at inference behaves as
 in training, resumed runs are exact, and DDP gradients equal single-process gradients.
@@ -21,6 +33,7 @@ Dimensions: ``B`` batch (any leading shape is flattened), ``N`` points, ``M`` ce
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -49,6 +62,14 @@ def farthest_point_sample(xyz: Tensor, num_samples: int) -> Tensor:
     B, N, _ = xyz.shape
     if not 0 < num_samples <= N:
         raise ValueError(f"expected 0 < num_samples <= N={N}, got {num_samples}")
+    if xyz.device.type == "cpu":
+        return torch.from_numpy(_fps_numpy(xyz.detach().float().permute(2, 0, 1).contiguous().numpy(), num_samples))
+    return _fps_torch(xyz, num_samples)
+
+
+def _fps_torch(xyz: Tensor, num_samples: int) -> Tensor:
+    """FPS as torch ops (the accelerator path): xyz (B, N, 3) → (B, M) int64."""
+    B, N, _ = xyz.shape
     coords = xyz.float().permute(2, 0, 1).contiguous()  # (3, B, N): per-axis slabs, fast elementwise updates
     idx = torch.zeros(B, num_samples, dtype=torch.long, device=xyz.device)
     dist = torch.full((B, N), float("inf"), device=xyz.device)
@@ -62,20 +83,69 @@ def farthest_point_sample(xyz: Tensor, num_samples: int) -> Tensor:
     return idx
 
 
+def _fps_numpy(coords: np.ndarray, num_samples: int) -> np.ndarray:
+    """FPS on CPU, the arithmetic of :func:`_fps_torch`: coords (3, B, N) float32 → (B, M) int64.
+
+    The squared distance is ``(dx² + dy²) + dz²`` in float32 (torch's sum over the axis slabs),
+    the running minimum the same, and ``argmax`` returns the first maximum in both, so the
+    indices are equal; an op here costs ~1 µs of overhead instead of torch's ~10.
+    """
+    _, B, N = coords.shape
+    x, y, z = coords
+    flat = coords.reshape(3, B * N)
+    offsets = np.arange(B, dtype=np.int64) * N
+    idx = np.zeros((B, num_samples), dtype=np.int64)
+    dist = np.full((B, N), np.inf, dtype=np.float32)
+    d = np.empty((B, N), dtype=np.float32)
+    t = np.empty((B, N), dtype=np.float32)
+    farthest = np.zeros(B, dtype=np.int64)
+    for i in range(num_samples):
+        idx[:, i] = farthest
+        centre = flat[:, farthest + offsets, None]  # (3, B, 1)
+        np.subtract(x, centre[0], out=d)
+        np.multiply(d, d, out=d)
+        np.subtract(y, centre[1], out=t)
+        np.multiply(t, t, out=t)
+        np.add(d, t, out=d)
+        np.subtract(z, centre[2], out=t)
+        np.multiply(t, t, out=t)
+        np.add(d, t, out=d)
+        np.minimum(dist, d, out=dist)
+        farthest = dist.argmax(-1)
+    return idx
+
+
 def _square_distances(a: Tensor, b: Tensor) -> Tensor:
-    """(B, M, 3), (B, N, 3) → (B, M, N) squared distances (clamped at 0)."""
-    d = a.square().sum(-1, keepdim=True) + b.square().sum(-1).unsqueeze(1) - 2.0 * a @ b.transpose(1, 2)
-    return d.clamp_min_(0.0)
+    """(B, M, 3), (B, N, 3) → (B, M, N) squared distances ``(|a|² + |b|²) − 2 a·b`` (clamped at 0).
+
+    Symmetric bit for bit: ``_square_distances(b, a)`` is the transpose (``test_pointnext``
+    checks it), which lets :class:`PointNeXt` reuse a matrix. In place after the first sum.
+    """
+    d = a.square().sum(-1, keepdim=True) + b.square().sum(-1).unsqueeze(1)
+    return d.sub_(torch.bmm(a, b.transpose(1, 2)).mul_(2.0)).clamp_min_(0.0)
+
+
+def distance_matrix(query: Tensor, xyz: Tensor) -> Tensor | None:
+    """Squared distances query × points (B, M, N) for reuse by :func:`knn` / :func:`ball_query`,
+    or ``None`` when the matrix exceeds the chunk budget (those then compute it in chunks)."""
+    _check_xyz("query", query)
+    _check_xyz("xyz", xyz)
+    if query.shape[0] * query.shape[1] * xyz.shape[1] > _CHUNK_ELEMENTS:
+        return None
+    with torch.no_grad():
+        return _square_distances(query.float(), xyz.float())
 
 
 @torch.no_grad()
-def knn(xyz: Tensor, query: Tensor, k: int) -> tuple[Tensor, Tensor]:
+def knn(xyz: Tensor, query: Tensor, k: int, sq_dist: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """The ``k`` nearest points of ``xyz`` to every query point.
 
     Args:
         xyz: (B, N, 3) reference points.
         query: (B, M, 3) query points.
         k: neighbours (≤ N).
+        sq_dist: optional (B, M, N) query × reference squared distances from
+            :func:`distance_matrix` (or its transpose), used instead of computing them.
 
     Returns:
         ``(sq_dist (B, M, k), idx (B, M, k) int64)``, nearest first.
@@ -87,6 +157,10 @@ def knn(xyz: Tensor, query: Tensor, k: int) -> tuple[Tensor, Tensor]:
     B, N, _ = xyz.shape
     M = query.shape[1]
     k = min(k, N)
+    if sq_dist is not None:
+        if sq_dist.shape != (B, M, N):
+            raise ValueError(f"expected sq_dist of shape {(B, M, N)}, got {tuple(sq_dist.shape)}")
+        return sq_dist.topk(k, dim=-1, largest=False, sorted=True)
     chunk = max(1, _CHUNK_ELEMENTS // max(1, B * N))
     dists, idxs = [], []
     for s in range(0, M, chunk):
@@ -94,11 +168,13 @@ def knn(xyz: Tensor, query: Tensor, k: int) -> tuple[Tensor, Tensor]:
         v, i = d.topk(k, dim=-1, largest=False, sorted=True)
         dists.append(v)
         idxs.append(i)
+    if len(dists) == 1:
+        return dists[0], idxs[0]
     return torch.cat(dists, 1), torch.cat(idxs, 1)
 
 
 @torch.no_grad()
-def ball_query(xyz: Tensor, centres: Tensor, radius: float, k: int) -> Tensor:
+def ball_query(xyz: Tensor, centres: Tensor, radius: float, k: int, sq_dist: Tensor | None = None) -> Tensor:
     """Up to ``k`` neighbours of each centre within ``radius``.
 
     Neighbours are the ``k`` nearest points; those farther than ``radius`` are replaced by
@@ -109,11 +185,12 @@ def ball_query(xyz: Tensor, centres: Tensor, radius: float, k: int) -> Tensor:
         centres: (B, M, 3) ball centres.
         radius: ball radius (same unit as xyz, metres).
         k: neighbours per ball.
+        sq_dist: optional (B, M, N) centre × point squared distances (see :func:`knn`).
 
     Returns:
         (B, M, k') int64 indices into N, ``k' = min(k, N)``.
     """
-    d, idx = knn(xyz, centres, k)
+    d, idx = knn(xyz, centres, k, sq_dist)
     return torch.where(d > radius * radius, idx[..., :1], idx)
 
 
@@ -129,8 +206,9 @@ def group(features: Tensor, idx: Tensor) -> Tensor:
     """
     if features.dim() != 3 or idx.dim() != 3 or features.shape[0] != idx.shape[0]:
         raise ValueError(f"expected features (B, N, C) and idx (B, M, k), got {tuple(features.shape)} and {tuple(idx.shape)}")
-    rows = torch.arange(features.shape[0], device=features.device).view(-1, 1, 1)
-    return features[rows, idx]
+    B, N, C = features.shape
+    flat = (idx + torch.arange(0, B * N, N, device=idx.device).view(-1, 1, 1)).reshape(-1)
+    return features.reshape(B * N, C).index_select(0, flat).view(*idx.shape, C)
 
 
 def mlp(dims: list[int] | tuple[int, ...], last_act: bool = True) -> nn.Sequential:
@@ -170,11 +248,17 @@ def grouped_mlp(in_dim: int, out_dim: int, num_layers: int) -> tuple[GroupedLine
     return GroupedLinear(in_dim, out_dim), nn.Sequential(*rest)
 
 
+def _relative(xyz: Tensor, idx: Tensor, centres: Tensor, radius: float) -> Tensor:
+    """Neighbour offsets from their centre in ball radii: xyz (B, N, 3), idx (B, M, k), centres (B, M, 3) → (B, M, k, 3)."""
+    return (group(xyz, idx) - centres.unsqueeze(2)) / radius
+
+
 class SetAbstraction(nn.Module):
     """PointNet++ set abstraction: FPS centroids, ball-query grouping, shared MLP, max pool.
 
     Forward: ``xyz (B, N, 3), features (B, N, C_in) → (new_xyz (B, M, 3), new_features (B, M, C_out))``
     with ``M = num_centroids`` (or ``N // stride`` when ``stride`` is given instead).
+    :meth:`sample` and :meth:`aggregate` are the two halves (indices, then features).
     """
 
     def __init__(self, in_dim: int, out_dim: int, radius: float, num_neighbors: int, *,
@@ -186,16 +270,27 @@ class SetAbstraction(nn.Module):
         self.radius, self.num_neighbors = float(radius), int(num_neighbors)
         self.first, self.mlp = grouped_mlp(in_dim, out_dim, num_layers)
 
-    def forward(self, xyz: Tensor, features: Tensor) -> tuple[Tensor, Tensor]:
+    def sample(self, xyz: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+        """Centroids and their balls (no autograd): xyz (B, N, 3) → ``(new_xyz (B, M, 3), idx (B, M, k) into N,
+        sq_dist (B, M, N) centroid × point squared distances, or None when over the chunk budget)``."""
         N = xyz.shape[1]
         m = self.num_centroids if self.num_centroids is not None else max(1, N // self.stride)
         m = min(m, N)
         centre_idx = farthest_point_sample(xyz, m)
         new_xyz = group(xyz, centre_idx.unsqueeze(-1)).squeeze(2)  # (B, M, 3)
-        idx = ball_query(xyz, new_xyz, self.radius, self.num_neighbors)
-        rel = (group(xyz, idx) - new_xyz.unsqueeze(2)) / self.radius
+        sq_dist = distance_matrix(new_xyz, xyz)
+        idx = ball_query(xyz, new_xyz, self.radius, self.num_neighbors, sq_dist)
+        return new_xyz, idx, sq_dist
+
+    def aggregate(self, xyz: Tensor, features: Tensor, new_xyz: Tensor, idx: Tensor) -> Tensor:
+        """Shared MLP over each ball, max-pooled: xyz (B, N, 3), features (B, N, C_in), new_xyz (B, M, 3), idx (B, M, k) → (B, M, C_out)."""
+        rel = _relative(xyz, idx, new_xyz, self.radius)
         h = self.mlp(self.first(features, idx, rel))  # (B, M, k, C_out)
-        return new_xyz, h.amax(dim=2)
+        return h.max(dim=2).values
+
+    def forward(self, xyz: Tensor, features: Tensor) -> tuple[Tensor, Tensor]:
+        new_xyz, idx, _ = self.sample(xyz)
+        return new_xyz, self.aggregate(xyz, features, new_xyz, idx)
 
 
 class InvResMLP(nn.Module):
@@ -218,8 +313,8 @@ class InvResMLP(nn.Module):
 
     def forward(self, xyz: Tensor, features: Tensor) -> Tensor:
         idx = ball_query(xyz, xyz, self.radius, self.num_neighbors)
-        rel = (group(xyz, idx) - xyz.unsqueeze(2)) / self.radius
-        h = self.local(self.first(features, idx, rel)).amax(dim=2)
+        rel = _relative(xyz, idx, xyz, self.radius)
+        h = self.local(self.first(features, idx, rel)).max(dim=2).values
         return self.act(features + self.pointwise(h))
 
 
@@ -227,7 +322,8 @@ class FeaturePropagation(nn.Module):
     """Interpolate coarse features onto fine points (inverse-distance 3-NN), concat skip, MLP.
 
     Forward: ``fine_xyz (B, N, 3), fine_features (B, N, C_skip), coarse_xyz (B, M, 3),
-    coarse_features (B, M, C_coarse) → (B, N, C_out)``.
+    coarse_features (B, M, C_coarse)[, sq_dist (B, N, M) fine × coarse squared distances to
+    reuse] → (B, N, C_out)``.
     """
 
     def __init__(self, coarse_dim: int, skip_dim: int, out_dim: int, k: int = 3) -> None:
@@ -235,8 +331,9 @@ class FeaturePropagation(nn.Module):
         self.k = k
         self.mlp = mlp([coarse_dim + skip_dim, out_dim, out_dim])
 
-    def forward(self, fine_xyz: Tensor, fine_features: Tensor, coarse_xyz: Tensor, coarse_features: Tensor) -> Tensor:
-        d, idx = knn(coarse_xyz, fine_xyz, self.k)
+    def forward(self, fine_xyz: Tensor, fine_features: Tensor, coarse_xyz: Tensor, coarse_features: Tensor,
+                sq_dist: Tensor | None = None) -> Tensor:
+        d, idx = knn(coarse_xyz, fine_xyz, self.k, sq_dist)
         w = 1.0 / (d.sqrt() + 1e-8)
         w = w / w.sum(-1, keepdim=True)
         interp = (group(coarse_features, idx) * w.unsqueeze(-1).to(coarse_features.dtype)).sum(2)
@@ -248,7 +345,8 @@ class PointNeXt(nn.Module):
 
     Stem MLP → ``num_stages`` × (SetAbstraction with ``stride``, width doubling, radius
     doubling; ``blocks_per_stage`` InvResMLP blocks) → FeaturePropagation back up to all
-    ``N`` input points → ``width`` channels per point.
+    ``N`` input points → ``width`` channels per point. Each stage's centroid × point distances
+    serve both its set abstraction and, transposed, the propagation back onto its input points.
 
     Args:
         cfg: :class:`~dnact_rl.config.PointNeXtConfig` (width = D_p, radius in metres).
@@ -282,15 +380,18 @@ class PointNeXt(nn.Module):
         xyz = xyz.reshape(-1, N, 3)
         h = self.stem(features.reshape(-1, N, self.in_dim))
         levels = [(xyz, h)]
+        distances = []  # per stage: (B, M, N) centroid × input-point squared distances, or None
         for sa, blocks in zip(self.down, self.blocks):
             p, f = levels[-1]
-            p, f = sa(p, f)
+            new_p, idx, sq_dist = sa.sample(p)
+            f = sa.aggregate(p, f, new_p, idx)
             for block in blocks:
-                f = block(p, f)
-            levels.append((p, f))
+                f = block(new_p, f)
+            levels.append((new_p, f))
+            distances.append(sq_dist)
         p, f = levels[-1]
-        for fp, (fine_p, fine_f) in zip(self.up, reversed(levels[:-1])):
-            f = fp(fine_p, fine_f, p, f)
+        for fp, (fine_p, fine_f), sq_dist in zip(self.up, reversed(levels[:-1]), reversed(distances)):
+            f = fp(fine_p, fine_f, p, f, sq_dist.transpose(1, 2) if sq_dist is not None else None)
             p = fine_p
         return self.head(f).reshape(*lead, N, -1)
 
@@ -301,4 +402,4 @@ def num_parameters(module: nn.Module, trainable_only: bool = False) -> int:
 
 
 __all__ = ["PointNeXt", "SetAbstraction", "GroupedLinear", "grouped_mlp", "InvResMLP", "FeaturePropagation", "farthest_point_sample", "knn",
-           "ball_query", "group", "mlp", "num_parameters"]
+           "ball_query", "distance_matrix", "group", "mlp", "num_parameters"]
