@@ -288,9 +288,15 @@ class PointNeXtConfig(_Section):
     radius: float = 0.05
     num_neighbors: int = 16
     blocks_per_stage: int = 1
+    # departure (0 at the paper preset): this fraction of the sampled points comes from points above
+    # above_height (world z, m; table top z = 0) — uniform sampling puts ~87 % of them on the table at tiny
+    above_table_fraction: float = 0.0
+    above_height: float = 0.01
 
     def __post_init__(self) -> None:
         _positive(self, "num_points", "width", "num_stages", "stride", "radius", "num_neighbors", "blocks_per_stage")
+        _check(isinstance(self.above_table_fraction, (int, float)) and 0.0 <= self.above_table_fraction <= 1.0,
+               "pointnext.above_table_fraction", "must be in [0, 1]", self.above_table_fraction)
 
 
 @dataclass
@@ -566,8 +572,11 @@ def tiny_config() -> DNActConfig:
                          tasks=("DNAct-TurnTap-v0", "DNAct-LiftCylinder-v0", "DNAct-SlideBlock-v0")),
         features=FeatureConfig(feature_dim=64, batch_size=8, input_size=128),
         voxel=VoxelConfig(resolution=32),
-        encoder=EncoderConfig(widths=(4, 8, 16, 32, 32, 64), out_channels=16),
-        render=RenderConfig(hidden_dim=64, num_layers=2, ray_batch=256, num_samples=24, num_importance=8, pos_freqs=4, dir_freqs=2),
+        # pretraining that reconstructs the scene (README "Pretraining at the tiny preset"): full-resolution width 16
+        # (4 lost the voxel colours), transparent start, standardised EfficientNet targets, depth term (a departure)
+        encoder=EncoderConfig(widths=(16, 16, 16, 32, 32, 64), out_channels=16),
+        render=RenderConfig(hidden_dim=64, num_layers=2, ray_batch=256, num_samples=24, num_importance=8, pos_freqs=4, dir_freqs=2,
+                            density_bias_init=-6.0, normalize_features=True, depth_weight=0.1),
         pretrain=PretrainConfig(iterations=400, lr=2e-3, log_every=20, eval_every=100, checkpoint_every=200, eval_keyframes=4),
         pointnext=PointNeXtConfig(num_points=512, width=16, num_stages=2, stride=4, radius=0.08, num_neighbors=8),
         fusion=FusionConfig(language_dim=32, proprio_dim=16, fused_dim=128, sa_points=(64, 16), sa_widths=(64, 128), sa_radius=(0.15, 0.3), num_neighbors=8),
@@ -577,8 +586,9 @@ def tiny_config() -> DNActConfig:
         policy=PolicyConfig(hidden_dim=128, translation="point_vote", instruction_whitening=True, language_film=True, pooled_heads=True),
         train=TrainConfig(batch_size=16, lr=1e-3, lr_schedule="cosine", iterations=3000, checkpoint_every=1000, log_every=25, augment=False,
                           point_pool=4, buffer_storage="memory"),
-        # one trained policy evaluated on 2 seeds (the paper preset trains one policy per seed)
-        eval=EvalConfig(episodes_per_task=5, seeds=(0, 1), validation_episodes=2, train_per_seed=False),
+        # one trained policy, 25 test episodes per task (the paper's count; 10 gave ±25-point intervals);
+        # the paper preset trains one policy per seed and runs 25 episodes on each of 3 seeds
+        eval=EvalConfig(episodes_per_task=25, seeds=(0,), validation_episodes=2, train_per_seed=False),
     )
 
 

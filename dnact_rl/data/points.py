@@ -31,12 +31,23 @@ def _t(x: torch.Tensor | np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(x)) if isinstance(x, np.ndarray) else torch.as_tensor(x)
 
 
+def _draw(valid: torch.Tensor, n: int, generator: torch.Generator | None) -> torch.Tensor:
+    """``n`` of the indices ``valid``: without replacement, or all of them once plus a draw with replacement."""
+    n_valid = int(valid.numel())
+    if n_valid >= n:
+        return valid[torch.randperm(n_valid, generator=generator)[:n]]
+    extra = valid[torch.randint(n_valid, (n - n_valid,), generator=generator)]
+    return torch.cat([valid, extra])[torch.randperm(n, generator=generator)]
+
+
 def sample_points(
     point_map: torch.Tensor | np.ndarray,
     point_mask: torch.Tensor | np.ndarray,
     rgb: torch.Tensor | np.ndarray,
     num_points: int,
     generator: torch.Generator | None = None,
+    above_fraction: float = 0.0,
+    above_height: float = 0.01,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Sample ``num_points`` valid points of a multi-camera observation.
 
@@ -46,6 +57,10 @@ def sample_points(
         rgb: ``(C, H, W, 3)`` uint8 colours (float input is taken to be in [0, 1] already).
         num_points: ``N``.
         generator: torch generator (for deterministic samples).
+        above_fraction: with ``f > 0``, ``round(f · N)`` of the points are drawn from the valid points
+            higher than ``above_height`` (world z, metres; the table top is z = 0) — as many as there
+            are — and the rest from the others, so objects and the arm are not drowned by the table
+            (≈ 87 % of uniformly drawn points at the tiny preset). ``0`` = uniform (the paper).
 
     Returns:
         ``points (N, 3)`` float32 and ``point_rgb (N, 3)`` float32 in [0, 1].
@@ -59,16 +74,22 @@ def sample_points(
         raise ValueError(f"expected rgb of shape {tuple(pm.shape)} to match point_map, got {tuple(col.shape)}")
     if isinstance(num_points, bool) or not isinstance(num_points, (int, np.integer)) or num_points <= 0:
         raise ValueError(f"num_points must be a positive int, got {num_points!r}")
-    valid = mask.reshape(-1).to(torch.bool).nonzero().squeeze(1)
-    n_valid = int(valid.numel())
-    if n_valid == 0:
+    if not 0.0 <= float(above_fraction) <= 1.0:
+        raise ValueError(f"above_fraction must be in [0, 1], got {above_fraction!r}")
+    flat_mask = mask.reshape(-1).to(torch.bool)
+    if not bool(flat_mask.any()):
         raise ValueError("cannot sample points: the point mask has no valid pixel (empty point cloud inside the bounds)")
     n = int(num_points)
-    if n_valid >= n:
-        pick = valid[torch.randperm(n_valid, generator=generator)[:n]]
+    if above_fraction > 0:
+        high = flat_mask & (pm.reshape(-1, 3)[:, 2] > above_height)
+        n_high = min(int(round(float(above_fraction) * n)), int(high.sum()))
+        parts = [_draw(high.nonzero().squeeze(1), n_high, generator)] if n_high else []
+        low = (flat_mask & ~high).nonzero().squeeze(1)
+        rest = low if low.numel() else high.nonzero().squeeze(1)
+        parts.append(_draw(rest, n - n_high, generator))
+        pick = torch.cat(parts)[torch.randperm(n, generator=generator)]
     else:
-        extra = valid[torch.randint(n_valid, (n - n_valid,), generator=generator)]
-        pick = torch.cat([valid, extra])[torch.randperm(n, generator=generator)]
+        pick = _draw(flat_mask.nonzero().squeeze(1), n, generator)
     points = pm.reshape(-1, 3)[pick].to(torch.float32)
     colours = col.reshape(-1, 3)[pick]
     colours = colours.to(torch.float32) / 255.0 if not colours.is_floating_point() else colours.to(torch.float32)

@@ -148,6 +148,7 @@ def build_keyframe_dataset(
                 for h in headers.values())
 
     n_points = int(cfg.pointnext.num_points)
+    above_fraction, above_height = float(cfg.pointnext.above_table_fraction), float(cfg.pointnext.above_height)
     T = int(cfg.demos.action_seq_len)
     bounds = cfg.env.bounds
     seed = int(cfg.train.seed)
@@ -171,7 +172,8 @@ def build_keyframe_dataset(
         for j in range(K):
             g = torch.Generator().manual_seed(seeds[j])
             try:
-                p, c = sample_points(kf[keys.POINT_MAP][j], kf[keys.POINT_MASK][j], kf[keys.RGB][j], n_points, g)
+                p, c = sample_points(kf[keys.POINT_MAP][j], kf[keys.POINT_MASK][j], kf[keys.RGB][j], n_points, g,
+                                     above_fraction, above_height)
             except ValueError as e:
                 raise ValueError(f"episode {eid} sample {j}: {e}") from e
             pts.append(p)

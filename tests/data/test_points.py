@@ -59,3 +59,30 @@ def test_bad_inputs_are_named():
         sample_points(pm, np.zeros_like(mask), rgb, 4)
     with pytest.raises(ValueError, match="num_points"):
         sample_points(pm, mask, rgb, 0)
+
+
+def _table_scene(n_table: int = 900, n_object: int = 100):
+    """(1, n, 1, 3) point map: a table at z = 0 and a few object points 5 cm above it."""
+    g = torch.Generator().manual_seed(0)
+    xy = torch.rand(n_table + n_object, 2, generator=g) - 0.5
+    z = torch.cat([torch.zeros(n_table), torch.full((n_object,), 0.05)])
+    pm = torch.cat([xy, z[:, None]], -1).reshape(1, -1, 1, 3)
+    return pm, torch.ones(pm.shape[:-1], dtype=torch.bool), torch.zeros(pm.shape, dtype=torch.uint8)
+
+
+def test_above_table_fraction_draws_that_share_above_the_table():
+    pm, mask, rgb = _table_scene()
+    uniform, _ = sample_points(pm, mask, rgb, 200, torch.Generator().manual_seed(1))
+    assert int((uniform[:, 2] > 0.01).sum()) < 40  # ~10 % of a uniform draw is above the table
+    pts, _ = sample_points(pm, mask, rgb, 200, torch.Generator().manual_seed(1), above_fraction=0.4)
+    assert int((pts[:, 2] > 0.01).sum()) == 80 and pts.unique(dim=0).shape[0] == 200  # exact share, no repeats
+    again, _ = sample_points(pm, mask, rgb, 200, torch.Generator().manual_seed(1), above_fraction=0.4)
+    assert torch.equal(pts, again)
+
+
+def test_above_table_fraction_takes_what_exists_and_fills_from_the_table():
+    pm, mask, rgb = _table_scene(n_table=900, n_object=10)
+    pts, _ = sample_points(pm, mask, rgb, 100, torch.Generator().manual_seed(2), above_fraction=0.5)
+    assert pts.shape == (100, 3) and int((pts[:, 2] > 0.01).sum()) == 10
+    with pytest.raises(ValueError, match=r"above_fraction must be in \[0, 1\]"):
+        sample_points(pm, mask, rgb, 10, above_fraction=1.5)
