@@ -22,7 +22,16 @@ rejected.
 Held-out evaluation: whole episodes (or, with one episode, whole keyframes) are held out
 (``cfg.pretrain.holdout_fraction``); their PSNR is measured before training and every
 ``eval_every`` steps on a fixed set of rays, deterministic sample positions, encoder in
-eval mode (as the policy will use it).
+eval mode (as the policy will use it). The **volume swap** check renders each evaluated
+keyframe's rays with the volume of the next evaluated keyframe (a cyclic shift of the
+list, so every ray is rendered once with its own and once with another scene's volume);
+``volume_swap_cost`` = normal PSNR − swapped PSNR (dB) says how much the render depends on
+the encoded scene (≈ 0: the field ignores ``v``).
+
+With ``cfg.render.normalize_features`` the feature targets are standardised per channel
+with statistics of the training features (:func:`feature_statistics` over
+``cfg.pretrain.feature_stats_keyframes`` keyframes); they are saved with every
+checkpoint and read back by :func:`load_feature_stats`.
 
 Outputs under ``out_dir``: ``checkpoints/step_XXXXXX`` (full state, for resuming),
 ``encoder`` (final encoder + config; what :func:`load_encoder` reads), ``metrics.json``,
@@ -48,7 +57,7 @@ from dnact_rl.config import DNActConfig, ConfigError, EncoderConfig
 from dnact_rl.data.voxelize import as_bounds, voxelize_observation
 from dnact_rl.modules.nerf import NeuralFeatureField, camera_rays, pixel_centers
 from dnact_rl.modules.voxel_unet3d import VoxelUNet3D, count_parameters
-from dnact_rl.objectives.rendering_loss import RenderingLoss, psnr
+from dnact_rl.objectives.rendering_loss import RenderingLoss, psnr, total_loss
 from dnact_rl.tracking import MetricLogger
 from storage.atomic import atomic_write_text
 from storage.checkpoints import CheckpointError, latest_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
@@ -244,26 +253,45 @@ def _device_of(module: torch.nn.Module) -> torch.device:
 
 
 @torch.no_grad()
-def _evaluate(loss_fn: RenderingLoss, scenes: Sequence[SceneViews], cfg: DNActConfig, rays_per_scene: int, seed: int) -> dict[str, float]:
-    """PSNR / feature MSE / depth error on fixed rays of ``scenes`` (eval mode, deterministic samples)."""
+def evaluate_rendering(loss_fn: RenderingLoss, scenes: Sequence[SceneViews], cfg: DNActConfig, rays_per_scene: int, seed: int) -> dict[str, float]:
+    """PSNR / feature MSE / depth error on fixed rays of ``scenes`` (eval mode, deterministic samples).
+
+    With two or more scenes also ``volume_swap_psnr`` (every scene's rays rendered with the
+    next scene's volume, cyclically) and ``volume_swap_cost`` = ``psnr − volume_swap_psnr``
+    (dB). Feature MSE is against the target the field renders (normalised if
+    ``cfg.render.normalize_features``).
+    """
     was_training = loss_fn.training
     loss_fn.eval()
-    se_rgb, se_feat, abs_depth, n, n_feat = 0.0, 0.0, 0.0, 0, 0
+    device = _device_of(loss_fn)
+    se_rgb, se_swap, se_feat, abs_depth, n, n_feat = 0.0, 0.0, 0.0, 0.0, 0, 0
+    rays = [ray_batch(scene, cfg, rays_per_scene, torch.Generator().manual_seed(seed + i)) for i, scene in enumerate(scenes)]
+
+    def render(volume: Tensor, td: TensorDict) -> Any:
+        coarse, fine = loss_fn.render_volume(volume, td["ray_origin"], td["ray_direction"], perturb=False)
+        return fine if fine is not None else coarse
+
     try:
-        for i, scene in enumerate(scenes):
-            g = torch.Generator().manual_seed(seed + i)
-            td = ray_batch(scene, cfg, rays_per_scene, g).to(_device_of(loss_fn))
-            coarse, fine = loss_fn.render(td["voxels"], td["ray_origin"], td["ray_direction"], perturb=False)
-            out = fine if fine is not None else coarse
+        for i, td in enumerate(rays):
+            td = td.to(device)
+            volume = loss_fn.encoder(td["voxels"])
+            out = render(volume, td)
             se_rgb += float(((out.rgb - td["ray_rgb"]) ** 2).sum())
-            se_feat += float(((out.feature - td["ray_feature"]) ** 2).sum())
+            se_feat += float(((out.feature - loss_fn.normalize_feature(td["ray_feature"])) ** 2).sum())
             abs_depth += float((out.depth - td["ray_depth"]).abs().sum())
             n += td["ray_rgb"].shape[1]
             n_feat += td["ray_feature"][0].numel()
+            if len(rays) > 1:  # this volume renders the previous scene's rays: each scene's rays once with another volume
+                other = rays[i - 1].to(device)
+                se_swap += float(((render(volume, other).rgb - other["ray_rgb"]) ** 2).sum())
     finally:
         loss_fn.train(was_training)
     mse = se_rgb / (3 * n)
-    return {"psnr": float(psnr(torch.tensor(mse))), "mse_rgb": mse, "mse_feature": se_feat / n_feat, "depth_abs_error": abs_depth / n}
+    result = {"psnr": float(psnr(torch.tensor(mse))), "mse_rgb": mse, "mse_feature": se_feat / n_feat, "depth_abs_error": abs_depth / n}
+    if len(rays) > 1:
+        result["volume_swap_psnr"] = float(psnr(torch.tensor(se_swap / (3 * n))))
+        result["volume_swap_cost"] = result["psnr"] - result["volume_swap_psnr"]
+    return result
 
 
 @torch.no_grad()
@@ -314,6 +342,7 @@ def save_views_png(path: Path, loss_fn: RenderingLoss, scenes: Sequence[SceneVie
         Hf, Wf = scene.features.shape[-2:]
         H, W = scene.point_mask.shape[-2:]
         gt_feat = torch.nn.functional.interpolate(scene.features[c:c + 1].to(torch.float32), size=(H, W), mode="nearest")[0].permute(1, 2, 0)
+        gt_feat = loss_fn.normalize_feature(gt_feat.to(_device_of(loss_fn))).cpu()  # the target the field renders
         mask = scene.point_mask[c]
         basis = fit_pca_basis(gt_feat.permute(2, 0, 1))  # one basis: equal colours = equal features
         pca_gt = feature_pca_rgb(gt_feat.permute(2, 0, 1), basis)
@@ -398,11 +427,31 @@ def split_scenes(scenes: Sequence[SceneViews], holdout_fraction: float, seed: in
     return [scenes[i] for i in tr], [scenes[i] for i in ho]
 
 
-def build_models(cfg: DNActConfig, feature_dim: int) -> RenderingLoss:
-    """Fresh encoder + feature field wrapped in the rendering loss."""
+def build_models(cfg: DNActConfig, feature_dim: int, feature_stats: tuple[Tensor, Tensor] | None = None) -> RenderingLoss:
+    """Fresh encoder + feature field wrapped in the rendering loss (``feature_stats`` for ``render.normalize_features``)."""
     encoder = VoxelUNet3D(cfg.encoder, in_channels=cfg.voxel.in_channels)
     nff = NeuralFeatureField(cfg.render, cfg.encoder.out_channels, feature_dim, cfg.env.bounds, cfg.voxel.resolution)
-    return RenderingLoss(encoder, nff, cfg.render, cfg.env.bounds)
+    return RenderingLoss(encoder, nff, cfg.render, cfg.env.bounds, feature_stats=feature_stats)
+
+
+def feature_statistics(scenes: Sequence[SceneViews], max_scenes: int) -> tuple[Tensor, Tensor]:
+    """Per-channel ``(mean, std)`` (D,) of the feature targets of ``scenes``' valid pixels (as rays read them).
+
+    Uses at most ``max_scenes`` scenes, evenly spaced over the sequence; ``std`` is clamped
+    to ≥ 1e-6 so a constant channel does not divide by zero.
+    """
+    if len(scenes) == 0 or max_scenes <= 0:
+        raise ValueError(f"feature statistics need at least one scene and max_scenes > 0, got {len(scenes)} and {max_scenes}")
+    picks = np.unique(np.linspace(0, len(scenes) - 1, min(len(scenes), max_scenes)).round().astype(int))
+    total, total_sq, count = None, None, 0
+    for i in picks:
+        f = scene_rays(scenes[int(i)], None)["feature"].to(torch.float64)  # (N, D)
+        total = f.sum(0) if total is None else total + f.sum(0)
+        total_sq = (f ** 2).sum(0) if total_sq is None else total_sq + (f ** 2).sum(0)
+        count += f.shape[0]
+    mean = total / count
+    std = (total_sq / count - mean ** 2).clamp_min(0.0).sqrt().clamp_min(1e-6)
+    return mean.to(torch.float32), std.to(torch.float32)
 
 
 def pretrain_on_scenes(cfg: DNActConfig, train_scenes: Sequence[SceneViews], holdout_scenes: Sequence[SceneViews], out_dir: str | Path,
@@ -429,19 +478,25 @@ def pretrain_on_scenes(cfg: DNActConfig, train_scenes: Sequence[SceneViews], hol
     torch.manual_seed(p.seed)
     gen = torch.Generator().manual_seed(p.seed)
     device = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    loss_fn = build_models(cfg, feature_dim).to(device)
+    ckpt_dir = out_dir / "checkpoints"
+    latest = latest_checkpoint(ckpt_dir) if resume else None
+    feature_stats: tuple[Tensor, Tensor] | None = None
+    if cfg.render.normalize_features:
+        if latest is not None:  # the resumed run keeps the statistics it started with
+            feature_stats = load_feature_stats(latest)
+        else:
+            feature_stats = feature_statistics(train_scenes, p.feature_stats_keyframes)
+    loss_fn = build_models(cfg, feature_dim, feature_stats).to(device)
     optimizer = torch.optim.Adam(loss_fn.parameters(), lr=p.lr)
     eval_split = "holdout" if len(holdout_scenes) else "train"
     pool = holdout_scenes if len(holdout_scenes) else train_scenes
     n_eval = min(len(pool), p.eval_keyframes)
     eval_scenes = [pool[int(i)] for i in np.linspace(0, len(pool) - 1, n_eval).round().astype(int)]  # loaded once
     eval_rays = p.eval_rays
-    ckpt_dir = out_dir / "checkpoints"
     history: list[dict[str, float]] = []
     start = 0
     before: dict[str, float] | None = None
     train_seconds = 0.0
-    latest = latest_checkpoint(ckpt_dir) if resume else None
     if latest is not None:
         state, meta = load_checkpoint(latest)
         if meta.get("config", {}).get("encoder") != cfg.encoder.to_dict() or meta.get("feature_dim") != feature_dim:
@@ -459,7 +514,7 @@ def pretrain_on_scenes(cfg: DNActConfig, train_scenes: Sequence[SceneViews], hol
             "pretrain.train_scenes": len(train_scenes), "pretrain.holdout_scenes": len(holdout_scenes),
             "pretrain.encoder_parameters": count_parameters(loss_fn.encoder), "pretrain.voxel_resolution": cfg.voxel.resolution})
     if before is None:
-        before = _evaluate(loss_fn, eval_scenes, cfg, eval_rays, seed=10_000)
+        before = evaluate_rendering(loss_fn, eval_scenes, cfg, eval_rays, seed=10_000)
         row = {"step": 0.0, **{f"eval/{k}": v for k, v in before.items()}}
         history.append(row)
         if logger is not None:
@@ -467,7 +522,7 @@ def pretrain_on_scenes(cfg: DNActConfig, train_scenes: Sequence[SceneViews], hol
 
     def save_full(step: int) -> Path:
         state = {"encoder": loss_fn.encoder.state_dict(), "field": loss_fn.field.state_dict(), "optimizer": optimizer.state_dict(),
-                 "rng": rng_state(), "generator": gen.get_state()}
+                 "rng": rng_state(), "generator": gen.get_state(), **_stats_state(feature_stats)}
         meta = {"kind": "dnact-pretrain-state", "step": step, "history": history, "before": before, "feature_dim": feature_dim,
                 "config": cfg.to_dict(), "train_seconds": train_seconds}
         return save_checkpoint(ckpt_dir / f"step_{step:06d}", state, meta)
@@ -484,12 +539,12 @@ def pretrain_on_scenes(cfg: DNActConfig, train_scenes: Sequence[SceneViews], hol
         scene = train_scenes[int(torch.randint(len(train_scenes), (1,), generator=gen))]
         td = ray_batch(scene, cfg, cfg.render.ray_batch, gen).to(device)
         out = loss_fn(td)
-        loss = out["loss_rgb"] + out["loss_feature"]
+        loss = total_loss(out)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
         train_seconds += time.perf_counter() - t0
-        window.append({"loss": float(loss.detach()), "loss_rgb": float(out["loss_rgb"].detach()), "loss_feature": float(out["loss_feature"].detach()),
+        window.append({"loss": float(loss.detach()), **{k: float(v.detach()) for k, v in out.items() if k.startswith("loss_")},
                        "psnr": float(out["psnr"]), "depth_abs_error": float(out["depth_abs_error"])})
         if bar is not None:
             bar.update(1)
@@ -502,7 +557,7 @@ def pretrain_on_scenes(cfg: DNActConfig, train_scenes: Sequence[SceneViews], hol
             if logger is not None:
                 logger.log_metrics({k: v for k, v in row.items() if k != "step"}, step=step)
         if step % p.eval_every == 0 or step == p.iterations:
-            ev = _evaluate(loss_fn, eval_scenes, cfg, eval_rays, seed=10_000)
+            ev = evaluate_rendering(loss_fn, eval_scenes, cfg, eval_rays, seed=10_000)
             row = {"step": float(step), **{f"eval/{k}": v for k, v in ev.items()}}
             history.append(row)
             if logger is not None:
@@ -512,8 +567,9 @@ def pretrain_on_scenes(cfg: DNActConfig, train_scenes: Sequence[SceneViews], hol
     if bar is not None:
         bar.close()
 
-    after = _evaluate(loss_fn, eval_scenes, cfg, eval_rays, seed=10_000)
-    final = save_encoder(out_dir / "encoder", loss_fn.encoder, cfg, meta={"step": p.iterations, "source": source or {}})
+    after = evaluate_rendering(loss_fn, eval_scenes, cfg, eval_rays, seed=10_000)
+    final = save_encoder(out_dir / "encoder", loss_fn.encoder, cfg, meta={"step": p.iterations, "source": source or {}},
+                         feature_stats=feature_stats)
     train_rows = [h for h in history if "train/loss" in h]
     metrics: dict[str, Any] = {
         "eval_split": eval_split,
@@ -521,6 +577,8 @@ def pretrain_on_scenes(cfg: DNActConfig, train_scenes: Sequence[SceneViews], hol
         "psnr_gain": after["psnr"] - before["psnr"],
         f"{eval_split}_mse_feature_before": before["mse_feature"], f"{eval_split}_mse_feature_after": after["mse_feature"],
         f"{eval_split}_depth_abs_error_before": before["depth_abs_error"], f"{eval_split}_depth_abs_error_after": after["depth_abs_error"],
+        **{f"{eval_split}_volume_swap_cost_{when}": ev["volume_swap_cost"] for when, ev in (("before", before), ("after", after))
+           if "volume_swap_cost" in ev},
         "train_loss_first": train_rows[0]["train/loss"] if train_rows else float("nan"),
         "train_loss_last": train_rows[-1]["train/loss"] if train_rows else float("nan"),
         "iterations": p.iterations, "train_seconds": train_seconds,
@@ -544,11 +602,35 @@ def pretrain_on_scenes(cfg: DNActConfig, train_scenes: Sequence[SceneViews], hol
 
 
 # ----------------------------------------------------------------------------- checkpoints
-def save_encoder(path: str | Path, encoder: VoxelUNet3D, cfg: DNActConfig, meta: dict[str, Any] | None = None) -> Path:
-    """Write the encoder weights with the config that built it (and the voxel settings it expects)."""
+def _stats_state(feature_stats: tuple[Tensor, Tensor] | None) -> dict[str, Tensor]:
+    return {} if feature_stats is None else {"feature_mean": feature_stats[0].cpu(), "feature_std": feature_stats[1].cpu()}
+
+
+def save_encoder(path: str | Path, encoder: VoxelUNet3D, cfg: DNActConfig, meta: dict[str, Any] | None = None,
+                 feature_stats: tuple[Tensor, Tensor] | None = None) -> Path:
+    """Write the encoder weights with the config that built it (and the voxel settings it expects).
+
+    ``feature_stats`` (``render.normalize_features``): the per-channel mean / std of the
+    feature targets, read back by :func:`load_feature_stats`.
+    """
     doc = {"kind": ENCODER_CHECKPOINT_KIND, "config": cfg.to_dict(), "in_channels": encoder.in_channels,
            "voxel_resolution": cfg.voxel.resolution, "bounds": [list(b) for b in cfg.env.bounds], **(meta or {})}
-    return save_checkpoint(path, {"encoder": encoder.state_dict()}, doc)
+    return save_checkpoint(path, {"encoder": encoder.state_dict(), **_stats_state(feature_stats)}, doc)
+
+
+def load_feature_stats(checkpoint: str | Path) -> tuple[Tensor, Tensor]:
+    """``(mean, std)`` (D,) of the feature targets a checkpoint (encoder or ``step_*`` state) was pretrained against.
+
+    Only runs with ``render.normalize_features`` save them; a checkpoint without them (made
+    with normalisation off, or before the statistics were saved) raises
+    :class:`CheckpointError` (its features were used un-normalised).
+    """
+    state, meta = load_checkpoint(checkpoint)
+    if "feature_mean" not in state or "feature_std" not in state:
+        on = meta.get("config", {}).get("render", {}).get("normalize_features")
+        raise CheckpointError(f"checkpoint {checkpoint} holds no feature statistics (render.normalize_features was {on!r}; "
+                              "without normalisation the targets were the raw 2D features)")
+    return state["feature_mean"], state["feature_std"]
 
 
 def load_encoder(checkpoint: str | Path) -> VoxelUNet3D:

@@ -9,13 +9,16 @@ import torch
 from dnact_rl.config import ConfigError, make_config
 from dnact_rl.modules.nerf import camera_rays, pixel_centers
 from dnact_rl.modules.voxel_unet3d import VoxelUNet3D
-from dnact_rl.pretrain import (load_encoder, pretrain_on_scenes, scene_rays, scene_voxels, split_holdout, split_scenes,
-                               synthetic_box_scenes)
+from dnact_rl.pretrain import (build_models, evaluate_rendering, feature_statistics, load_encoder, load_feature_stats,
+                               pretrain_on_scenes, scene_rays, scene_voxels, split_holdout, split_scenes, synthetic_box_scenes)
 from dnact_rl.tracking import MemoryLogger
 from storage.checkpoints import CheckpointError, save_checkpoint
 
 #: Stated margin: on unseen synthetic scenes, 160 steps raise PSNR by at least this much (measured ≈ 7-8 dB).
 PSNR_GAIN_DB = 5.0
+#: Stated margin: after those 160 steps, rendering a held-out scene with another scene's volume costs at least this much
+#: (measured 0.31 dB: the boxes fill few of the 32² pixels; exactly 0 when the render ignores v, see below).
+SWAP_COST_DB = 0.15
 
 
 def _learning_cfg(iterations: int = 160, **extra):
@@ -40,7 +43,11 @@ def test_pretraining_lowers_loss_and_raises_heldout_psnr(tmp_path):
     assert m["eval_split"] == "holdout"
     assert m["holdout_psnr_after"] - m["holdout_psnr_before"] >= PSNR_GAIN_DB, m
     assert m["holdout_depth_abs_error_after"] < 0.6 * m["holdout_depth_abs_error_before"], m
-    assert m["holdout_mse_feature_after"] < 0.5 * m["holdout_mse_feature_before"], m
+    # standardised targets (render.normalize_features at tiny): "before" ≈ 1, their variance; measured after/before ≈ 0.7
+    assert m["holdout_mse_feature_after"] < 0.8 * m["holdout_mse_feature_before"], m
+    # the render depends on the encoded scene: another scene's volume costs PSNR (stated margin)
+    assert m["holdout_volume_swap_cost_after"] >= SWAP_COST_DB, m
+    assert len(logger.series("eval/volume_swap_cost")) == 3
     assert m["train_loss_last"] < 0.7 * m["train_loss_first"], m  # means of the first and last 20 steps
     assert m["rays_per_s"] > 0 and m["encoder_parameters"] > 0
     # curves and pictures, through the logger too
@@ -59,12 +66,14 @@ def test_pretraining_lowers_loss_and_raises_heldout_psnr(tmp_path):
     assert not torch.allclose(out, fresh(vox))
 
 
-def test_resumed_run_matches_uninterrupted_run(tmp_path):
+@pytest.mark.parametrize("normalize", [False, True])
+def test_resumed_run_matches_uninterrupted_run(tmp_path, normalize):
+    extra = {"render.normalize_features": normalize}
     scenes = synthetic_box_scenes(3, _smoke_cfg(6), seed=1, image_size=16)
     train, held = split_scenes(scenes, 0.34, seed=0)
-    full = pretrain_on_scenes(_smoke_cfg(6), train, held, tmp_path / "full", progress=False)
-    pretrain_on_scenes(_smoke_cfg(4), train, held, tmp_path / "resumed", progress=False)
-    resumed = pretrain_on_scenes(_smoke_cfg(6), train, held, tmp_path / "resumed", progress=False)
+    full = pretrain_on_scenes(_smoke_cfg(6, **extra), train, held, tmp_path / "full", progress=False)
+    pretrain_on_scenes(_smoke_cfg(4, **extra), train, held, tmp_path / "resumed", progress=False)
+    resumed = pretrain_on_scenes(_smoke_cfg(6, **extra), train, held, tmp_path / "resumed", progress=False)
     a, b = load_encoder(full.checkpoint).state_dict(), load_encoder(resumed.checkpoint).state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert [h["step"] for h in resumed.history] == [h["step"] for h in full.history]
@@ -77,6 +86,36 @@ def test_resume_refuses_a_checkpoint_of_another_encoder(tmp_path):
     other = _smoke_cfg(4, **{"encoder.out_channels": 8})
     with pytest.raises(CheckpointError, match="another encoder config"):
         pretrain_on_scenes(other, scenes[:1], scenes[1:], tmp_path, progress=False)
+
+
+def test_volume_swap_cost_is_zero_when_the_render_ignores_the_volume():
+    cfg = _smoke_cfg(2)
+    scenes = synthetic_box_scenes(3, cfg, seed=5, image_size=16)
+    loss_fn = build_models(cfg, cfg.features.feature_dim, feature_statistics(scenes, 3))
+    ev = evaluate_rendering(loss_fn, scenes, cfg, 64, seed=0)
+    assert ev["volume_swap_cost"] == pytest.approx(ev["psnr"] - ev["volume_swap_psnr"])
+    with torch.no_grad():  # the field's input no longer reads v_x: every volume renders the same image
+        loss_fn.field.input.weight[:, -cfg.encoder.out_channels:] = 0.0
+    ev = evaluate_rendering(loss_fn, scenes, cfg, 64, seed=0)
+    assert abs(ev["volume_swap_cost"]) < 1e-4, ev
+    assert "volume_swap_cost" not in evaluate_rendering(loss_fn, scenes[:1], cfg, 64, seed=0)  # needs two scenes
+
+
+def test_feature_statistics_are_saved_with_the_encoder_and_checkpoints_without_them_say_so(tmp_path):
+    cfg = _smoke_cfg(2, **{"render.normalize_features": True})
+    scenes = synthetic_box_scenes(3, cfg, seed=2, image_size=16)
+    res = pretrain_on_scenes(cfg, scenes[:2], scenes[2:], tmp_path / "on", progress=False)
+    mean, std = load_feature_stats(res.checkpoint)
+    feats = torch.cat([scene_rays(s, None)["feature"] for s in scenes[:2]])  # every valid training pixel, not the held-out scene
+    torch.testing.assert_close(mean, feats.mean(0), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(std, feats.std(0, unbiased=False), atol=1e-5, rtol=1e-5)
+    assert bool((std > 0.1).all())
+    a, b = feature_statistics(scenes[:2], max_scenes=1)  # a subset of the keyframes gives other statistics
+    assert not torch.allclose(a, mean)
+    assert load_encoder(res.checkpoint).out_channels == cfg.encoder.out_channels  # the encoder loads as before
+    off = pretrain_on_scenes(_smoke_cfg(2, **{"render.normalize_features": False}), scenes[:2], scenes[2:], tmp_path / "off", progress=False)
+    with pytest.raises(CheckpointError, match="no feature statistics.*normalize_features was False"):
+        load_feature_stats(off.checkpoint)
 
 
 def test_without_holdout_scenes_evaluation_is_on_training_scenes(tmp_path):

@@ -33,9 +33,6 @@ from torch import Tensor, nn
 from dnact_rl.config import RenderConfig
 from dnact_rl.data.voxelize import BoundsLike, as_bounds
 
-#: Initial bias of the density output: softplus(-3) ≈ 0.05 per voxel length.
-DENSITY_BIAS_INIT = -3.0
-
 #: (points (..., 3), directions (..., 3)) → (sigma (...,), rgb (..., 3), feature (..., D)).
 FieldFn = Callable[[Tensor, Tensor], tuple[Tensor, Tensor, Tensor]]
 
@@ -92,7 +89,9 @@ class NeuralFeatureField(nn.Module):
     direction, ``dir_freqs`` frequencies). Colour is a sigmoid in [0, 1]; the feature is
     linear. Density is ``softplus(raw) / voxel_size`` (1/m), i.e. measured per voxel
     length, so an output near 1 makes one voxel of material mostly opaque at any
-    resolution.
+    resolution. The density head starts at bias ``cfg.density_bias_init`` (b): empty space
+    starts with optical depth ``softplus(b)`` per voxel length (b = −3: 0.049, so a ray
+    crossing 32 voxels is ≈ 80 % opaque before training; b = −6: 0.0025, ≈ 8 %).
 
     Shapes: points (..., 3), directions (..., 3), volume_features (..., C_v) →
     sigma (...,), rgb (..., 3), feature (..., feature_dim).
@@ -118,8 +117,8 @@ class NeuralFeatureField(nn.Module):
         self.bottleneck = nn.Linear(H, H)
         self.rgb_head = nn.Sequential(nn.Linear(H + dir_dim, H // 2), nn.ReLU(), nn.Linear(H // 2, 3))
         self.feature_head = nn.Sequential(nn.Linear(H + dir_dim, H), nn.ReLU(), nn.Linear(H, feature_dim))
-        # start nearly transparent (σ·voxel ≈ 0.05) so early rays see the whole box, not the first sample
-        nn.init.constant_(self.density.bias, DENSITY_BIAS_INIT)
+        # how transparent empty space starts (see the class docstring)
+        nn.init.constant_(self.density.bias, cfg.density_bias_init)
 
     def forward(self, points: Tensor, directions: Tensor, volume_features: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         if points.shape[-1] != 3 or directions.shape != points.shape:

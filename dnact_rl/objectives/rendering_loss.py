@@ -4,7 +4,16 @@
 512), with ``λ_feat = cfg.render.feature_weight`` (paper 0.01). Both terms are element-wise
 mean squared errors (GNFactor's reduction) and, when importance sampling is on, are summed
 over the coarse and the fine pass (as NeRF / GNFactor do). ``loss_feature`` already
-carries ``λ_feat``, so the total is ``loss_rgb + loss_feature``.
+carries ``λ_feat``; the total is the sum of the output's ``loss_*`` terms (:func:`total_loss`).
+
+Two departures from the paper's objective, both off at the paper preset:
+
+* ``cfg.normalize_features``: the target is ``(F − μ) / s`` with per-channel statistics
+  ``μ, s`` of the training features (given as ``feature_stats``), so ``λ_feat`` weighs a
+  unit-variance target whatever the 2D extractor's scale; the field then renders
+  standardised features.
+* ``cfg.depth_weight > 0``: ``loss_depth = λ_depth · |D − D̂|`` (mean over rays, metres,
+  summed over the passes) against the observed camera-z depth ``ray_depth``.
 """
 from __future__ import annotations
 
@@ -36,6 +45,11 @@ def psnr(mse: Tensor) -> Tensor:
     return -10.0 * torch.log10(mse.clamp_min(1e-10))
 
 
+def total_loss(out: TensorDictBase) -> Tensor:
+    """Sum of the ``loss_*`` entries of a :class:`RenderingLoss` output (what the optimiser minimises)."""
+    return sum(v for k, v in out.items() if isinstance(k, str) and k.startswith("loss_"))
+
+
 class RenderingLoss(LossModule):
     """Encode voxels with the 3D UNet, render rays through the neural feature field, compare.
 
@@ -44,14 +58,18 @@ class RenderingLoss(LossModule):
         field: the :class:`NeuralFeatureField` decoder (discarded after pretraining).
         cfg: render settings (samples, importance samples, near/far, feature weight).
         bounds: workspace bounds of the voxel grid.
+        feature_stats: ``(mean, std)`` (D,) per-channel statistics of the training feature
+            targets; required when ``cfg.normalize_features`` (else ignored).
 
     Input TensorDict (batch ``[B]``, one entry per scene): ``voxels``, ``ray_origin``,
-    ``ray_direction``, ``ray_rgb``, ``ray_feature`` and optionally ``ray_depth`` (keys
-    configurable with :meth:`set_keys`).
+    ``ray_direction``, ``ray_rgb``, ``ray_feature`` and ``ray_depth`` (optional unless
+    ``cfg.depth_weight > 0``; keys configurable with :meth:`set_keys`).
 
-    Output TensorDict: ``loss_rgb``, ``loss_feature`` (weighted by λ_feat), and detached
-    metrics ``psnr`` (fine pass if any), ``mse_rgb``, ``mse_feature`` and, when
-    ``ray_depth`` is given, ``depth_abs_error`` (metres).
+    Output TensorDict: ``loss_rgb``, ``loss_feature`` (weighted by λ_feat), ``loss_depth``
+    (only when ``cfg.depth_weight > 0``), and detached metrics ``psnr`` (fine pass if any),
+    ``mse_rgb``, ``mse_feature`` (against the normalised target when
+    ``cfg.normalize_features``) and, when ``ray_depth`` is given, ``depth_abs_error``
+    (metres).
     """
 
     @dataclass
@@ -68,12 +86,31 @@ class RenderingLoss(LossModule):
     default_keys = _AcceptedKeys
     out_keys = ["loss_rgb", "loss_feature", "psnr", "mse_rgb", "mse_feature"]
 
-    def __init__(self, encoder: VoxelUNet3D, field: NeuralFeatureField, cfg: RenderConfig, bounds: BoundsLike) -> None:
+    def __init__(self, encoder: VoxelUNet3D, field: NeuralFeatureField, cfg: RenderConfig, bounds: BoundsLike,
+                 feature_stats: tuple[Tensor, Tensor] | None = None) -> None:
         super().__init__()
         self.encoder = encoder
         self.field = field
         self.cfg = cfg
         self.register_buffer("bounds", as_bounds(bounds), persistent=False)
+        D = field.feature_dim
+        mean, std = torch.zeros(D), torch.ones(D)
+        if cfg.normalize_features:
+            if feature_stats is None:
+                raise ValueError("render.normalize_features is on but no feature_stats (mean, std) were given")
+            mean, std = (torch.as_tensor(t, dtype=torch.float32).reshape(-1) for t in feature_stats)
+            if mean.shape != (D,) or std.shape != (D,):
+                raise ValueError(f"expected feature_stats of shape ({D},) each, got {tuple(mean.shape)} and {tuple(std.shape)}")
+            if not bool((std > 0).all()) or not bool(torch.isfinite(mean).all() & torch.isfinite(std).all()):
+                raise ValueError(f"expected finite feature_stats with std > 0, got std min {float(std.min())}")
+        self.register_buffer("feature_mean", mean, persistent=False)
+        self.register_buffer("feature_std", std, persistent=False)
+
+    def normalize_feature(self, feature: Tensor) -> Tensor:
+        """(..., D) 2D feature → the target the field renders: standardised if ``cfg.normalize_features``, else as is."""
+        if not self.cfg.normalize_features:
+            return feature
+        return (feature - self.feature_mean) / self.feature_std
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -109,7 +146,7 @@ class RenderingLoss(LossModule):
         if target_feature.shape != (*origins.shape[:-1], self.field.feature_dim):
             raise ValueError(f"expected {k.ray_feature} of shape {(*origins.shape[:-1], self.field.feature_dim)}, got {tuple(target_feature.shape)}")
         target_rgb = target_rgb.to(torch.float32)
-        target_feature = target_feature.to(torch.float32)
+        target_feature = self.normalize_feature(target_feature.to(torch.float32))
         coarse, fine = self.render(voxels, origins, directions)
         passes = [coarse] if fine is None else [coarse, fine]
         loss_rgb = sum(F.mse_loss(p.rgb, target_rgb) for p in passes)
@@ -126,5 +163,12 @@ class RenderingLoss(LossModule):
         }
         depth = tensordict.get(k.ray_depth, None)
         if depth is not None:
-            out["depth_abs_error"] = (last.depth.detach() - depth.to(torch.float32)).abs().mean()
+            if depth.shape != origins.shape[:-1]:
+                raise ValueError(f"expected {k.ray_depth} of shape {tuple(origins.shape[:-1])}, got {tuple(depth.shape)}")
+            depth = depth.to(torch.float32)
+            out["depth_abs_error"] = (last.depth.detach() - depth).abs().mean()
+        if self.cfg.depth_weight > 0:
+            if depth is None:
+                raise ValueError(f"render.depth_weight = {self.cfg.depth_weight} needs the observed depth {k.ray_depth!r} in the input")
+            out["loss_depth"] = self.cfg.depth_weight * sum((p.depth - depth).abs().mean() for p in passes)
         return TensorDict(out, batch_size=[])

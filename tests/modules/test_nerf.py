@@ -187,3 +187,17 @@ def test_field_outputs_density_colour_feature_for_any_leading_shape():
     assert torch.all(sigma >= 0) and torch.all((rgb >= 0) & (rgb <= 1))
     with pytest.raises(ValueError, match="volume_features of shape"):
         field(pts, pts, torch.randn(2, 3, 4, 6))
+
+
+@pytest.mark.parametrize("bias", [-3.0, -6.0])
+def test_density_bias_init_sets_the_starting_optical_depth_per_voxel(bias):
+    """At initialisation (density weights zeroed to isolate the bias) every point has σ · voxel = softplus(b)."""
+    field = NeuralFeatureField(RenderConfig(hidden_dim=16, num_layers=2, pos_freqs=2, dir_freqs=1, density_bias_init=bias),
+                               volume_dim=5, feature_dim=3, bounds=BOUNDS, resolution=10)
+    torch.nn.init.zeros_(field.density.weight)
+    pts = torch.rand(64, 3) - torch.tensor([0.5, 0.5, 0.0])
+    sigma, _, _ = field(pts, torch.randn(64, 3), torch.randn(64, 5))
+    torch.testing.assert_close(sigma * field.voxel_size, torch.full((64,), math.log1p(math.exp(bias))))
+    # -6 leaves a ray across 10 voxels nearly transparent (< 3 % opacity); -3 does not (> 35 %)
+    opacity = 1 - math.exp(-10 * math.log1p(math.exp(bias)))
+    assert (opacity < 0.03) if bias == -6.0 else (opacity > 0.35)
