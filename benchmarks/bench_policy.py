@@ -10,9 +10,16 @@ Prints, in one run (all numbers measured here, medians over ``--repeats``):
    ``diffusion.num_inference_steps``-step DDPM sampling, both from the same v_f; and the
    full actors (point sampling + encoder + PointNeXt + fusion + head / sampler). Goal ≥ 50×
    for head vs sampling.
+3. **train_policy throughput**: steps/s of a real :func:`dnact_rl.train.train_policy` run
+   (``--train-steps`` steps) on a small synthetic keyframe dataset with cached v_s and the
+   preset's point pool, so the data path — replay-buffer sampling, point-pool draws,
+   collation, augmentation — is in the number. Where the preset recomputes v_s per step under
+   augmentation (paper), the run keeps the cached v_s instead (``train.augment_recompute=False``;
+   line [1] gives the recompute cost).
 
 Inputs are synthetic observations of the preset's camera / image sizes (speed does not
-depend on the content). Usage::
+depend on the content). Wall-clock medians: on a CPU shared with other jobs compare the
+ratios of one run, not absolute times across runs. Usage::
 
     python benchmarks/bench_policy.py --preset tiny
     python benchmarks/bench_policy.py --preset paper --batch-size 2 --repeats 2
@@ -20,8 +27,10 @@ depend on the content). Usage::
 from __future__ import annotations
 
 import argparse
+import logging
 import statistics
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -37,7 +46,7 @@ from dnact_rl.config import make_config  # noqa: E402
 from dnact_rl.data.points import sample_points  # noqa: E402
 from dnact_rl.modules.voxel_unet3d import VoxelUNet3D  # noqa: E402
 from dnact_rl.objectives.dnact_loss import DNActLoss  # noqa: E402
-from dnact_rl.train import parameter_counts, train_step  # noqa: E402
+from dnact_rl.train import parameter_counts, train_policy, train_step  # noqa: E402
 
 
 def _sync() -> None:
@@ -77,6 +86,37 @@ def synthetic_batch(cfg, batch: int, seed: int = 0) -> TensorDict:
     }, batch_size=[batch])
 
 
+def synthetic_dataset(cfg, tasks: int = 3, per_task: int = 8, seed: int = 0) -> TensorDict:
+    """``tasks × per_task`` keyframe samples as ``train_policy`` reads them: a point pool of
+    ``train.point_pool × pointnext.num_points`` points with cached v_s, one instruction per task."""
+    g = torch.Generator().manual_seed(seed)
+    n, T = tasks * per_task, cfg.demos.action_seq_len
+    pool = cfg.pointnext.num_points * cfg.train.point_pool
+    lo, hi = torch.tensor(cfg.env.bounds)
+    centre = (lo + hi) / 2
+    lang = torch.randn(tasks, cfg.features.language_dim, generator=g)
+    task = torch.arange(tasks).repeat_interleave(per_task)
+    return TensorDict({
+        K.POINTS: centre + 0.3 * (torch.rand(n, pool, 3, generator=g) - 0.5), K.POINT_RGB: torch.rand(n, pool, 3, generator=g),
+        K.SEMANTIC_FEATURES: torch.randn(n, pool, cfg.encoder.out_channels, generator=g),
+        K.PROPRIO: torch.randn(n, 18, generator=g), K.LANG_EMB: lang[task], K.TASK_ID: task,
+        K.TARGET_TRANS: centre + 0.1 * (torch.rand(n, 3, generator=g) - 0.5), K.TARGET_ROT: torch.randint(18, 54, (n, 3), generator=g),
+        K.TARGET_OPEN: torch.randint(0, 2, (n,), generator=g), K.TARGET_COLLISION: torch.randint(0, 2, (n,), generator=g),
+        K.ACTION_SEQ: torch.rand(n, T, 9, generator=g) * 2 - 1,
+    }, batch_size=[n])
+
+
+def train_policy_steps_per_second(cfg, steps: int) -> tuple[float, dict]:
+    """Steps/s of ``train_policy`` over ``steps`` steps (its own mean step time: sampling to Adam) and the overrides used."""
+    over = {"train.iterations": steps, "train.log_every": steps, "train.checkpoint_every": steps}
+    if cfg.train.augment and cfg.train.augment_recompute:
+        over["train.augment_recompute"] = False  # cached v_s: no frozen encoder in the loop (line [1] prices it)
+    run_cfg = cfg.replace(**over)
+    with tempfile.TemporaryDirectory() as out:
+        result = train_policy(run_cfg, synthetic_dataset(run_cfg), out, progress=False)
+    return 1.0 / result.metrics["step_seconds"], {k: v for k, v in over.items() if not k.endswith(("_every", "iterations"))}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", default="tiny", choices=("tiny", "paper", "smoke"))
@@ -84,7 +124,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's choice)")
     ap.add_argument("--device", default="cpu", help="cpu or cuda")
+    ap.add_argument("--train-steps", type=int, default=30, help="steps of the train_policy run in [3] (0 = skip)")
     args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
     if args.threads:
         torch.set_num_threads(args.threads)
     over = {"train.batch_size": args.batch_size} if args.batch_size else {}
@@ -111,9 +153,9 @@ def main(argv: list[str] | None = None) -> int:
     t_recompute = _median_time(lambda: train_step(loss_recompute, opt, batch), args.repeats)
     t_encoder = _median_time(lambda: semantic(batch[K.POINT_MAP], batch[K.POINT_MASK], batch[K.RGB], batch[K.POINTS]), args.repeats)
     print("\n[1] training step (forward + backward + Adam)")
-    print(f"  cached v_s          {t_cached * 1e3:10.1f} ms")
+    print(f"  cached v_s          {t_cached * 1e3:10.1f} ms   (goal at tiny <= 60 ms)")
     print(f"  recompute encoder   {t_recompute * 1e3:10.1f} ms   (encoder alone {t_encoder * 1e3:.1f} ms)")
-    print(f"  speed-up            {t_recompute / t_cached:10.1f} x   (goal >= 10x)")
+    print(f"  speed-up            {t_recompute / t_cached:10.1f} x   (goal >= 10x at paper, >= 5x at tiny)")
 
     model.eval()
     obs = batch[0].select(K.POINT_MAP, K.POINT_MASK, K.RGB, K.PROPRIO, K.LANG_EMB)
@@ -126,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
 
     @torch.no_grad()
     def head():
-        return decoder(*model.heads(*head_inputs))
+        return decoder(*model.heads(**head_inputs))
 
     @torch.no_grad()
     def diffuse():
@@ -144,9 +186,16 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  policy head (from v_f)        {t_head * 1e3:10.3f} ms")
     print(f"  {steps}-step DDPM (from v_f)      {t_diff * 1e3:10.3f} ms")
     print(f"  speed-up                      {t_diff / t_head:10.1f} x   (goal >= 50x)")
-    print(f"  full actor, policy head       {t_actor_head * 1e3:10.1f} ms")
+    print(f"  full actor, policy head       {t_actor_head * 1e3:10.1f} ms   (goal at tiny <= 15 ms)")
     print(f"  full actor, {steps}-step DDPM     {t_actor_diff * 1e3:10.1f} ms")
     print(f"  speed-up (same encoder)       {t_actor_diff / t_actor_head:10.1f} x")
+
+    if args.train_steps > 0:
+        rate, over = train_policy_steps_per_second(cfg, args.train_steps)
+        print(f"\n[3] train_policy, {args.train_steps} steps on a synthetic dataset (buffer sampling, point-pool draws, "
+              f"collation{', augmentation' if cfg.train.augment else ''}){' with ' + str(over) if over else ''}")
+        print(f"  steps/s                       {rate:10.2f}      ({1e3 / rate:.1f} ms a step; "
+              f"{1e3 / rate / (t_cached * 1e3):.2f} x the cached step of [1])")
     return 0
 
 
