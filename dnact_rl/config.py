@@ -573,11 +573,12 @@ def tiny_config() -> DNActConfig:
         features=FeatureConfig(feature_dim=64, batch_size=8, input_size=128),
         voxel=VoxelConfig(resolution=32),
         # pretraining that reconstructs the scene (README "Pretraining at the tiny preset"): full-resolution width 16
-        # (4 lost the voxel colours), transparent start, standardised EfficientNet targets, depth term (a departure)
+        # (4 lost the voxel colours), transparent start, standardised EfficientNet targets, depth term (a departure),
+        # 8 position frequencies (the table is the same in every scene), 600 steps (held-out PSNR still rising at 400)
         encoder=EncoderConfig(widths=(16, 16, 16, 32, 32, 64), out_channels=16),
-        render=RenderConfig(hidden_dim=64, num_layers=2, ray_batch=256, num_samples=24, num_importance=8, pos_freqs=4, dir_freqs=2,
+        render=RenderConfig(hidden_dim=64, num_layers=2, ray_batch=256, num_samples=24, num_importance=8, pos_freqs=8, dir_freqs=2,
                             density_bias_init=-6.0, normalize_features=True, depth_weight=0.1),
-        pretrain=PretrainConfig(iterations=400, lr=2e-3, log_every=20, eval_every=100, checkpoint_every=200, eval_keyframes=4),
+        pretrain=PretrainConfig(iterations=600, lr=2e-3, log_every=20, eval_every=100, checkpoint_every=200, eval_keyframes=4),
         pointnext=PointNeXtConfig(num_points=512, width=16, num_stages=2, stride=4, radius=0.08, num_neighbors=8),
         fusion=FusionConfig(language_dim=32, proprio_dim=16, fused_dim=128, sa_points=(64, 16), sa_widths=(64, 128), sa_radius=(0.15, 0.3), num_neighbors=8),
         diffusion=DiffusionConfig(down_dims=(32, 64), kernel_size=3, step_embed_dim=32, cond_embed_dim=64, num_inference_steps=100),
