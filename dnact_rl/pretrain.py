@@ -379,6 +379,8 @@ def save_curves_png(path: Path, history: list[dict[str, float]]) -> Path:
         steps = [h["step"] for h in train]
         a.plot(steps, [h["train/loss_rgb"] for h in train], label="loss_rgb")
         a.plot(steps, [h["train/loss_feature"] for h in train], label="loss_feature (×λ)")
+        if "train/loss_depth" in train[0]:
+            a.plot(steps, [h["train/loss_depth"] for h in train], label="loss_depth (×λ_depth)")
         a.plot(steps, [h["train/loss"] for h in train], label="total")
         a.set_yscale("log")
         b.plot(steps, [h["train/psnr"] for h in train], label="train PSNR (batch)")
