@@ -168,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
 
     @torch.no_grad()
     def head():
-        return decoder(*model.heads(**head_inputs))
+        return decoder(*model.heads(**head_inputs)[:4])
 
     @torch.no_grad()
     def diffuse():

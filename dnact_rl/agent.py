@@ -270,8 +270,9 @@ def make_network(cfg: DNActConfig, model: DNActModel, encoder: nn.Module | None 
     if cfg.variant.use_pretrained_encoder:
         fusion_in.append(K.SEMANTIC_FEATURES)
     parts.append(TensorDictModule(model.fusion, in_keys=fusion_in, out_keys=[K.FUSED_FEATURE]))
+    q_keys = [K.Q_TRANS, K.Q_ROT, K.Q_OPEN, K.Q_COLLISION] + ([K.VOTE_LOGITS] if cfg.policy.translation == "point_vote" else [])
     parts.append(TensorDictModule(model.heads, in_keys=head_in_keys(cfg), out_to_in_map=False,  # {td key: forward argument}
-                                  out_keys=[K.Q_TRANS, K.Q_ROT, K.Q_OPEN, K.Q_COLLISION]))
+                                  out_keys=q_keys))
     return TensorDictSequential(*parts)
 
 

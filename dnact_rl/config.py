@@ -382,9 +382,14 @@ class LossConfig(_Section):
     diffusion: float = 5.0
     # departure (0 at the paper preset): width in bins of a circular Gaussian replacing the one-hot rotation target
     rot_smoothing: float = 0.0
+    # departure (0 at the paper preset; point-vote head only): weight of a cross-entropy between the vote's
+    # softmax over the points and softmax(-|x_i - target|^2 / (2 vote_sigma^2)) — which points should win
+    vote_heatmap: float = 0.0
+    vote_sigma: float = 0.03  # metres
 
     def __post_init__(self) -> None:
-        _non_negative(self, "trans", "rot", "open", "collision", "diffusion", "rot_smoothing")
+        _non_negative(self, "trans", "rot", "open", "collision", "diffusion", "rot_smoothing", "vote_heatmap")
+        _positive(self, "vote_sigma")
 
 
 @dataclass
@@ -579,12 +584,17 @@ def tiny_config() -> DNActConfig:
         render=RenderConfig(hidden_dim=64, num_layers=2, ray_batch=256, num_samples=24, num_importance=8, pos_freqs=8, dir_freqs=2,
                             density_bias_init=-6.0, normalize_features=True, depth_weight=0.1),
         pretrain=PretrainConfig(iterations=600, lr=2e-3, log_every=20, eval_every=100, checkpoint_every=200, eval_keyframes=4),
-        pointnext=PointNeXtConfig(num_points=512, width=16, num_stages=2, stride=4, radius=0.08, num_neighbors=8),
+        # half of the points above the table (uniform draws put ~87 % on it; the objects had ~15 of 512)
+        pointnext=PointNeXtConfig(num_points=512, width=16, num_stages=2, stride=4, radius=0.08, num_neighbors=8,
+                                  above_table_fraction=0.5),
         fusion=FusionConfig(language_dim=32, proprio_dim=16, fused_dim=128, sa_points=(64, 16), sa_widths=(64, 128), sa_radius=(0.15, 0.3), num_neighbors=8),
         diffusion=DiffusionConfig(down_dims=(32, 64), kernel_size=3, step_embed_dim=32, cond_embed_dim=64, num_inference_steps=100),
         # point-vote translation: a global xyz regressor fits these few demos to only ~2.4 cm in 3000 CPU steps
         # language that selects: whitened instruction codes FiLM the vote; rotation reads the voted points
         policy=PolicyConfig(hidden_dim=128, translation="point_vote", instruction_whitening=True, language_film=True, pooled_heads=True),
+        # the vote is told which points should win (held-out LiftCylinder k0: the height followed the instruction,
+        # the xy landed between the cylinders — every point voted a long offset); 5° bins smoothed over ±1 bin
+        loss=LossConfig(vote_heatmap=1.0, rot_smoothing=1.0),
         train=TrainConfig(batch_size=16, lr=1e-3, lr_schedule="cosine", iterations=3000, checkpoint_every=1000, log_every=25, augment=False,
                           point_pool=4, buffer_storage="memory"),
         # one trained policy, 25 test episodes per task (the paper's count; 10 gave ±25-point intervals);

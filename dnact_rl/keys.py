@@ -77,6 +77,8 @@ Q_COLLISION = "q_collision"
 FUSED_FEATURE = "fused_feature"
 #: (N, D_p) float32 PointNeXt features v_p.
 POINT_FEATURES = "point_features"
+#: (N,) float32 vote logits of the point-vote translation head (softmax over the N points = each point's weight).
+VOTE_LOGITS = "vote_logits"
 #: (L,) float32 instruction code: ``LANG_EMB`` whitened over the training instructions
 #: (``policy.instruction_whitening``; :class:`dnact_rl.modules.q_heads.InstructionWhitening`).
 INSTRUCTION_CODE = "instruction_code"

@@ -113,13 +113,13 @@ class InstructionWhitening(nn.Module):
 
 class PointVoteTranslationHead(nn.Module):
     """Q_trans by voting over points: ``v_f (..., D_f), xyz (..., N, 3), point_features (..., N, D_p)[, lang (..., L)]
-    → (translation (..., 3), pooled (..., H))``.
+    → (translation (..., 3), pooled (..., H), logits (..., N))``.
 
     Per point i: ``h_i = W_p f_i + W_f v_f``, with a language code ``h_i ← h_i ⊙ (1 + γ(l)) + β(l)``
     (FiLM, ``language_dim > 0``; γ, β start at zero); an MLP of ``ReLU(h_i)`` gives a score s_i
     and an offset ``o_i = max_offset · tanh(·)`` (metres); the translation is
     ``Σ_i softmax(s)_i (x_i + o_i)``, so it stays within ``max_offset`` of the points' hull.
-    ``pooled = Σ_i softmax(s)_i ReLU(h_i)`` is the vote-weighted point feature.
+    ``pooled = Σ_i softmax(s)_i ReLU(h_i)`` is the vote-weighted point feature; ``logits`` are the s_i.
     """
 
     def __init__(self, in_dim: int, point_dim: int, hidden_dim: int, max_offset: float, language_dim: int = 0) -> None:
@@ -157,7 +157,7 @@ class PointVoteTranslationHead(nn.Module):
         weights = torch.softmax(out[..., 0], dim=-1).unsqueeze(-1)
         votes = xyz.to(fused.dtype) + self.max_offset * torch.tanh(out[..., 1:])
         pooled = (weights * torch.relu(h)).sum(dim=-2)
-        return (weights * votes).sum(dim=-2), pooled
+        return (weights * votes).sum(dim=-2), pooled, out[..., 0]
 
 
 class DiscreteActionHead(nn.Module):
@@ -177,7 +177,8 @@ class DiscreteActionHead(nn.Module):
 
 class PolicyMLP(nn.Module):
     """The Q heads: ``v_f (..., D_f)[, xyz (..., N, 3), rgb (..., N, 3), v_p (..., N, D_p)[, v_s (..., N, D_s)][, lang (..., L)]]
-    → (q_trans (..., 3), q_rot (..., 3, R), q_open (..., 2), q_collision (..., 2))``.
+    → (q_trans (..., 3), q_rot (..., 3, R), q_open (..., 2), q_collision (..., 2)[, vote_logits (..., N)])``
+    (``vote_logits`` with ``translation="point_vote"`` only).
 
     Args:
         translation: ``"mlp"`` (paper, reads v_f only) or ``"point_vote"`` (also reads the
@@ -206,7 +207,7 @@ class PolicyMLP(nn.Module):
 
     def forward(self, fused: Tensor, xyz: Tensor | None = None, point_rgb: Tensor | None = None,
                 point_features: Tensor | None = None, semantic_features: Tensor | None = None,
-                lang: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+                lang: Tensor | None = None) -> tuple[Tensor, ...]:
         if fused.shape[-1] != self.in_dim:
             raise ValueError(f"expected fused_feature of shape (..., {self.in_dim}), got {tuple(fused.shape)}")
         if self.mode == "mlp":
@@ -220,6 +221,6 @@ class PolicyMLP(nn.Module):
             if semantic_features is None:
                 raise ValueError(f"point_vote translation built with semantic_dim={self.semantic_dim} needs semantic_features (got None)")
             parts.append(semantic_features.to(point_features.dtype))
-        q_trans, pooled = self.translation(fused, xyz, torch.cat(parts, dim=-1), lang)
+        q_trans, pooled, logits = self.translation(fused, xyz, torch.cat(parts, dim=-1), lang)
         q_rot, q_open, q_collision = self.discrete(torch.cat([fused, pooled], dim=-1) if self.pooled_heads else fused)
-        return q_trans, q_rot, q_open, q_collision
+        return q_trans, q_rot, q_open, q_collision, logits

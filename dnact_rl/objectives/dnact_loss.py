@@ -16,6 +16,12 @@ loss is their sum.
 ``loss.rot_smoothing = σ > 0`` (a departure, off at the paper preset) replaces each rotation
 bin's one-hot target by a circular Gaussian over the bins (σ in bins): a prediction one bin
 (5°) off then costs little more than an exact one, instead of as much as one 180° off.
+
+``loss.vote_heatmap > 0`` (a departure, point-vote head only) adds ``loss_vote``: the cross-entropy
+between the vote's softmax over the points (``VOTE_LOGITS``) and ``softmax_i(−|x_i − y|² / 2σ²)`` over the
+same points (σ = ``loss.vote_sigma``): the points nearest the target should win the vote, as in
+PolarNet's / Act3D's point heatmaps. Without it the L1 loss can be met by every point voting a large
+offset, which the few object points never out-vote.
 """
 from __future__ import annotations
 
@@ -42,6 +48,16 @@ def rotation_targets(bins: torch.Tensor, num_bins: int, sigma: float) -> torch.T
     d = torch.minimum(d, num_bins - d).to(torch.float32)
     p = torch.exp(-0.5 * (d / sigma) ** 2)
     return p / p.sum(-1, keepdim=True)
+
+
+def vote_heatmap_loss(logits: torch.Tensor, points: torch.Tensor, target: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Batch-mean cross-entropy between ``softmax(logits (B, N))`` and ``softmax(−|points (B, N, 3) − target (B, 3)|² / 2σ²)``."""
+    if logits.shape != points.shape[:-1] or target.shape != (*points.shape[:-2], 3):
+        raise ValueError(f"expected vote logits (B, N), points (B, N, 3) and target (B, 3), got {tuple(logits.shape)}, "
+                         f"{tuple(points.shape)}, {tuple(target.shape)}")
+    d2 = (points.to(logits.dtype) - target.unsqueeze(-2)).pow(2).sum(-1)
+    labels = torch.softmax(-d2 / (2 * sigma ** 2), dim=-1)
+    return -(labels * torch.log_softmax(logits, dim=-1)).sum(-1).mean()
 
 
 class DNActLoss(LossModule):
@@ -81,6 +97,8 @@ class DNActLoss(LossModule):
         target_open: NestedKey = K.TARGET_OPEN
         target_collision: NestedKey = K.TARGET_COLLISION
         action_seq: NestedKey = K.ACTION_SEQ
+        vote_logits: NestedKey = K.VOTE_LOGITS
+        points: NestedKey = K.POINTS
         diffusion_noise: NestedKey = "diffusion_noise"
         diffusion_timestep: NestedKey = "diffusion_timestep"
 
@@ -131,6 +149,7 @@ class DNActLoss(LossModule):
     @property
     def out_keys(self):
         out = ["loss_trans", "loss_rot", "loss_open", "loss_collision"]
+        out += ["loss_vote"] if self.weights.vote_heatmap > 0 else []
         return out + (["loss_diffusion"] if self.noise_predictor is not None else [])
 
     @out_keys.setter
@@ -162,6 +181,11 @@ class DNActLoss(LossModule):
             "loss_open": w.open * F.cross_entropy(q_open, td.get(tk.target_open).long().reshape(-1)),
             "loss_collision": w.collision * F.cross_entropy(q_collision, td.get(tk.target_collision).long().reshape(-1)),
         }
+        if w.vote_heatmap > 0:
+            logits = td.get(tk.vote_logits, None)
+            if logits is None:
+                raise KeyError(f"DNActLoss: loss.vote_heatmap > 0 needs the point vote's {tk.vote_logits!r} (policy.translation='point_vote')")
+            out["loss_vote"] = w.vote_heatmap * vote_heatmap_loss(logits, td.get(tk.points), y_trans, w.vote_sigma)
         if self.noise_predictor is not None:
             out["loss_diffusion"] = w.diffusion * self._diffusion_loss(td)
         return TensorDict(out, batch_size=[])

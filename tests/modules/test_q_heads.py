@@ -49,9 +49,10 @@ def _vote_head(semantic_dim: int = 0) -> PolicyMLP:
 
 def test_point_vote_shapes_and_any_leading_batch():
     head = _vote_head(semantic_dim=4)
-    q_trans, q_rot, q_open, q_col = head(torch.randn(2, 3, 16), torch.rand(2, 3, 50, 3), torch.rand(2, 3, 50, 3),
-                                         torch.randn(2, 3, 50, 8), torch.randn(2, 3, 50, 4))
+    q_trans, q_rot, q_open, q_col, logits = head(torch.randn(2, 3, 16), torch.rand(2, 3, 50, 3), torch.rand(2, 3, 50, 3),
+                                                 torch.randn(2, 3, 50, 8), torch.randn(2, 3, 50, 4))
     assert q_trans.shape == (2, 3, 3) and q_rot.shape == (2, 3, 3, 72) and q_open.shape == (2, 3, 2)
+    assert logits.shape == (2, 3, 50)  # one vote logit per point
 
 
 def test_point_vote_moves_exactly_with_the_points():

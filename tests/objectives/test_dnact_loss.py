@@ -184,3 +184,28 @@ def test_rotation_smoothing_makes_a_one_bin_miss_cheaper_than_a_far_miss():
     ce = lambda q, s: torch.nn.functional.cross_entropy(q, rotation_targets(y, 72, s))  # noqa: E731
     assert torch.allclose(ce(near, 0.0), ce(far, 0.0))  # one-hot: every miss costs the same
     assert ce(near, 1.5) < ce(far, 1.5) - 0.5
+
+
+def test_vote_heatmap_loss_is_lowest_when_the_points_nearest_the_target_win():
+    from dnact_rl.objectives.dnact_loss import vote_heatmap_loss
+
+    points = torch.tensor([[[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.5, 0.0, 0.0]]])
+    target = torch.tensor([[0.09, 0.0, 0.0]])
+    right, wrong = torch.tensor([[0.0, 5.0, 0.0]]), torch.tensor([[5.0, 0.0, 0.0]])
+    assert vote_heatmap_loss(right, points, target, 0.03) < 0.1 < vote_heatmap_loss(wrong, points, target, 0.03)
+    logits = torch.zeros(1, 3, requires_grad=True)
+    vote_heatmap_loss(logits, points, target, 0.03).backward()
+    assert logits.grad[0, 1] < 0 < logits.grad[0, 0]  # descent raises the nearest point's logit
+    with pytest.raises(ValueError, match="expected vote logits"):
+        vote_heatmap_loss(torch.zeros(1, 2), points, target, 0.03)
+
+
+def test_vote_heatmap_term_appears_with_its_weight():
+    cfg = _cfg(**{"loss.vote_heatmap": 2.0})
+    batch = _batch(cfg, 4)
+    loss = _loss(cfg)[0]
+    out = loss(batch)
+    assert "loss_vote" in out.keys() and out["loss_vote"] > 0 and "loss_vote" in loss.out_keys
+    half = _loss(cfg.replace(**{"loss.vote_heatmap": 1.0}))[0]  # same seed → same weights and noise
+    assert torch.allclose(half(batch)["loss_vote"] * 2, out["loss_vote"])
+    assert "loss_vote" not in _loss(_cfg(**{"loss.vote_heatmap": 0.0}))[0](batch).keys()
