@@ -149,11 +149,13 @@ class DemoConfig(_Section):
         _check(isinstance(self.intermediate_every, int) and not isinstance(self.intermediate_every, bool), "demos.intermediate_every",
                "must be an int (0 = no intermediate samples)", self.intermediate_every)
         attempts = 1 + self.max_attempts_factor  # a task makes at most demos × (1 + factor) attempts, one seed each
-        _check(self.holdout_seed_offset >= self.seed_offset + self.demos_per_task * attempts, "demos.holdout_seed_offset",
+        _check(self.holdout_per_task == 0 or self.holdout_seed_offset >= self.seed_offset + self.demos_per_task * attempts,
+               "demos.holdout_seed_offset",
                f"must be >= demos.seed_offset + demos_per_task × (1 + max_attempts_factor) = "
                f"{self.seed_offset + self.demos_per_task * attempts} so held-out seeds never overlap training seeds",
                self.holdout_seed_offset)
-        _check(self.holdout_seed_offset + self.holdout_per_task * attempts <= HOLDOUT_SEED_LIMIT, "demos.holdout_seed_offset",
+        _check(self.holdout_per_task == 0 or self.holdout_seed_offset + self.holdout_per_task * attempts <= HOLDOUT_SEED_LIMIT,
+               "demos.holdout_seed_offset",
                f"+ holdout_per_task × (1 + max_attempts_factor) must be <= {HOLDOUT_SEED_LIMIT} (evaluation seeds start there)",
                self.holdout_seed_offset)
 

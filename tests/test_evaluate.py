@@ -186,11 +186,12 @@ def test_evaluation_seeds_avoid_demo_seeds_and_validation_seeds():
 
 
 def test_overlapping_demo_seeds_are_rejected():
-    cfg = make_config("smoke", **{"demos.seed_offset": 9_999})
+    cfg = make_config("smoke", **{"demos.seed_offset": 9_999, "demos.holdout_per_task": 0})
     with pytest.raises(EvaluationError, match="overlap"):
         episode_schedule(cfg, ["A"], num_variations={"A": 1})
     with pytest.raises(EvaluationError, match="overlap the validation"):
-        episode_schedule(make_config("smoke", **{"demos.seed_offset": 50_500}), ["A"], num_variations={"A": 1})
+        episode_schedule(make_config("smoke", **{"demos.seed_offset": 50_500, "demos.holdout_per_task": 0}), ["A"],
+                         num_variations={"A": 1})
     with pytest.raises(EvaluationError, match="split"):
         episode_schedule(make_config("smoke"), ["A"], split="train", num_variations={"A": 1})
 
