@@ -16,7 +16,8 @@ Two compositions of the same parts (:class:`DNActModel` holds the trainable ones
 
 Parameter counts (``dnact params``), paper preset: 3D encoder 4,720,464 (frozen), PointNeXt
 222,144, fusion decoder 1,068,448, noise predictor 4,583,433, policy MLP 715,743 — total
-11,310,232 (paper: 11.1M). Tiny preset: 379,064 / 57,056 / 65,040 / 216,041 / 95,839.
+11,310,232 (paper: 11.1M). Tiny preset: 406,832 / 57,056 / 65,040 / 216,041 / 215,008 (the
+policy MLP with the instruction FiLM and the vote-pooled heads).
 """
 from __future__ import annotations
 
