@@ -327,12 +327,9 @@ def plot_diagnosis(rows: Sequence[Mapping[str, Any]], path: str | Path, title: s
     axes[-1].set_xticklabels(labels, fontsize=7)
     if title:
         fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    from dnact_rl.plots import save_figure
+
+    return save_figure(fig, path, dpi=100)
 
 
 def metric_dict(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:

@@ -25,6 +25,16 @@ def _pyplot():
     return plt
 
 
+def save_figure(fig, path: str | Path, dpi: int = 100) -> Path:
+    """Lay out ``fig``, write it to ``path`` (parent folders made) and close it; returns the path."""
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    _pyplot().close(fig)
+    return path
+
+
 def _short(task: str) -> str:
     """``DNAct-SlideBlock-v0`` -> ``SlideBlock``."""
     parts = task.split("-")
@@ -62,12 +72,7 @@ def success_bar_chart(results: Mapping[str, "EvalResult"], path: str | Path, tit
     any_r = next(iter(results.values()))
     ax.set_title(title or f"success on the {any_r.split} split (mean over seeds {list(any_r.seeds)}, 95% Wilson CI)",
                  fontsize="medium")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)
 
 
 def _check_frames(frames: Sequence[np.ndarray]) -> list[np.ndarray]:
@@ -97,12 +102,7 @@ def save_frame_strip(frames: Sequence[np.ndarray], path: str | Path, title: str 
         ax.axis("off")
     if title:
         fig.suptitle(title, fontsize="small")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=100)
 
 
 def save_gif(frames: Sequence[np.ndarray], path: str | Path, seconds_per_frame: float = 0.6) -> Path:
@@ -137,9 +137,4 @@ def validation_curve_chart(curves: Mapping[str, Sequence[tuple[int | None, float
     ax.set_ylim(-2, 102)
     ax.grid(alpha=0.3)
     ax.legend(fontsize="small")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)

@@ -23,3 +23,14 @@ def _render_system_alive():
 
     keep_render_system_alive()
     yield
+
+
+@pytest.fixture
+def one_thread():
+    """Small nets train faster on one thread, and far faster on a CPU shared with other processes."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -32,12 +32,6 @@ from dnact_rl.diagnose import (
 TESTS = Path(__file__).resolve().parent
 
 
-@pytest.fixture
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 # ----------------------------------------------------------------------------- the rule

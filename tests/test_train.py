@@ -72,13 +72,6 @@ def _params(model_state: dict) -> dict:
     return {k: v for k, v in model_state.items()}
 
 
-@pytest.fixture
-def one_thread():
-    """Small nets train faster on one thread, and far faster on a CPU shared with other processes."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 # ----------------------------------------------------------------------------- learning

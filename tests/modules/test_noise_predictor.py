@@ -53,13 +53,6 @@ def test_horizon_must_be_divisible_by_the_downsampling():
         net(torch.randn(2, 8, 9), torch.tensor([1, 2]), torch.randn(2, 19))
 
 
-@pytest.fixture
-def one_thread():
-    """Small nets train faster on one thread, and far faster on a CPU shared with other processes."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def test_ddpm_training_reduces_epsilon_error_on_a_conditional_toy_problem(one_thread):
