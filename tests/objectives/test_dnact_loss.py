@@ -15,7 +15,8 @@ LOSSES = {"loss_trans", "loss_rot", "loss_open", "loss_collision", "loss_diffusi
 
 
 def _cfg(**over):
-    return make_config("smoke", **over)
+    # the paper's five terms; the vote-heatmap term (on at tiny / smoke) has its own tests below
+    return make_config("smoke", **{"loss.vote_heatmap": 0.0, **over})
 
 
 def _batch(cfg, *shape, with_obs=False, seed=0):
