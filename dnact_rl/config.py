@@ -467,6 +467,9 @@ class EvalConfig(_Section):
     # False = one policy evaluated on every seed's episodes
     train_per_seed: bool = True
     confidence: float = 0.95  # level of the reported intervals (t over seeds, Wilson over episodes)
+    # processes the evaluate stage fans its units (checkpoint × task) over; 0 = one per CPU core, at most 4.
+    # Units are deterministic, so the results do not depend on it.
+    workers: int = 0
 
     def __post_init__(self) -> None:
         _positive(self, "episodes_per_task", "validation_episodes")
@@ -478,6 +481,8 @@ class EvalConfig(_Section):
         _check(len(set(self.seeds)) == len(self.seeds), "eval.seeds", "must not repeat a seed", self.seeds)
         _check(isinstance(self.train_per_seed, bool), "eval.train_per_seed", "must be a bool", self.train_per_seed)
         _check(0 < self.confidence < 1, "eval.confidence", "must be in (0, 1)", self.confidence)
+        _check(isinstance(self.workers, int) and not isinstance(self.workers, bool) and self.workers >= 0,
+               "eval.workers", "must be an int >= 0 (0 = one per CPU core)", self.workers)
         _check(len(self.seeds) > 0, "eval.seeds", "must list at least one seed", self.seeds)
         _check(self.seed_base >= 10_000, "eval.seed_base", "must be >= 10000 so evaluation never reuses demo seeds", self.seed_base)
         _check(self.validation_seed_base >= self.seed_base + 1000 * (max(self.seeds) + 1), "eval.validation_seed_base",
@@ -634,6 +639,7 @@ def smoke_config() -> DNActConfig:
         "eval.seeds": (0,),
         "eval.validation_episodes": 1,
         "eval.generalization": False,
+        "eval.workers": 1,  # spawning workers costs more than the smoke rollouts
     })
 
 

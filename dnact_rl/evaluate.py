@@ -894,8 +894,8 @@ def evaluate_run(checkpoints: Sequence[str | Path], cfg: DNActConfig, tasks: Seq
                  **eval_kwargs: Any) -> RunEvaluation:
     """The paper's reports for one training run: test success of the final checkpoint (the last of
     ``checkpoints``), of the best checkpoint chosen on validation, and generalization of the final one
-    (``generalization``: None = ``cfg.eval.generalization``, True = ``envs.list_generalization_tasks()``,
-    or the task ids; skipped with a warning when the suite has none).
+    (``generalization``: None = ``cfg.eval.generalization``, True = the suite's variants of the evaluated
+    ``tasks``, or the task ids; skipped with a warning when there are none).
 
     ``logger`` receives ``val/...`` at each checkpoint's step, ``success/...`` (final), ``best/success/...``
     and ``generalization/success/...``.
@@ -921,9 +921,11 @@ def evaluate_run(checkpoints: Sequence[str | Path], cfg: DNActConfig, tasks: Seq
     gen = None
     if generalization is None:
         generalization = cfg.eval.generalization
-    gen_tasks = (generalization_tasks() if generalization is True else list(generalization)) if generalization else []
+    # variants of the tasks this policy was trained on only (as the pipeline's evaluate stage does)
+    trained = list(tasks) if tasks is not None else default_tasks(cfg)
+    gen_tasks = (generalization_tasks(trained) if generalization is True else list(generalization)) if generalization else []
     if generalization and not gen_tasks:
-        log.warning("eval.generalization is on but the suite has no generalization tasks; skipped")
+        log.warning("eval.generalization is on but the suite has no variants of %s; skipped", trained)
     if gen_tasks:
         gen = evaluate_policy(actor, cfg, gen_tasks, "test", logger=logger, checkpoint=final_ck,
                               metric_prefix="generalization/", **eval_kwargs)

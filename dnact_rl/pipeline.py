@@ -183,6 +183,47 @@ def run_units_locally(fn: Callable[[dict[str, Any]], Any]) -> RunUnits:
     return lambda units: [fn(u) for u in units]
 
 
+def _init_unit_worker() -> None:
+    import torch
+
+    torch.set_num_threads(1)  # one process per core: its own threads would only contend
+
+
+def run_units_in_processes(fn: Callable[[dict[str, Any]], Any], workers: int, progress: bool = False,
+                           desc: str = "units") -> RunUnits:
+    """A ``run_units`` that fans ``fn`` (a module-level function) over ``workers`` spawned processes.
+
+    Rollouts hold the GIL and SAPIEN is not thread-safe (evaluation serialises them under a lock),
+    so on one machine processes are what runs units side by side; results keep the units' order.
+    ``workers <= 1`` or a single unit runs in this process.
+    """
+    def run(units: list[dict[str, Any]]) -> list[Any]:
+        if workers <= 1 or len(units) <= 1:
+            return [fn(u) for u in units]
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        from tqdm.auto import tqdm
+
+        results: list[Any] = [None] * len(units)
+        ctx = multiprocessing.get_context("spawn")  # fork after torch / SAPIEN initialisation is unsafe
+        with ProcessPoolExecutor(max_workers=min(workers, len(units)), mp_context=ctx, initializer=_init_unit_worker) as pool:
+            futures = {pool.submit(fn, u): i for i, u in enumerate(units)}
+            with tqdm(total=len(units), desc=desc, unit="unit", disable=not progress) as bar:
+                for f in as_completed(futures):
+                    results[futures[f]] = f.result()
+                    bar.update(1)
+        return results
+    return run
+
+
+def eval_workers(cfg: DNActConfig) -> int:
+    """Processes for evaluation units: ``eval.workers``, or one per CPU core (at most 4) when 0."""
+    import os
+
+    return int(cfg.eval.workers) or max(1, min(4, os.cpu_count() or 1))
+
+
 def _log(logger: Any, **metrics: float) -> None:
     if logger is not None:
         logger.log_metrics(metrics)
@@ -401,7 +442,7 @@ def evaluate_stage(cfg: DNActConfig, workdir: str | Path, train_dirs: dict[int, 
     key, out = stage_key(cfg, "evaluate"), stage_dir(workdir, cfg, "evaluate", name)
     if manifest_valid(out, key):
         return out
-    run = run_units or run_units_locally(eval_unit)
+    run = run_units or run_units_in_processes(eval_unit, eval_workers(cfg))
     units_dir = out / "units"
     dirs = list(dict.fromkeys(str(d) for d in train_dirs.values()))
     _reset_units_if_stale(units_dir, dirs)

@@ -23,7 +23,11 @@ def evaluate_stage_task(config_json: str, workdir: str, stage: str, key: str, tr
                         tracking: dict | None = None) -> str:
     cfg = resolve_config(config_json, "tiny")
     with stage_logger(tracking, "evaluate", cfg) as logger:
-        out = pipeline.evaluate_stage(cfg, workdir, train_dirs, name=name, logger=logger, run_units=mapped(evaluate_unit))
+        # units as Prefect tasks on the flow's runner, or over processes (rollouts do not run side by side in threads)
+        workers = pipeline.eval_workers(cfg)
+        run = (pipeline.run_units_in_processes(pipeline.eval_unit, workers, progress=True, desc="evaluate units")
+               if workers > 1 else mapped(evaluate_unit))
+        out = pipeline.evaluate_stage(cfg, workdir, train_dirs, name=name, logger=logger, run_units=run)
         if logger is not None:
             _log_evaluation(logger, cfg, out, train_dirs)
     return str(out)

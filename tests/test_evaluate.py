@@ -323,6 +323,23 @@ def test_best_checkpoint_is_chosen_on_validation_and_reported_on_test(tmp_path):
     assert one.selection is None and one.best_checkpoint == one.final_checkpoint == ckpts[1]
     assert one.generalization is not None and one.generalization.tasks == (TOY_TASKS[1],)
     assert one.generalization.overall().mean == 1.0 and logger.series("generalization/success/mean") == [(None, 1.0)]
+    # generalization=True rolls out only the suite's variants of the evaluated tasks (none of the toy tasks):
+    # every env the factory built is a toy task, none a variant of a task the policy never trained on
+    factory.envs.clear()
+    none = evaluate_run(ckpts[1:2], cfg, TOY_TASKS[:1], load_fn=load_fn, env_factory=factory, num_variations=TOY_VARIATIONS,
+                        generalization=True)
+    assert none.generalization is None and {c[0] for c in factory.calls} == {TOY_TASKS[0]}
+
+
+def test_generalization_tasks_are_the_variants_of_the_trained_tasks():
+    import envs
+
+    from dnact_rl.evaluate import generalization_tasks
+
+    variants = generalization_tasks(["DNAct-SlideBlock-v0"])
+    assert variants and all(envs.task_spec(v).generalization_of == "DNAct-SlideBlock-v0" for v in variants)
+    assert generalization_tasks(["DNAct-TurnTap-v0"]) == [v for v in generalization_tasks()
+                                                          if envs.task_spec(v).generalization_of == "DNAct-TurnTap-v0"]
 
 
 # ============================================================================ results and tables

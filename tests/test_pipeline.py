@@ -66,3 +66,36 @@ def test_train_seeds_follow_the_protocol():
     paper, tiny = make_config("paper"), make_config("tiny")
     assert train_seeds(paper) == list(paper.eval.seeds)  # one policy per evaluation seed
     assert train_seeds(tiny) == [tiny.train.seed]
+
+
+def _pid_and_square(unit):
+    import os
+
+    import torch
+
+    return os.getpid(), unit["x"] ** 2, torch.get_num_threads()
+
+
+def test_units_in_processes_keep_their_order_and_run_in_workers():
+    import os
+
+    from dnact_rl.pipeline import run_units_in_processes
+
+    units = [{"x": i} for i in range(6)]
+    out = run_units_in_processes(_pid_and_square, workers=2)(units)
+    assert [sq for _, sq, _ in out] == [i * i for i in range(6)]
+    assert all(pid != os.getpid() for pid, _, _ in out)
+    assert all(threads == 1 for _, _, threads in out)
+    # one worker (or one unit) runs here, in order
+    local = run_units_in_processes(_pid_and_square, workers=1)(units[:2])
+    assert [pid for pid, _, _ in local] == [os.getpid()] * 2
+
+
+def test_eval_workers_must_be_a_non_negative_int():
+    from dnact_rl.config import ConfigError
+    from dnact_rl.pipeline import eval_workers
+
+    assert eval_workers(make_config("tiny", **{"eval.workers": 3})) == 3
+    assert 1 <= eval_workers(make_config("tiny")) <= 4
+    with pytest.raises(ConfigError, match="eval.workers"):
+        make_config("tiny", **{"eval.workers": -1})
