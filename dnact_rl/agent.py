@@ -47,13 +47,16 @@ class PointSampler(nn.Module):
     Forward: ``point_map (..., C, H, W, 3), point_mask (..., C, H, W), rgb (..., C, H, W, 3)
     → points (..., N, 3), point_rgb (..., N, 3)`` in [0, 1]. A private generator seeded with
     ``seed`` makes the sampling reproducible and independent of the global RNG; ``above_fraction`` /
-    ``above_height`` as in ``sample_points`` (``pointnext.above_table_fraction``: the same rule as training's).
+    ``above_height`` / ``salient_colour`` as in ``sample_points`` (``pointnext.above_table_fraction``: the same rule as
+    training's).
     """
 
-    def __init__(self, num_points: int, seed: int = 0, above_fraction: float = 0.0, above_height: float = 0.01) -> None:
+    def __init__(self, num_points: int, seed: int = 0, above_fraction: float = 0.0, above_height: float = 0.01,
+                 salient_colour: float = 0.0) -> None:
         super().__init__()
         self.num_points = num_points
         self.above_fraction, self.above_height = float(above_fraction), float(above_height)
+        self.salient_colour = float(salient_colour)
         self.generator = torch.Generator().manual_seed(seed)
 
     def forward(self, point_map: Tensor, point_mask: Tensor, rgb: Tensor) -> tuple[Tensor, Tensor]:
@@ -67,7 +70,8 @@ class PointSampler(nn.Module):
         cl = rgb.reshape(-1, *rgb.shape[-4:])
         pts, cols = [], []
         for i in range(pm.shape[0]):
-            p, c = sample_points(pm[i], mk[i], cl[i], self.num_points, self.generator, self.above_fraction, self.above_height)
+            p, c = sample_points(pm[i], mk[i], cl[i], self.num_points, self.generator, self.above_fraction, self.above_height,
+                                 self.salient_colour)
             pts.append(torch.as_tensor(p, dtype=torch.float32))
             cols.append(torch.as_tensor(c, dtype=torch.float32))
         points = torch.stack(pts).reshape(*lead, self.num_points, 3).to(point_map.device)
@@ -316,7 +320,8 @@ def make_actor(cfg: DNActConfig, encoder: nn.Module | None = None, model: DNActM
     if cfg.variant.use_pretrained_encoder and encoder is None:
         raise ValueError("make_actor: cfg.variant.use_pretrained_encoder=True needs the frozen 3D encoder (encoder=None given)")
     model = DNActModel(cfg) if model is None else model
-    sampler = TensorDictModule(PointSampler(cfg.pointnext.num_points, seed, cfg.pointnext.above_table_fraction, cfg.pointnext.above_height),
+    sampler = TensorDictModule(PointSampler(cfg.pointnext.num_points, seed, cfg.pointnext.above_table_fraction, cfg.pointnext.above_height,
+                                                cfg.pointnext.salient_colour),
                                in_keys=[K.POINT_MAP, K.POINT_MASK, K.RGB],
                                out_keys=[K.POINTS, K.POINT_RGB])
     network = make_network(cfg, model, encoder)

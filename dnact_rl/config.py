@@ -294,11 +294,16 @@ class PointNeXtConfig(_Section):
     # above_height (world z, m; table top z = 0) — uniform sampling puts ~87 % of them on the table at tiny
     above_table_fraction: float = 0.0
     above_height: float = 0.01
+    # departure (0 = off): table-level points whose colour is farther than this (RGB in [0, 1]) from the
+    # observation's median table colour count as above the table too (flat coloured targets)
+    salient_colour: float = 0.0
 
     def __post_init__(self) -> None:
         _positive(self, "num_points", "width", "num_stages", "stride", "radius", "num_neighbors", "blocks_per_stage")
         _check(isinstance(self.above_table_fraction, (int, float)) and 0.0 <= self.above_table_fraction <= 1.0,
                "pointnext.above_table_fraction", "must be in [0, 1]", self.above_table_fraction)
+        _check(isinstance(self.salient_colour, (int, float)) and not isinstance(self.salient_colour, bool) and self.salient_colour >= 0,
+               "pointnext.salient_colour", "must be a number >= 0", self.salient_colour)
 
 
 @dataclass
