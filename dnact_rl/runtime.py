@@ -2,6 +2,7 @@
 
 * ``OMP_WAIT_POLICY=PASSIVE``: torch's spinning OpenMP threads made identical forward
   passes vary from 0.5 s to 6.8 s on 2 cores; passive waiting removes that.
+* Progress bars redraw at most every 10 s when stderr is not a terminal (``TQDM_MININTERVAL``).
 * Telemetry off: ``DO_NOT_TRACK``, ``MLFLOW_DISABLE_TELEMETRY``, ``PREFECT_SERVER_ANALYTICS_ENABLED``.
 * Vulkan: on a machine without an NVIDIA driver, point the Vulkan loader at Mesa's
   lavapipe ICD when it is installed (scripts/setup.sh installs it), so SAPIEN finds a
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import glob
 import os
+import sys
 
 DEFAULTS = {
     "OMP_WAIT_POLICY": "PASSIVE",
@@ -37,10 +39,27 @@ def vulkan_icd_files() -> list[str]:
     return [p for g in _LVP_GLOBS for p in glob.glob(g)]
 
 
+def _is_terminal(stream) -> bool:
+    try:
+        return bool(stream.isatty())
+    except (AttributeError, ValueError):  # replaced or closed streams
+        return False
+
+
+def render_backend() -> str:
+    """ManiSkill's ``render_backend``: ``"gpu"`` with an NVIDIA Vulkan driver, else ``"cpu"`` (lavapipe).
+
+    ManiSkill defaults to ``"gpu"`` and, without CUDA, warns on every env it builds before falling back."""
+    return "gpu" if any("nvidia" in p for p in vulkan_icd_files()) else "cpu"
+
+
 def configure_process_env(offline: bool | None = None) -> None:
     """Set the process-wide defaults above (idempotent, never overrides user values)."""
     for k, v in DEFAULTS.items():
         os.environ.setdefault(k, v)
+    if not _is_terminal(sys.stderr):
+        # a log file, not a terminal: progress bars redraw every 10 s (the tiny main job's log was 1 MB of redraws)
+        os.environ.setdefault("TQDM_MININTERVAL", "10")
     if offline:
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
         os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
@@ -66,7 +85,7 @@ def keep_render_system_alive() -> None:
     try:
         import sapien
 
-        device = "cuda" if any("nvidia" in p for p in vulkan_icd_files()) else "cpu"
+        device = "cuda" if render_backend() == "gpu" else "cpu"
         _RENDER_SYSTEMS.append(sapien.render.RenderSystem(sapien.Device(device)))
     except Exception:  # noqa: BLE001 - purely an optimisation
         _RENDER_SYSTEMS.append(None)

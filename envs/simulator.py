@@ -29,6 +29,7 @@ import numpy as np
 
 from dnact_rl import keys
 from dnact_rl.config import EnvConfig
+from dnact_rl.runtime import render_backend
 from envs.observation import camera_observation, proprio_vector, render_cameras
 from envs.planner import ARM_DOF, PandaPlanner, rotation_angle
 
@@ -108,6 +109,7 @@ class KeyframeSimulator:
         self.task = cls.SPEC.env_id
         kwargs = dict(obs_mode="none", control_mode="pd_joint_pos", reward_mode="sparse",
                       sim_backend="physx_cpu" if self.config.sim_backend == "cpu" else "physx_cuda",
+                      render_backend=render_backend(),
                       camera_names=tuple(self.config.camera_names), image_size=int(self.config.image_size))
         kwargs.update(env_kwargs or {})
         self.env_kwargs = kwargs

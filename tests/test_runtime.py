@@ -36,3 +36,26 @@ def test_sapien_renders_a_camera_image_on_cpu():
     assert rgba.shape == (64, 64, 4)
     centre = np.asarray(rgba)[28:36, 28:36, :3]
     assert centre[..., 0].mean() > 0.3 and centre[..., 1].mean() < 0.2  # the red box is in view
+
+
+def test_render_backend_follows_the_vulkan_driver(monkeypatch):
+    from dnact_rl import runtime
+
+    monkeypatch.setattr(runtime, "vulkan_icd_files", lambda: ["/usr/share/vulkan/icd.d/nvidia_icd.json"])
+    assert runtime.render_backend() == "gpu"
+    monkeypatch.setattr(runtime, "vulkan_icd_files", lambda: ["/usr/share/vulkan/icd.d/lvp_icd.x86_64.json"])
+    assert runtime.render_backend() == "cpu"  # ManiSkill's "gpu" default would warn and fall back on every env
+
+
+def test_progress_bars_redraw_rarely_when_stderr_is_not_a_terminal(monkeypatch):
+    import io
+
+    from dnact_rl import runtime
+
+    monkeypatch.delenv("TQDM_MININTERVAL", raising=False)
+    monkeypatch.setattr(runtime.sys, "stderr", io.StringIO())
+    runtime.configure_process_env()
+    assert os.environ["TQDM_MININTERVAL"] == "10"
+    monkeypatch.setenv("TQDM_MININTERVAL", "1")  # a user's own value is kept
+    runtime.configure_process_env()
+    assert os.environ["TQDM_MININTERVAL"] == "1"
