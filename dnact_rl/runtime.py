@@ -22,6 +22,9 @@ DEFAULTS = {
     "MLFLOW_DISABLE_TELEMETRY": "true",
     "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
     "TOKENIZERS_PARALLELISM": "false",
+    # torchrl's own log lines (e.g. "Initialized LazyTensorStorage") go to stderr like every other log,
+    # so the stdout of a --json command is only the JSON
+    "TORCHRL_CONSOLE_STREAM": "stderr",
     # Prefect's temporary server can take > 30 s to start on a loaded 2-core machine.
     "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS": "180",
 }

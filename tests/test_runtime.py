@@ -59,3 +59,14 @@ def test_progress_bars_redraw_rarely_when_stderr_is_not_a_terminal(monkeypatch):
     monkeypatch.setenv("TQDM_MININTERVAL", "1")  # a user's own value is kept
     runtime.configure_process_env()
     assert os.environ["TQDM_MININTERVAL"] == "1"
+
+
+def test_torchrl_log_lines_go_to_stderr_not_stdout():
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "TORCHRL_CONSOLE_STREAM"}
+    code = "import dnact_rl; from torchrl import torchrl_logger; torchrl_logger.info('from torchrl')"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout == "" and "from torchrl" in out.stderr
