@@ -117,5 +117,9 @@ class TurnTapEnv(DNActTaskEnv):
         yield keyframe(p + np.array([0.0, 0.0, 0.10]), top_down_quat(grasp_yaw), 1, 0)
         p, _ = self.actor_pose(handle)
         yield keyframe(p, top_down_quat(grasp_yaw), 0, 1)
-        turn = np.pi / 2 if grasp_yaw <= 0 else -np.pi / 2
+        # always a quarter turn counter-clockwise (seen from above), as RLBench's expert turns each handle one way:
+        # choosing the direction by the sign of the grasp yaw (nearest to rest) made the third keyframe flip by
+        # 180° at tap yaw 0 — a discontinuity the policy had to learn from ~12 demos per handle, and missing it
+        # sent an unreachable wrist target (every TurnTap failure of the tiny run, README "Results")
+        turn = np.pi / 2
         yield keyframe(p, top_down_quat(grasp_yaw + turn, symmetry=2 * np.pi), 0, 1)
