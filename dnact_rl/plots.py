@@ -138,3 +138,32 @@ def validation_curve_chart(curves: Mapping[str, Sequence[tuple[int | None, float
     ax.grid(alpha=0.3)
     ax.legend(fontsize="small")
     return save_figure(fig, path, dpi=110)
+
+
+def loss_curve_chart(history: Sequence[Mapping[str, float]], path: str | Path, title: str | None = None) -> Path:
+    """One panel per logged ``loss_*`` term (log scale) against the training step, plus the total."""
+    rows = [r for r in history if "step" in r]
+    if not rows:
+        raise ValueError("loss_curve_chart needs at least one logged step")
+    terms = sorted({k for r in rows for k in r if k.startswith("loss_")})
+    if not terms:
+        raise ValueError("the history has no loss_* terms")
+    plt = _pyplot()
+    cols = min(3, len(terms) + 1)
+    nrows = math.ceil((len(terms) + 1) / cols)
+    fig, axes = plt.subplots(nrows, cols, figsize=(4.0 * cols, 2.8 * nrows), squeeze=False)
+    panels = [(t, [(r["step"], r[t]) for r in rows if t in r]) for t in terms]
+    panels.append(("total", [(r["step"], sum(r[t] for t in terms if t in r)) for r in rows]))
+    for ax, (name, pts) in zip(axes.flat, panels):
+        xs, ys = zip(*pts)
+        ax.plot(xs, ys, lw=1.2)
+        if all(y > 0 for y in ys):
+            ax.set_yscale("log")
+        ax.set_title(name, fontsize="medium")
+        ax.set_xlabel("step")
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(panels):]:
+        ax.axis("off")
+    if title:
+        fig.suptitle(title)
+    return save_figure(fig, path, dpi=100)

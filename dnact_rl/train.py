@@ -19,6 +19,7 @@ each holds the frozen encoder's weights too, so :func:`load_policy` needs nothin
 """
 from __future__ import annotations
 
+import json
 import logging
 import math
 import os
@@ -306,6 +307,34 @@ def wrap_ddp(loss: DNActLoss, info: DistInfo) -> nn.Module:
 
 
 # ----------------------------------------------------------------------------- checkpoints
+LOSS_HISTORY = "losses.jsonl"
+
+
+def _append_history(path: Path, step: int, metrics: dict[str, float]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as f:
+        f.write(json.dumps({"step": int(step), **{k: float(v) for k, v in metrics.items()}}) + "\n")
+
+
+def read_history(path: str | Path) -> list[dict[str, float]]:
+    """The logged training metrics of a run folder's ``losses.jsonl``, one dict per logged step
+    (a torn last line from an interrupted run is skipped)."""
+    rows = []
+    for line in Path(path).read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return rows
+
+
+def _truncate_history(path: Path, start: int) -> None:
+    """Keep only the lines up to ``start`` (a resume re-trains and re-logs the steps after its checkpoint)."""
+    if path.is_file():
+        keep = [r for r in read_history(path) if int(r.get("step", 0)) <= start]
+        path.write_text("".join(json.dumps(r) + "\n" for r in keep))
+
+
 def _checkpoint_dir(out_dir: Path) -> Path:
     return Path(out_dir) / CHECKPOINT_DIR
 
@@ -468,6 +497,9 @@ def train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path,
     log.info("parameters: %s", ", ".join(f"{k}={v:,}" for k, v in counts.items()))
 
     iterations = cfg.train.iterations
+    history = out_dir / LOSS_HISTORY  # one JSON line per logged step; a resume drops lines past its step
+    if info.rank == 0:
+        _truncate_history(history, start)
     bar = None
     if progress and info.rank == 0:
         from tqdm.auto import tqdm
@@ -494,8 +526,10 @@ def train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path,
             last_metrics = {k: sum(v) / len(v) for k, v in window.items()}
             last_metrics["step_seconds"] = sum(step_times) / len(step_times)
             window, step_times = {}, []
-            if logger is not None and info.rank == 0:
-                logger.log_metrics(last_metrics, step=step)
+            if info.rank == 0:
+                _append_history(history, step, last_metrics)
+                if logger is not None:
+                    logger.log_metrics(last_metrics, step=step)
         if bar is not None:
             bar.update(1)
             bar.set_postfix({k[5:]: f"{v:.3g}" for k, v in losses.items() if k.startswith("loss_")})
@@ -520,6 +554,13 @@ def train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path,
         import torch.distributed as dist
 
         dist.destroy_process_group()
+    if info.rank == 0 and history.is_file():
+        from dnact_rl.plots import loss_curve_chart
+
+        png = loss_curve_chart(read_history(history), out_dir / "loss_curves.png",
+                               title=f"training losses ({cfg.preset}, seed {cfg.train.seed})")
+        if logger is not None and hasattr(logger, "log_artifact"):
+            logger.log_artifact(png, "train")
     metrics = dict(last_metrics) | {f"params/{k}": float(v) for k, v in counts.items()}
     return TrainResult(checkpoint=last_ckpt, checkpoints=_list_checkpoints(out_dir), metrics=metrics,
                        parameter_counts=counts, steps=iterations, resumed_from=resumed_from)

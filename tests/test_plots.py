@@ -47,3 +47,15 @@ def test_validation_curve_chart_is_written(tmp_path):
     p = validation_curve_chart({"dnact/seed0": [(100, 0.2), (200, 0.6), (300, 0.4)]}, tmp_path / "v.png",
                                best={"dnact/seed0": 200})
     assert Image.open(p).size[0] > 100
+
+
+def test_loss_curve_chart_draws_every_term_and_refuses_an_empty_history(tmp_path):
+    from dnact_rl.plots import loss_curve_chart
+
+    hist = [{"step": s, "loss_trans": 1.0 / s, "loss_diffusion": 0.5 / s, "lr": 1e-3} for s in (25, 50, 75)]
+    png = loss_curve_chart(hist, tmp_path / "c.png", title="t")
+    assert png.stat().st_size > 0
+    with pytest.raises(ValueError, match="at least one"):
+        loss_curve_chart([], tmp_path / "d.png")
+    with pytest.raises(ValueError, match="loss_"):
+        loss_curve_chart([{"step": 1, "lr": 1.0}], tmp_path / "e.png")

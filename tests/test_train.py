@@ -257,6 +257,11 @@ def test_train_policy_logs_counts_writes_checkpoints_and_loads_back_as_an_actor(
     assert set(res.parameter_counts) >= {"encoder_3d", "pointnext", "fusion", "noise_predictor", "policy_mlp", "total"}
     assert logger.params["params/total"] == res.parameter_counts["total"]
     assert [s for s, _ in logger.series("loss_diffusion")] == [2, 4]
+    from dnact_rl.train import read_history
+
+    hist = read_history(tmp_path / "losses.jsonl")  # the same logged steps on disk, and their picture
+    assert [r["step"] for r in hist] == [2, 4] and hist[-1]["loss_diffusion"] == pytest.approx(logger.series("loss_diffusion")[-1][1])
+    assert (tmp_path / "loss_curves.png").stat().st_size > 0
     assert not any(p.name.startswith(".") for p in (tmp_path / "checkpoints").iterdir()), "temporary folders left"
     actor, cfg2 = load_policy(res.checkpoint)
     assert cfg2.to_dict() == cfg.to_dict()
@@ -428,3 +433,13 @@ def test_training_fits_the_instruction_whitening_and_the_checkpoint_keeps_it(tmp
     codes = white(torch.unique(data[K.LANG_EMB], dim=0))
     d = torch.cdist(codes, codes)[~torch.eye(3, dtype=torch.bool)]
     assert torch.allclose(d, d[0].expand_as(d), rtol=1e-3)  # three instructions, equally distinct
+
+
+def test_loss_history_skips_a_torn_line_and_a_resume_drops_the_steps_it_retrains(tmp_path):
+    from dnact_rl.train import _truncate_history, read_history
+
+    path = tmp_path / "losses.jsonl"
+    path.write_text('{"step": 2, "loss": 1.0}\n{"step": 4, "loss": 0.5}\n{"step": 6, "lo')
+    assert [r["step"] for r in read_history(path)] == [2, 4]
+    _truncate_history(path, 2)
+    assert read_history(path) == [{"step": 2, "loss": 1.0}]
