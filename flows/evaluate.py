@@ -23,14 +23,21 @@ def evaluate_stage_task(config_json: str, workdir: str, stage: str, key: str, tr
                         tracking: dict | None = None) -> str:
     cfg = resolve_config(config_json, "tiny")
     with stage_logger(tracking, "evaluate", cfg) as logger:
-        # units as Prefect tasks on the flow's runner, or over processes (rollouts do not run side by side in threads)
-        workers = pipeline.eval_workers(cfg)
-        run = (pipeline.run_units_in_processes(pipeline.eval_unit, workers, progress=True, desc="evaluate units")
-               if workers > 1 else mapped(evaluate_unit))
-        out = pipeline.evaluate_stage(cfg, workdir, train_dirs, name=name, logger=logger, run_units=run)
+        out = pipeline.evaluate_stage(cfg, workdir, train_dirs, name=name, logger=logger, run_units=_unit_runner(cfg))
         if logger is not None:
             _log_evaluation(logger, cfg, out, train_dirs)
     return str(out)
+
+
+def _unit_runner(cfg):
+    """Evaluation units as Prefect tasks on the flow's task runner — except with the default thread runner,
+    where rollouts run one at a time (SAPIEN is not thread-safe), so they go to ``eval.workers`` processes."""
+    import os
+
+    workers = pipeline.eval_workers(cfg)
+    if workers > 1 and os.environ.get("DNACT_TASK_RUNNER", "threads") == "threads":
+        return pipeline.run_units_in_processes(pipeline.eval_unit, workers, progress=True, desc="evaluate units")
+    return mapped(evaluate_unit)
 
 
 def _log_evaluation(tracker, cfg, out: Path, train_dirs: dict[int, str]) -> None:
