@@ -550,7 +550,7 @@ def pretrain_on_scenes(cfg: DNActConfig, train_scenes: Sequence[SceneViews], hol
                        "psnr": float(out["psnr"]), "depth_abs_error": float(out["depth_abs_error"])})
         if bar is not None:
             bar.update(1)
-            bar.set_postfix(loss=f"{window[-1]['loss']:.4f}", psnr=f"{window[-1]['psnr']:.1f}")
+            bar.set_postfix(loss=f"{window[-1]['loss']:.4f}", psnr=f"{window[-1]['psnr']:.1f}", refresh=False)
         if step % p.log_every == 0 or step == p.iterations:
             row = {"step": float(step), **{f"train/{k}": float(np.mean([w[k] for w in window])) for k in window[0]},
                    "train/rays_per_s": cfg.render.ray_batch * step / max(train_seconds, 1e-9)}  # cumulative, across resumes

@@ -532,7 +532,7 @@ def train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path,
                     logger.log_metrics(last_metrics, step=step)
         if bar is not None:
             bar.update(1)
-            bar.set_postfix({k[5:]: f"{v:.3g}" for k, v in losses.items() if k.startswith("loss_")})
+            bar.set_postfix({k[5:]: f"{v:.3g}" for k, v in losses.items() if k.startswith("loss_")}, refresh=False)
         if step % cfg.train.checkpoint_every == 0 or step == iterations:
             rng = _gather_rng(info, buffer)
             saved_any = True

@@ -376,7 +376,7 @@ def collect_demos(cfg: Any, out_dir: str | Path, tasks: Sequence[str] | None = N
                     if bar is not None:
                         bar.update(1)
                 if bar is not None:
-                    bar.set_postfix(success=f"{stats.success_rate:.0%}", failed=stats.failed + stats.failed_before)
+                    bar.set_postfix(success=f"{stats.success_rate:.0%}", failed=stats.failed + stats.failed_before, refresh=False)
             if stats.collected + stats.existing < N:
                 log.warning("%s: only %d of %d demos after %d failed attempts (limit demos_per_task * max_attempts_factor = %d)",
                             env_id, stats.collected + stats.existing, N, stats.failed + stats.failed_before, max_failed)
