@@ -57,13 +57,21 @@ if [ ! -x "$VENV/bin/python" ]; then
   "$PY" -m venv "$VENV"
 fi
 stamp="$VENV/.dnact-installed"
-hash=$(sha256sum pyproject.toml | cut -c1-16)
+LOCK=requirements.lock
+hash=$(cat pyproject.toml "$LOCK" 2>/dev/null | sha256sum | cut -c1-16)
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$hash" ]; then
-  log "installing dnact-rl and its pinned dependencies into $VENV"
+  log "installing dnact-rl and its locked dependencies ($LOCK) into $VENV"
   "$VENV/bin/python" -m pip install -q --upgrade "pip<26" setuptools wheel
   # torch first, exactly pinned, so no later resolver step can swap it for a CUDA build.
   "$VENV/bin/python" -m pip install -q "torch==2.13.0"
-  "$VENV/bin/python" -m pip install -q -e . "torch==2.13.0"
+  if [ -f "$LOCK" ] && [ -z "${DNACT_NO_LOCK:-}" ]; then
+    # the exact versions measured to work together (README "Installation" says how to refresh the lock)
+    "$VENV/bin/python" -m pip install -q -r "$LOCK"
+    "$VENV/bin/python" -m pip install -q --no-deps -e .
+  else
+    "$VENV/bin/python" -m pip install -q -e ".[test]" "torch==2.13.0"
+  fi
+  "$VENV/bin/python" -m pip check >&2 || log "warning: pip check reports conflicts (see above)"
   echo "$hash" > "$stamp"
 else
   log "virtual environment up to date"

@@ -4,6 +4,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
+# the test tools are the project's "test" extra (the lock pins them; a venv made without it gets them here)
+if ! .venv/bin/python -c "import pytest, pytest_timeout" >/dev/null 2>&1; then
+  .venv/bin/python -m pip install -q -e ".[test]" "torch==2.13.0"
+fi
 export OMP_WAIT_POLICY=PASSIVE DO_NOT_TRACK=true MLFLOW_DISABLE_TELEMETRY=true PREFECT_SERVER_ANALYTICS_ENABLED=false HF_HUB_OFFLINE=1
 if [ "$#" -eq 0 ]; then set -- -m "not slow"; fi
 exec .venv/bin/python -m pytest -q "$@"
