@@ -361,6 +361,34 @@ def train_checkpoints(train_dir: str | Path) -> list[Path]:
     return cks
 
 
+def policy_input_example(demos_dir: str | Path, cfg: DNActConfig, language_encoder: Any = None) -> dict[str, Any]:
+    """A real observation for a logged policy model's signature and input example: the first keyframe
+    of the first stored demo (held-out store first), batch of 1, as numpy arrays of the actor's inputs."""
+    import torch
+
+    from dnact_rl import keys
+    from storage.demo_store import DemoStore
+
+    demos_dir = Path(demos_dir)
+    stores = [d for d in (demos_dir / HOLDOUT, demos_dir / "store", demos_dir) if (d / "STORE.json").is_file()]
+    if not stores:
+        raise StageError(f"no demo store under {demos_dir} to take an input example from")
+    store = DemoStore(stores[0])
+    ids = store.episode_ids()
+    if not ids:
+        raise StageError(f"the demo store {stores[0]} holds no episode")
+    ep = store.load_episode(ids[0], bounds=cfg.env.bounds)
+    kf = ep.keyframes[:1]
+    if language_encoder is None:
+        from dnact_rl.features.language import make_language_encoder
+
+        language_encoder = make_language_encoder(cfg.features)
+    lang = language_encoder([str(ep.meta["instruction"])]).detach().to(torch.float32)
+    out = {k: kf[k].numpy() for k in (keys.POINT_MAP, keys.POINT_MASK, keys.RGB, keys.PROPRIO)}
+    out[keys.LANG_EMB] = lang.numpy()
+    return out
+
+
 # ----------------------------------------------------------------------------- evaluate
 def eval_unit(unit: dict[str, Any]) -> str:
     """Evaluate one checkpoint on one task, split and seed set; writes and returns an EvalResult JSON path."""

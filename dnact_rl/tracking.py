@@ -453,6 +453,13 @@ class MLflowTracker:
         with self._fluent_scope():
             return mlflow.pyfunc.load_model(model_uri)
 
+    def set_model_alias(self, name: str, alias: str, version: str | int) -> None:
+        """Point ``models:/<name>@<alias>`` (e.g. ``champion``) at a registered version."""
+        self.client.set_registered_model_alias(name, alias, str(version))
+
+    def model_version_by_alias(self, name: str, alias: str) -> str:
+        return str(self.client.get_model_version_by_alias(name, alias).version)
+
     def latest_model_version(self, name: str) -> str:
         versions = self.client.search_model_versions(f"name='{name}'")
         if not versions:

@@ -29,6 +29,10 @@ def evaluate_stage_task(config_json: str, workdir: str, stage: str, key: str, tr
     return str(out)
 
 
+#: registered-model alias of the newest best-on-validation policy: ``models:/dnact-policy@champion``
+CHAMPION = "champion"
+
+
 def _unit_runner(cfg):
     """Evaluation units as Prefect tasks on the flow's task runner — except with the default thread runner,
     where rollouts run one at a time (SAPIEN is not thread-safe), so they go to ``eval.workers`` processes."""
@@ -63,9 +67,18 @@ def _log_evaluation(tracker, cfg, out: Path, train_dirs: dict[int, str]) -> None
     if frames.is_dir():
         for f in sorted(frames.iterdir()):
             tracker.log_artifact(f, "rollouts")
-    if cfg.tracking.register_model:  # the final policy of the first training seed
-        first = train_dirs[min(train_dirs)]
-        tracker.log_policy_model(read_manifest(first).path("checkpoint"), registered_model_name=cfg.tracking.model_name)
+    if cfg.tracking.register_model:  # the best-on-validation policy of the first training seed, alias "champion"
+        import json
+
+        first = str(train_dirs[min(train_dirs)])
+        best = json.loads((out / "evaluation.json").read_text()).get("best_checkpoints", {}).get(first)
+        checkpoint = Path(best) if best else read_manifest(first).path("checkpoint")
+        demos_dir = next(iter(read_manifest(first).upstream), None)  # the collect stage the policy trained on
+        example = pipeline.policy_input_example(demos_dir, cfg) if demos_dir else None
+        info = tracker.log_policy_model(checkpoint, registered_model_name=cfg.tracking.model_name, input_example=example)
+        version = getattr(info, "registered_model_version", None)
+        if version is not None:
+            tracker.set_model_alias(cfg.tracking.model_name, CHAMPION, version)
 
 
 def evaluate(cfg, workdir, train_dirs: dict[int, str], name: str = "dnact", tracking: dict | None = None) -> dict:

@@ -118,6 +118,11 @@ def test_runs_params_metrics_artifacts_and_registered_model(store, tmp_path):
         expected = model(TensorDict(proprio=torch.from_numpy(x), batch_size=[5]))["action"].numpy()
     assert out.shape == (5, 9) and np.allclose(out, expected, atol=1e-6)
     assert loaded.predict({"proprio": x[:1]}).shape == (1, 9)  # the batch size is not frozen
+    # an alias names the version to use without knowing its number
+    tracker.set_model_alias(cfg.tracking.model_name, "champion", version)
+    assert tracker.model_version_by_alias(cfg.tracking.model_name, "champion") == version
+    champion = tracker.load_model(f"models:/{cfg.tracking.model_name}@champion")
+    assert np.allclose(champion.predict({"proprio": x}), expected, atol=1e-6)
     with pytest.raises(Exception, match="shape"):  # the signature checks the observation shape
         loaded.predict({"proprio": np.zeros((2, 17), np.float32)})
 

@@ -66,6 +66,20 @@ def test_pipeline_produces_checkpoint_table_and_mlflow_runs(first_run):
     assert f"success/{TASK}" in eval_run.data.metrics
     arts = [a.path for a in client.list_artifacts(eval_run.info.run_id, "plots")]
     assert any(p.endswith(".png") for p in arts)
+    assert "train/loss_curves.png" in [a.path for a in client.list_artifacts(train_run.info.run_id, "train")]
+    # the best validated policy is registered with a signature from a real observation, as "champion"
+    import numpy as np
+
+    from dnact_rl.pipeline import policy_input_example
+    from dnact_rl.tracking import MLflowTracker
+
+    version = client.get_model_version_by_alias(cfg.tracking.model_name, "champion")
+    tracker = MLflowTracker(workdir=workdir, tracking_uri=out["tracking_uri"], experiment=cfg.tracking.experiment)
+    model = tracker.load_model(f"models:/{cfg.tracking.model_name}@champion")
+    assert model.metadata.signature is not None and "point_map" in model.metadata.signature.inputs.input_names()
+    obs = policy_input_example(next(iter(read_manifest(_train_dir(out)).upstream)), cfg)
+    act = model.predict(obs)
+    assert act.shape == (1, 9) and np.isfinite(act).all() and version.version
 
 
 def test_second_run_skips_every_cached_stage(first_run):
