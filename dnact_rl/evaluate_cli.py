@@ -48,6 +48,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "next to the final (last) one. Writes WORKDIR/eval/NAME/results.{md,csv,json}.")
     src = e.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", type=Path, action="append", help="policy checkpoint folder (repeat: last = final)")
+    src.add_argument("--model", default=None, metavar="URI",
+                     help="a logged policy model, e.g. models:/dnact-policy@champion (from --tracking-uri)")
     src.add_argument("--oracle", action="store_true", help="the scripted expert (expects ~100%%)")
     src.add_argument("--random", action="store_true", help="uniformly random keyframes (expects ~0%%)")
     _common(e)
@@ -103,6 +105,17 @@ def _evaluate(args: argparse.Namespace) -> int:
     from dnact_rl.tracking import MLflowTracker
     from storage.paths import RunPaths
 
+    if args.model:
+        from dnact_rl.config import make_config
+
+        tracking = make_config(args.preset).tracking
+        registry = MLflowTracker(workdir=RunPaths.at(args.workdir).root, tracking_uri=args.tracking_uri or tracking.tracking_uri,
+                                 experiment=tracking.experiment)
+        try:
+            args.checkpoint = [registry.model_checkpoint(args.model, RunPaths.at(args.workdir).root / "models")]
+        except Exception as e:  # noqa: BLE001 - an unknown name/alias/URI is a usage error, not a traceback
+            sys.stderr.write(f"dnact evaluate: cannot load the model {args.model!r} from {registry.tracking_uri}: {e}\n")
+            return 2
     if args.checkpoint:
         missing = [c for c in args.checkpoint if not c.is_dir()]
         if missing:

@@ -457,6 +457,18 @@ class MLflowTracker:
         """Point ``models:/<name>@<alias>`` (e.g. ``champion``) at a registered version."""
         self.client.set_registered_model_alias(name, alias, str(version))
 
+    def model_checkpoint(self, model_uri: str, dst: str | Path) -> Path:
+        """The policy checkpoint folder inside a logged model (``models:/dnact-policy@champion``, ``runs:/…``),
+        downloaded under ``dst``."""
+        import mlflow.artifacts
+
+        with self._fluent_scope():
+            local = Path(mlflow.artifacts.download_artifacts(artifact_uri=model_uri, dst_path=str(dst)))
+        found = [p.parent for p in local.rglob("tensors.safetensors")]
+        if not found:
+            raise FileNotFoundError(f"the model {model_uri} holds no policy checkpoint (no tensors.safetensors under {local})")
+        return sorted(found)[0]
+
     def model_version_by_alias(self, name: str, alias: str) -> str:
         return str(self.client.get_model_version_by_alias(name, alias).version)
 

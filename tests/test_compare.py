@@ -112,6 +112,13 @@ def test_cli_has_evaluate_and_compare_with_checked_arguments(capsys):
         parser.parse_args(["evaluate", "--oracle", "--random"])  # one policy source
 
 
+def test_cli_evaluate_names_an_unknown_model(tmp_path, capsys):
+    from dnact_rl.cli import main
+
+    rc = main(["evaluate", "--model", "models:/no-such-policy@champion", "--preset", "smoke", "--workdir", str(tmp_path)])
+    assert rc == 2 and "cannot load the model 'models:/no-such-policy@champion'" in capsys.readouterr().err
+
+
 def test_cli_compare_reports_unknown_methods(tmp_path, capsys):
     from dnact_rl.cli import main
 

@@ -122,6 +122,8 @@ def test_runs_params_metrics_artifacts_and_registered_model(store, tmp_path):
     tracker.set_model_alias(cfg.tracking.model_name, "champion", version)
     assert tracker.model_version_by_alias(cfg.tracking.model_name, "champion") == version
     champion = tracker.load_model(f"models:/{cfg.tracking.model_name}@champion")
+    ck = tracker.model_checkpoint(f"models:/{cfg.tracking.model_name}@champion", tmp_path / "download")
+    assert sorted(p.name for p in ck.iterdir()) == sorted(p.name for p in (tmp_path / "ckpt").iterdir())
     assert np.allclose(champion.predict({"proprio": x}), expected, atol=1e-6)
     with pytest.raises(Exception, match="shape"):  # the signature checks the observation shape
         loaded.predict({"proprio": np.zeros((2, 17), np.float32)})

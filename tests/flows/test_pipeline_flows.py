@@ -80,6 +80,12 @@ def test_pipeline_produces_checkpoint_table_and_mlflow_runs(first_run):
     obs = policy_input_example(next(iter(read_manifest(_train_dir(out)).upstream)), cfg)
     act = model.predict(obs)
     assert act.shape == (1, 9) and np.isfinite(act).all() and version.version
+    # and `dnact evaluate --model` rolls it out by the one protocol
+    from dnact_rl.cli import main
+
+    rc = main(["evaluate", "--model", f"models:/{cfg.tracking.model_name}@champion", "--tracking-uri", out["tracking_uri"],
+               "--preset", "smoke", "--tasks", TASK, "--episodes", "1", "--workdir", str(workdir / "by-alias"), "--no-progress"])
+    assert rc == 0 and list((workdir / "by-alias" / "eval").glob("*/results.json"))
 
 
 def test_second_run_skips_every_cached_stage(first_run):
