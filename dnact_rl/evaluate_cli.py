@@ -105,14 +105,11 @@ def _evaluate(args: argparse.Namespace) -> int:
     from dnact_rl.tracking import MLflowTracker
     from storage.paths import RunPaths
 
+    paths = RunPaths.at(args.workdir)
     if args.model:
-        from dnact_rl.config import make_config
-
-        tracking = make_config(args.preset).tracking
-        registry = MLflowTracker(workdir=RunPaths.at(args.workdir).root, tracking_uri=args.tracking_uri or tracking.tracking_uri,
-                                 experiment=tracking.experiment)
+        registry = MLflowTracker.from_config(_config(args), paths.root)
         try:
-            args.checkpoint = [registry.model_checkpoint(args.model, RunPaths.at(args.workdir).root / "models")]
+            args.checkpoint = [registry.model_checkpoint(args.model, paths.root / "models")]
         except Exception as e:  # noqa: BLE001 - an unknown name/alias/URI is a usage error, not a traceback
             sys.stderr.write(f"dnact evaluate: cannot load the model {args.model!r} from {registry.tracking_uri}: {e}\n")
             return 2
@@ -130,7 +127,6 @@ def _evaluate(args: argparse.Namespace) -> int:
         cfg = _config(args)
         actor = OraclePolicy() if args.oracle else RandomKeyframePolicy(cfg.env.bounds)
         name = args.name or ("oracle" if args.oracle else "random")
-    paths = RunPaths.at(args.workdir)
     out = paths.eval(name)
     tasks = default_tasks(cfg)
     tracker = MLflowTracker.from_config(cfg, paths.root) if args.track else None

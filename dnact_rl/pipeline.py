@@ -217,11 +217,16 @@ def run_units_in_processes(fn: Callable[[dict[str, Any]], Any], workers: int, pr
     return run
 
 
-def eval_workers(cfg: DNActConfig) -> int:
-    """Processes for evaluation units: ``eval.workers``, or one per CPU core (at most 4) when 0."""
+def default_workers() -> int:
+    """One worker per CPU core, at most 4: the default fan-out of units on one machine."""
     import os
 
-    return int(cfg.eval.workers) or max(1, min(4, os.cpu_count() or 1))
+    return max(1, min(4, os.cpu_count() or 1))
+
+
+def eval_workers(cfg: DNActConfig) -> int:
+    """Processes for evaluation units: ``eval.workers``, or :func:`default_workers` when 0."""
+    return int(cfg.eval.workers) or default_workers()
 
 
 def _log(logger: Any, **metrics: float) -> None:

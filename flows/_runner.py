@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from dnact_rl.config import DNActConfig, make_config
-from dnact_rl.pipeline import stage_dir, stage_key
+from dnact_rl.pipeline import default_workers, stage_dir, stage_key
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +55,7 @@ def task_runner_for(kind: str | None = None, max_workers: int | None = None):
     from prefect.task_runners import ProcessPoolTaskRunner, ThreadPoolTaskRunner
 
     kind = kind or os.environ.get("DNACT_TASK_RUNNER", "threads")
-    workers = max_workers or int(os.environ.get("DNACT_MAX_WORKERS", "0")) or max(1, min(4, os.cpu_count() or 1))
+    workers = max_workers or int(os.environ.get("DNACT_MAX_WORKERS", "0")) or default_workers()
     if kind == "threads":
         return ThreadPoolTaskRunner(max_workers=workers)
     if kind == "processes":

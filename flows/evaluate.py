@@ -71,9 +71,10 @@ def _log_evaluation(tracker, cfg, out: Path, train_dirs: dict[int, str]) -> None
         import json
 
         first = str(train_dirs[min(train_dirs)])
+        trained = read_manifest(first)
         best = json.loads((out / "evaluation.json").read_text()).get("best_checkpoints", {}).get(first)
-        checkpoint = Path(best) if best else read_manifest(first).path("checkpoint")
-        demos_dir = next(iter(read_manifest(first).upstream), None)  # the collect stage the policy trained on
+        checkpoint = Path(best) if best else trained.path("checkpoint")
+        demos_dir = next(iter(trained.upstream), None)  # the collect stage the policy trained on
         example = pipeline.policy_input_example(demos_dir, cfg) if demos_dir else None
         info = tracker.log_policy_model(checkpoint, registered_model_name=cfg.tracking.model_name, input_example=example)
         version = getattr(info, "registered_model_version", None)

@@ -91,8 +91,7 @@ def sample_points(
     if above_fraction > 0:
         high = flat_mask & (pm.reshape(-1, 3)[:, 2] > above_height)
         if salient_colour > 0:
-            flat_col = col.reshape(-1, 3)
-            flat_col = flat_col.to(torch.float32) / 255.0 if not flat_col.is_floating_point() else flat_col.to(torch.float32)
+            flat_col = _unit_rgb(col.reshape(-1, 3))
             table = flat_mask & ~high
             if bool(table.any()):
                 median = flat_col[table].median(dim=0).values
@@ -106,6 +105,9 @@ def sample_points(
     else:
         pick = _draw(flat_mask.nonzero().squeeze(1), n, generator)
     points = pm.reshape(-1, 3)[pick].to(torch.float32)
-    colours = col.reshape(-1, 3)[pick]
-    colours = colours.to(torch.float32) / 255.0 if not colours.is_floating_point() else colours.to(torch.float32)
-    return points, colours
+    return points, _unit_rgb(col.reshape(-1, 3)[pick])
+
+
+def _unit_rgb(rgb: torch.Tensor) -> torch.Tensor:
+    """uint8 colours → float32 in [0, 1]; float colours are taken to be in [0, 1] already."""
+    return rgb.to(torch.float32) if rgb.is_floating_point() else rgb.to(torch.float32) / 255.0

@@ -119,7 +119,7 @@ class TurnTapEnv(DNActTaskEnv):
         yield keyframe(p, top_down_quat(grasp_yaw), 0, 1)
         # always a quarter turn counter-clockwise (seen from above), as RLBench's expert turns each handle one way:
         # choosing the direction by the sign of the grasp yaw (nearest to rest) made the third keyframe flip by
-        # 180° at tap yaw 0 — a discontinuity the policy had to learn from ~12 demos per handle, and missing it
-        # sent an unreachable wrist target (every TurnTap failure of the tiny run, README "Results")
+        # 180° at tap yaw 0 — a discontinuity to learn from ~12 demos per handle. (It did not change the tiny
+        # run's test success: its failures are the turn's IK after an off-axis grasp, README "What still fails".)
         turn = np.pi / 2
         yield keyframe(p, top_down_quat(grasp_yaw + turn, symmetry=2 * np.pi), 0, 1)
