@@ -122,7 +122,8 @@ def _square_distances(a: Tensor, b: Tensor) -> Tensor:
     checks it), which lets :class:`PointNeXt` reuse a matrix. In place after the first sum.
     """
     d = a.square().sum(-1, keepdim=True) + b.square().sum(-1).unsqueeze(1)
-    return d.sub_(torch.bmm(a, b.transpose(1, 2)).mul_(2.0)).clamp_min_(0.0)
+    # one pass: baddbmm's ``d + (−2)·(a bᵀ)`` rounds as ``d − 2·(a bᵀ)`` (×2 is exact), two fewer passes over (B, M, N)
+    return torch.baddbmm(d, a, b.transpose(1, 2), alpha=-2.0).clamp_min_(0.0)
 
 
 def distance_matrix(query: Tensor, xyz: Tensor) -> Tensor | None:
@@ -134,6 +135,42 @@ def distance_matrix(query: Tensor, xyz: Tensor) -> Tensor | None:
         return None
     with torch.no_grad():
         return _square_distances(query.float(), xyz.float())
+
+
+# smallest_k by repeated min for k <= _LOOP_K over rows of n <= _LOOP_N (measured on this 2-core CPU: 1.5-3x faster
+# than topk at k=3 over 128-long rows, strided or not; slower than topk over 1024-long strided rows)
+_LOOP_K, _LOOP_N = 4, 256
+
+
+@torch.no_grad()
+def smallest_k(values: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """The ``k`` smallest entries of every row: ``values (..., n) → (values (..., k), indices (..., k) int64)``, ascending.
+
+    Exactly ``values.topk(k, largest=False, sorted=True)``, faster where CPU ``topk`` is slow —
+    small ``k`` over short rows (its select-then-sort path, ``64·k > n``) or over a strided last
+    dimension (the transposed distance matrix of :class:`FeaturePropagation`): ``k + 1`` rounds
+    of ``min`` (a vectorised reduction), each masking its pick with ``inf``. Where the ``k + 1``
+    smallest values of a row are distinct this is the only answer; the rows with an exact tie
+    among them (``topk``'s order or choice among equal values is its sort's) are redone by ``topk``.
+    """
+    n = values.shape[-1]
+    strided = values.stride(-1) != 1
+    if k > _LOOP_K or k >= n or n > _LOOP_N or (not strided and 64 * k <= n) or values.numel() == 0:
+        return values.topk(k, dim=-1, largest=False, sorted=True)
+    work = values.clone()  # keeps the strides: the reductions stay over the same memory order
+    vals, idxs = [], []
+    for j in range(k + 1):
+        v, i = work.min(dim=-1, keepdim=True)
+        vals.append(v)
+        idxs.append(i)
+        if j < k:
+            work.scatter_(-1, i, float("inf"))
+    v, idx = torch.cat(vals, -1), torch.cat(idxs[:k], -1)
+    tied = (v[..., 1:] == v[..., :-1]).any(-1)
+    v = v[..., :k]
+    if tied.any():
+        v[tied], idx[tied] = values[tied].topk(k, dim=-1, largest=False, sorted=True)
+    return v, idx
 
 
 @torch.no_grad()
@@ -160,12 +197,12 @@ def knn(xyz: Tensor, query: Tensor, k: int, sq_dist: Tensor | None = None) -> tu
     if sq_dist is not None:
         if sq_dist.shape != (B, M, N):
             raise ValueError(f"expected sq_dist of shape {(B, M, N)}, got {tuple(sq_dist.shape)}")
-        return sq_dist.topk(k, dim=-1, largest=False, sorted=True)
+        return smallest_k(sq_dist, k)
     chunk = max(1, _CHUNK_ELEMENTS // max(1, B * N))
     dists, idxs = [], []
     for s in range(0, M, chunk):
         d = _square_distances(query[:, s:s + chunk].float(), xyz.float())
-        v, i = d.topk(k, dim=-1, largest=False, sorted=True)
+        v, i = smallest_k(d, k)
         dists.append(v)
         idxs.append(i)
     if len(dists) == 1:
@@ -402,4 +439,4 @@ def num_parameters(module: nn.Module, trainable_only: bool = False) -> int:
 
 
 __all__ = ["PointNeXt", "SetAbstraction", "GroupedLinear", "grouped_mlp", "InvResMLP", "FeaturePropagation", "farthest_point_sample", "knn",
-           "ball_query", "distance_matrix", "group", "mlp", "num_parameters"]
+           "smallest_k", "ball_query", "distance_matrix", "group", "mlp", "num_parameters"]

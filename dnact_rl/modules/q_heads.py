@@ -146,18 +146,32 @@ class PointVoteTranslationHead(nn.Module):
             raise ValueError(f"expected points of shape {(*lead, 'N', 3)}, got {tuple(xyz.shape)}")
         if point_features.shape != (*xyz.shape[:-1], self.point_dim):
             raise ValueError(f"expected point features of shape {(*xyz.shape[:-1], self.point_dim)}, got {tuple(point_features.shape)}")
-        h = self.point_proj(point_features.to(fused.dtype)) + self.fused_proj(fused).unsqueeze(-2)
-        if self.film is not None:
+        features = point_features.to(fused.dtype)
+        if self.film is None:
+            h = self.point_proj(features) + self.fused_proj(fused).unsqueeze(-2)
+        else:
             if lang is None or lang.shape != (*lead, self.language_dim):
                 raise ValueError(f"expected a language code of shape {(*lead, self.language_dim)} for FiLM, "
                                  f"got {None if lang is None else tuple(lang.shape)}")
-            gamma, beta = self.film(lang.to(fused.dtype)).unsqueeze(-2).chunk(2, dim=-1)
-            h = h * (1 + gamma) + beta
-        out = self.mlp(h)
-        weights = torch.softmax(out[..., 0], dim=-1).unsqueeze(-1)
+            h = self._film_hidden(features, fused, lang.to(fused.dtype))
+        r = torch.relu(h)  # ReLU(h_i): read by the score / offset MLP (its first layer) and by the pooled feature
+        out = self.mlp[1:](r)
+        weights = torch.softmax(out[..., 0], dim=-1).unsqueeze(-2)  # (..., 1, N)
         votes = xyz.to(fused.dtype) + self.max_offset * torch.tanh(out[..., 1:])
-        pooled = (weights * torch.relu(h)).sum(dim=-2)
-        return (weights * votes).sum(dim=-2), pooled, out[..., 0]
+        pooled = (weights @ r).squeeze(-2)  # Σ_i w_i ReLU(h_i) as one batched matmul, no (..., N, H) product
+        return (weights @ votes).squeeze(-2), pooled, out[..., 0]
+
+    def _film_hidden(self, features: Tensor, fused: Tensor, lang: Tensor) -> Tensor:
+        """``h_i = (W_p f_i + b_p + W_f v_f) ⊙ (1 + γ) + β`` as one batched matmul-add: (1 + γ) folded into a
+        per-sample copy of W_p (D × H, small) instead of two more passes over the (..., N, H) hidden features.
+        features (..., N, D), fused (..., D_f), lang (..., L) → h (..., N, H)."""
+        gamma, beta = self.film(lang).chunk(2, dim=-1)
+        scale = 1 + gamma  # (..., H)
+        offset = (self.fused_proj(fused) + self.point_proj.bias) * scale + beta  # (..., H)
+        weight = self.point_proj.weight.t() * scale.unsqueeze(-2)  # (..., D, H)
+        lead, (N, D) = fused.shape[:-1], features.shape[-2:]
+        h = torch.baddbmm(offset.reshape(-1, 1, self.hidden_dim), features.reshape(-1, N, D), weight.reshape(-1, D, self.hidden_dim))
+        return h.reshape(*lead, N, self.hidden_dim)
 
 
 class DiscreteActionHead(nn.Module):

@@ -1,6 +1,7 @@
-"""The speed-ups of the point modules change nothing numerically: the optimised PointNeXt and
-fusion decoder give the outputs and gradients of the reference computation (the straightforward
-ops they replaced: torch FPS loop, one distance matrix per kNN call, advanced indexing, ``amax``),
+"""The speed-ups of the point modules change nothing numerically: the optimised PointNeXt, fusion
+decoder and point-vote head give the outputs and gradients of the reference computation (the
+straightforward ops they replaced: torch FPS loop, one distance matrix per kNN call, ``topk``,
+advanced indexing, ``amax``, FiLM as two passes over the hidden features, a product-and-sum pool),
 and N training steps on a fixed batch reach the same losses and parameters."""
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from dnact_rl.agent import DNActModel, make_network
 from dnact_rl.config import make_config
 from dnact_rl.modules import pointnext as pn
 from dnact_rl.modules.fusion import FusionDecoder
+from dnact_rl.modules.q_heads import PointVoteTranslationHead
 from dnact_rl.objectives.dnact_loss import DNActLoss
 from dnact_rl.train import train_step
 
@@ -91,10 +93,23 @@ def _ref_pointnext(net, xyz, features):
     return net.head(f).reshape(*lead, N, -1)
 
 
+def _ref_point_vote(head, fused, xyz, point_features, lang=None):
+    h = head.point_proj(point_features.to(fused.dtype)) + head.fused_proj(fused).unsqueeze(-2)
+    if head.film is not None:
+        gamma, beta = head.film(lang.to(fused.dtype)).unsqueeze(-2).chunk(2, dim=-1)
+        h = h * (1 + gamma) + beta
+    out = head.mlp(h)
+    weights = torch.softmax(out[..., 0], dim=-1).unsqueeze(-1)
+    votes = xyz.to(fused.dtype) + head.max_offset * torch.tanh(out[..., 1:])
+    pooled = (weights * torch.relu(h)).sum(dim=-2)
+    return (weights * votes).sum(dim=-2), pooled, out[..., 0]
+
+
 def _use_reference(monkeypatch):
-    """Route PointNeXt and every SetAbstraction (also the fusion decoder's) through the reference ops."""
+    """Route PointNeXt, every SetAbstraction (also the fusion decoder's) and the point vote through the reference ops."""
     monkeypatch.setattr(pn.PointNeXt, "forward", _ref_pointnext)
     monkeypatch.setattr(pn.SetAbstraction, "forward", _ref_set_abstraction)
+    monkeypatch.setattr(PointVoteTranslationHead, "forward", _ref_point_vote)
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -115,6 +130,55 @@ def test_fps_picks_the_reference_indices(kind):
     for m in (1, 75, 300):
         assert torch.equal(pn.farthest_point_sample(xyz, m), _ref_fps(xyz, m))
         assert torch.equal(pn._fps_torch(xyz, m), _ref_fps(xyz, m))
+
+
+@pytest.mark.parametrize("kind", ["uniform", "grid", "duplicates"])
+def test_smallest_k_equals_topk_including_ties(kind):
+    xyz = _clouds(kind, B=4, N=256)
+    d = pn._square_distances(xyz[:, :64], xyz)  # (4, 64, 256); transposed: the feature propagation's strided rows
+    for values in (d, d.transpose(1, 2), d[:, :, :48], d[:, :, :48].transpose(1, 2)):
+        for k in (1, 2, 3, 4, 8):
+            v, i = pn.smallest_k(values, k)
+            rv, ri = values.topk(k, dim=-1, largest=False, sorted=True)
+            assert torch.equal(i, ri) and torch.equal(v, rv), (kind, tuple(values.shape), k)
+
+
+def test_square_distances_are_the_reference_formula_bit_for_bit():
+    xyz = _clouds("uniform", B=4, N=256)
+    a, b = xyz[:, :64], xyz
+    ref = (a.square().sum(-1, keepdim=True) + b.square().sum(-1).unsqueeze(1) - 2.0 * a @ b.transpose(1, 2)).clamp_min(0.0)
+    assert torch.equal(pn._square_distances(a, b), ref)
+
+
+@pytest.mark.parametrize("language_dim", [0, 6])
+def test_point_vote_outputs_and_gradients_match_the_reference(language_dim, monkeypatch):
+    torch.manual_seed(0)
+    head = PointVoteTranslationHead(16, 8, 32, 0.05, language_dim)
+    if head.film is not None:  # FiLM starts at zero: give it a non-trivial γ, β
+        torch.nn.init.normal_(head.film.weight, std=0.3)
+        torch.nn.init.normal_(head.film.bias, std=0.3)
+    g = torch.Generator().manual_seed(4)
+    inputs = (torch.randn(2, 3, 16, generator=g), torch.rand(2, 3, 40, 3, generator=g), torch.randn(2, 3, 40, 8, generator=g),
+              torch.randn(2, 3, language_dim, generator=g) if language_dim else None)
+
+    def run(dtype):
+        head.to(dtype).zero_grad()
+        xs = [x.detach().to(dtype).requires_grad_() if x is not None else None for x in inputs]
+        outs = head(*xs)
+        sum(o.square().sum() for o in outs).backward()
+        grads = [p.grad.clone() for p in head.parameters()] + [x.grad for x in xs[:3]]
+        assert all(g is not None for g in grads)
+        return [o.detach() for o in outs], grads
+
+    out32, _ = run(torch.float32)
+    out64, grads64 = run(torch.float64)
+    _use_reference(monkeypatch)
+    ref32, _ = run(torch.float32)
+    ref64, ref_grads64 = run(torch.float64)
+    for a, b in zip(out32, ref32):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    for a, b in zip(out64 + grads64, ref64 + ref_grads64):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
 
 
 def test_square_distances_are_symmetric_bit_for_bit():
