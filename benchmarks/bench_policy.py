@@ -46,7 +46,7 @@ from dnact_rl.config import make_config  # noqa: E402
 from dnact_rl.data.points import sample_points  # noqa: E402
 from dnact_rl.modules.voxel_unet3d import VoxelUNet3D  # noqa: E402
 from dnact_rl.objectives.dnact_loss import DNActLoss  # noqa: E402
-from dnact_rl.train import parameter_counts, train_policy, train_step  # noqa: E402
+from dnact_rl.train import make_optimizer, parameter_counts, train_policy, train_step  # noqa: E402
 
 
 def _sync() -> None:
@@ -146,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     with torch.no_grad():
         cached = batch.exclude(K.POINT_MAP, K.POINT_MASK, K.RGB)
         cached[K.SEMANTIC_FEATURES] = semantic(batch[K.POINT_MAP], batch[K.POINT_MASK], batch[K.RGB], batch[K.POINTS])
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
+    opt = make_optimizer(cfg, model.parameters())
     loss_cached = DNActLoss(make_network(cfg, model), model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion)
     loss_recompute = DNActLoss(make_network(cfg, model, semantic), model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion)
     t_cached = _median_time(lambda: train_step(loss_cached, opt, cached), args.repeats)

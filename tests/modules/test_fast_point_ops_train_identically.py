@@ -2,7 +2,8 @@
 decoder and point-vote head give the outputs and gradients of the reference computation (the
 straightforward ops they replaced: torch FPS loop, one distance matrix per kNN call, ``topk``,
 advanced indexing, ``amax``, FiLM as two passes over the hidden features, a product-and-sum pool),
-and N training steps on a fixed batch reach the same losses and parameters."""
+and N training steps on a fixed batch (fused Adam against torch's for-loop Adam) reach the same
+losses and parameters."""
 from __future__ import annotations
 
 import numpy as np
@@ -16,7 +17,7 @@ from dnact_rl.modules import pointnext as pn
 from dnact_rl.modules.fusion import FusionDecoder
 from dnact_rl.modules.q_heads import PointVoteTranslationHead
 from dnact_rl.objectives.dnact_loss import DNActLoss
-from dnact_rl.train import train_step
+from dnact_rl.train import make_optimizer, train_step
 
 
 # ----------------------------------------------------------------------------- reference computation
@@ -264,13 +265,15 @@ def test_training_steps_reach_the_reference_losses_and_parameters(monkeypatch):
     cfg = make_config("tiny", **{"pointnext.num_points": 256, "fusion.sa_points": (32, 8)})
     batch = _fixed_batch(cfg, B=4)
 
-    def train(dtype, steps: int = 4):
+    def train(dtype, steps: int = 4, reference: bool = False):
         torch.manual_seed(0)
         model = DNActModel(cfg)
         model.instruction_whitening.fit(batch[K.LANG_EMB])
         model.to(dtype)
         loss = DNActLoss(make_network(cfg, model), model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion)
-        opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
+        # the reference: torch's for-loop Adam; training's own: make_optimizer (fused)
+        opt = (torch.optim.Adam(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay) if reference
+               else make_optimizer(cfg, model.parameters()))
         data = batch.apply(lambda x: x.to(dtype) if x.is_floating_point() else x)
         losses = [train_step(loss, opt, data.clone()) for _ in range(steps)]
         return losses, torch.cat([p.detach().reshape(-1) for p in model.parameters()])
@@ -278,8 +281,8 @@ def test_training_steps_reach_the_reference_losses_and_parameters(monkeypatch):
     losses32, _ = train(torch.float32)
     losses64, params64 = train(torch.float64)
     _use_reference(monkeypatch)
-    ref32, _ = train(torch.float32)
-    ref64, ref_params64 = train(torch.float64)
+    ref32, _ = train(torch.float32, reference=True)
+    ref64, ref_params64 = train(torch.float64, reference=True)
     for a, b in zip(losses32, ref32):
         assert a.keys() == b.keys()
         np.testing.assert_allclose([a[k] for k in a], [b[k] for k in a], rtol=1e-5)
