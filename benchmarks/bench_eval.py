@@ -29,7 +29,7 @@ from torchrl.envs import EnvBase  # noqa: E402
 
 from dnact_rl import keys  # noqa: E402
 from dnact_rl.config import make_config  # noqa: E402
-from dnact_rl.evaluate import OraclePolicy, RandomKeyframePolicy, evaluate_policy, make_env_factory  # noqa: E402
+from dnact_rl.evaluation import OraclePolicy, RandomKeyframePolicy, evaluate_policy, make_env_factory  # noqa: E402
 
 
 class _CountingEnv(EnvBase):

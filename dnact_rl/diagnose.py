@@ -243,9 +243,9 @@ def summarise(split: str, tasks: Sequence[str], keyframe: torch.Tensor, scores: 
 
 # ----------------------------------------------------------------------------- presentation
 def _short(task: str) -> str:
-    from dnact_rl.plots import _short as short
+    from dnact_rl.evaluation.report import short_task_name
 
-    return short(task)
+    return short_task_name(task)
 
 
 def format_table(rows: Sequence[Mapping[str, Any]]) -> str:
@@ -302,9 +302,9 @@ def read_csv(path: str | Path) -> list[dict[str, Any]]:
 def plot_diagnosis(rows: Sequence[Mapping[str, Any]], path: str | Path, title: str | None = None) -> Path:
     """Bars per task × keyframe, one colour per split: selection accuracy (top), instruction-swap
     selection (middle) and mean translation error (bottom)."""
-    from dnact_rl.plots import _pyplot
+    from dnact_rl.evaluation.report import pyplot, save_figure
 
-    plt = _pyplot()
+    plt = pyplot()
     cells = [r for r in rows if r["task"] != "all" and r["keyframe"] != "all"]
     labels = list(dict.fromkeys(f"{_short(r['task'])}\nk{r['keyframe']}" for r in cells))
     splits = list(dict.fromkeys(r["split"] for r in cells))
@@ -327,8 +327,6 @@ def plot_diagnosis(rows: Sequence[Mapping[str, Any]], path: str | Path, title: s
     axes[-1].set_xticklabels(labels, fontsize=7)
     if title:
         fig.suptitle(title, fontsize=9)
-    from dnact_rl.plots import save_figure
-
     return save_figure(fig, path, dpi=100)
 
 

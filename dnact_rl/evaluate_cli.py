@@ -45,7 +45,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Roll a policy out keyframe by keyframe in the task-suite env through a TorchRL collector; "
                     "success per task and variation, mean ± std over seeds, 95%% Wilson and t intervals. "
                     "With several --checkpoint the best is chosen on the validation seeds and reported "
-                    "next to the final (last) one. Writes WORKDIR/eval/NAME/results.{md,csv,json}.")
+                    "next to the final (last) one; the same protocol as the pipeline's evaluate stage. Writes "
+                    "WORKDIR/eval/NAME/{final,best,generalization}/results.{md,csv,json} and success_*.png.")
     src = e.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", type=Path, action="append", help="policy checkpoint folder (repeat: last = final)")
     src.add_argument("--model", default=None, metavar="URI",
@@ -54,7 +55,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     src.add_argument("--random", action="store_true", help="uniformly random keyframes (expects ~0%%)")
     _common(e)
     e.add_argument("--split", choices=("test", "validation"), default="test")
-    e.add_argument("--generalization", action="store_true", help="also evaluate the generalization variants")
+    e.add_argument("--generalization", action="store_true",
+                   help="also evaluate the generalization variants of the evaluated tasks")
     e.add_argument("--name", default=None, help="results folder name (default: checkpoint folder / oracle / random)")
     e.add_argument("--track", action="store_true", help="log to MLflow (a parent run with an evaluate stage run)")
     e.add_argument("--no-progress", action="store_true")
@@ -92,16 +94,8 @@ def _config(args: argparse.Namespace, base: DNActConfig | None = None) -> DNActC
 def _evaluate(args: argparse.Namespace) -> int:
     import contextlib
 
-    from dnact_rl.evaluate import (
-        OraclePolicy,
-        RandomKeyframePolicy,
-        default_tasks,
-        evaluate_policy,
-        evaluate_run,
-        generalization_tasks,
-        write_results,
-    )
-    from dnact_rl.plots import success_bar_chart
+    from dnact_rl.evaluation import PolicyRun, eval_unit, eval_workers, run
+    from dnact_rl.runtime import run_units_in_processes
     from dnact_rl.tracking import MLflowTracker
     from storage.paths import RunPaths
 
@@ -120,53 +114,41 @@ def _evaluate(args: argparse.Namespace) -> int:
             return 2
         from dnact_rl.train import load_policy
 
-        actor, ck_cfg = load_policy(args.checkpoint[-1])
+        _, ck_cfg = load_policy(args.checkpoint[-1])
         cfg = _config(args, ck_cfg)
         name = args.name or args.checkpoint[-1].name
+        sources = tuple(str(c.resolve()) for c in args.checkpoint)
     else:
         cfg = _config(args)
-        actor = OraclePolicy() if args.oracle else RandomKeyframePolicy(cfg.env.bounds)
         name = args.name or ("oracle" if args.oracle else "random")
+        sources = ("oracle" if args.oracle else "random",)
     out = paths.eval(name)
-    tasks = default_tasks(cfg)
     tracker = MLflowTracker.from_config(cfg, paths.root) if args.track else None
     progress = not args.no_progress
+    policy = PolicyRun(sources[-1], sources, tuple(int(s) for s in cfg.eval.seeds))
     parent = tracker.parent_run(f"evaluate-{name}") if tracker else contextlib.nullcontext()
-    results = {}
     with parent:
         if tracker is not None:
             tracker.log_config(cfg)
         stage = tracker.stage_run("evaluate") if tracker else contextlib.nullcontext()
         with stage:
-            if args.checkpoint and len(args.checkpoint) > 1:
-                run = evaluate_run(args.checkpoint, cfg, tasks, logger=tracker, generalization=args.generalization,
-                                   frames_dir=out / "rollouts", progress=progress)
-                results = {"final": run.final, "best": run.best}
-                if run.generalization is not None:
-                    results["generalization"] = run.generalization
-            else:
-                results["final"] = evaluate_policy(actor, cfg, tasks, args.split, logger=tracker, frames_dir=out / "rollouts",
-                                                   checkpoint=args.checkpoint[-1] if args.checkpoint else None,
-                                                   progress=progress)
-                if args.generalization:
-                    results["generalization"] = evaluate_policy(actor, cfg, generalization_tasks(), args.split, logger=tracker,
-                                                                metric_prefix="generalization/", progress=progress)
-            md = []
-            for kind, res in results.items():
-                folder = out if kind == "final" else out / kind
-                files = write_results({name: res}, folder, title=f"{name}: {kind}")
-                md.append(files["md"].read_text())
-                png = success_bar_chart({name: res}, folder / "success.png", title=f"{name}: {kind}")
-                if tracker is not None:
-                    for p in (*files.values(), png):
-                        tracker.log_artifact(p, f"results/{kind}")
-    sys.stdout.write("\n".join(md))
+            ev = run(cfg, [policy], out, name=name, split=args.split, generalization=args.generalization, logger=tracker,
+                     run_units=run_units_in_processes(eval_unit, eval_workers(cfg), progress=progress, desc="evaluate units"))
+    reports = {"final": ev.final, "best": ev.best, **({"generalization": ev.generalization} if ev.generalization else {})}
+    sys.stdout.write("\n".join(ev.files[k]["md"].read_text() for k in reports))
     sys.stdout.write(json.dumps({k: {"success_mean": r.overall().mean, "episodes": len(r.episodes),
                                      "planner_failures": r.planner_failures(),
-                                     "episodes_per_minute": round(r.info.get("episodes_per_minute", 0.0), 2)}
-                                 for k, r in results.items()}, indent=1) + "\n")
+                                     "episodes_per_minute": round(_episodes_per_minute(r), 2)}
+                                 for k, r in reports.items()}, indent=1) + "\n")
     sys.stdout.write(f"results: {out}\n")
     return 0
+
+
+def _episodes_per_minute(result) -> float:
+    """Episodes per minute of rollout wall time, over the merged units of an evaluation."""
+    parts = result.info.get("merged", [result.info])
+    wall = sum(float(p.get("wall_s", 0.0)) for p in parts)
+    return 60.0 * len(result.episodes) / wall if wall > 0 else 0.0
 
 
 def _compare(args: argparse.Namespace) -> int:

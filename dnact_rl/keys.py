@@ -91,6 +91,8 @@ TRUNCATED = "truncated"
 REWARD = "reward"
 #: () bool, True when the motion planner failed to reach the commanded keyframe.
 PLANNER_FAILED = "planner_failed"
+#: () int64 index of the episode being played in an evaluation's schedule (stamped on every observation).
+EVAL_EPISODE = "eval_episode"
 
 #: Keys of one stored keyframe observation (demo store and replay buffer).
 OBSERVATION_KEYS = (RGB, DEPTH, INTRINSICS, EXTRINSICS, POINT_MAP, POINT_MASK, PROPRIO, TASK_ID, VARIATION, KEYFRAME_INDEX)

@@ -1,8 +1,8 @@
-"""Pipeline stages as library functions: keys, output folders, manifests, and the stage runners.
+"""Pipeline stages as library functions: keys, output folders, manifests, and the one stage runner.
 
 The Prefect flows (``flows/``) and :mod:`dnact_rl.compare` both drive the pipeline through
-the ``*_stage`` functions here, so there is one way to run a stage and one notion of a
-stage being done.
+:func:`run_stage` over the ``*_stage`` functions here, so there is one way to run a stage and
+one notion of a stage being done (:func:`stage_status`).
 
 Each stage's cache key is a hash of the config sections it reads plus the key of the
 stage before it, so a changed config re-runs exactly the stages it affects (a new
@@ -17,14 +17,17 @@ back a path whose files are gone or corrupt.
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import time
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, ContextManager
 
 from dnact_rl.config import DNActConfig
+from dnact_rl.runtime import RunUnits, run_units_locally
 from storage.atomic import atomic_write_text, sha256_file
 
 MANIFEST = "stage.json"
@@ -175,65 +178,6 @@ def cache_key_from_params(context: Any, parameters: dict[str, Any]) -> str:
     return f"dnact-{parameters['stage']}-{parameters['key']}"
 
 
-RunUnits = Callable[[list[dict[str, Any]]], list[Any]]
-
-
-def run_units_locally(fn: Callable[[dict[str, Any]], Any]) -> RunUnits:
-    """A ``run_units`` that calls ``fn`` on each unit in turn."""
-    return lambda units: [fn(u) for u in units]
-
-
-def _init_unit_worker() -> None:
-    import torch
-
-    torch.set_num_threads(1)  # one process per core: its own threads would only contend
-
-
-def run_units_in_processes(fn: Callable[[dict[str, Any]], Any], workers: int, progress: bool = False,
-                           desc: str = "units") -> RunUnits:
-    """A ``run_units`` that fans ``fn`` (a module-level function) over ``workers`` spawned processes.
-
-    Rollouts hold the GIL and SAPIEN is not thread-safe (evaluation serialises them under a lock),
-    so on one machine processes are what runs units side by side; results keep the units' order.
-    ``workers <= 1`` or a single unit runs in this process.
-    """
-    def run(units: list[dict[str, Any]]) -> list[Any]:
-        if workers <= 1 or len(units) <= 1:
-            return [fn(u) for u in units]
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
-        from tqdm.auto import tqdm
-
-        results: list[Any] = [None] * len(units)
-        ctx = multiprocessing.get_context("spawn")  # fork after torch / SAPIEN initialisation is unsafe
-        with ProcessPoolExecutor(max_workers=min(workers, len(units)), mp_context=ctx, initializer=_init_unit_worker) as pool:
-            futures = {pool.submit(fn, u): i for i, u in enumerate(units)}
-            with tqdm(total=len(units), desc=desc, unit="unit", disable=not progress) as bar:
-                for f in as_completed(futures):
-                    results[futures[f]] = f.result()
-                    bar.update(1)
-        return results
-    return run
-
-
-def default_workers() -> int:
-    """One worker per CPU core, at most 4: the default fan-out of units on one machine."""
-    import os
-
-    return max(1, min(4, os.cpu_count() or 1))
-
-
-def eval_workers(cfg: DNActConfig) -> int:
-    """Processes for evaluation units: ``eval.workers``, or :func:`default_workers` when 0."""
-    return int(cfg.eval.workers) or default_workers()
-
-
-def _log(logger: Any, **metrics: float) -> None:
-    if logger is not None:
-        logger.log_metrics(metrics)
-
-
 # ----------------------------------------------------------------------------- collect
 def collect_tasks(cfg: DNActConfig) -> list[str]:
     """Every task whose demos a pipeline needs: the training tasks plus the pretraining tasks."""
@@ -311,6 +255,14 @@ def pretrain_stage(cfg: DNActConfig, workdir: str | Path, demos_dir: str | Path,
     write_manifest(out, "pretrain", key, {"checkpoint": result.checkpoint}, info={"metrics": result.metrics},
                    upstream=[demos_dir, features_dir])
     return out
+
+
+def log_pretrain_pictures(pretrain_dir: str | Path, logger: Any) -> None:
+    """A pretrain stage's rendered views + feature PCA next to ground truth and its loss / PSNR curves,
+    as ``pretrain`` artifacts of ``logger`` (nothing without one)."""
+    if logger is not None:
+        for png in sorted((Path(pretrain_dir) / "run").glob("*.png")):
+            logger.log_artifact(png, "pretrain")
 
 
 # ----------------------------------------------------------------------------- train
@@ -395,157 +347,92 @@ def policy_input_example(demos_dir: str | Path, cfg: DNActConfig, language_encod
 
 
 # ----------------------------------------------------------------------------- evaluate
-def eval_unit(unit: dict[str, Any]) -> str:
-    """Evaluate one checkpoint on one task, split and seed set; writes and returns an EvalResult JSON path."""
-    from dnact_rl.evaluate import evaluate_policy
-    from dnact_rl.train import load_policy
+def evaluate_stage(cfg: DNActConfig, workdir: str | Path, train_dirs: Mapping[int, str | Path] | str | Path, name: str = "dnact",
+                   logger: Any = None, run_units: RunUnits | None = None,
+                   inference_overrides: Mapping[str, Any] | None = None) -> Path:
+    """The one evaluation protocol (:func:`dnact_rl.evaluation.run`) of a trained method, as a stage.
 
-    from dnact_rl.runtime import keep_render_system_alive
-
-    out = Path(unit["out"])
-    if out.exists():
-        return str(out)  # units are deterministic; a finished one is reused
-    keep_render_system_alive()
-    cfg = DNActConfig.from_json(unit["config_json"])
-    actor, _ = load_policy(unit["checkpoint"])
-    res = evaluate_policy(actor, cfg, [unit["task"]], unit["split"], seeds=unit.get("seeds"), checkpoint=unit["checkpoint"],
-                          frames_dir=unit.get("frames_dir"), progress=unit.get("progress", False))
-    res.save(out)
-    return str(out)
-
-
-def _units(cfg: DNActConfig, checkpoint: Path, tasks: Sequence[str], split: str, seeds: Sequence[int], folder: Path,
-           frames_dir: Path | None = None) -> list[dict[str, Any]]:
-    """One unit per (checkpoint, task): all of a run's seeds in one env (building a simulator is the costly part)."""
-    from dnact_rl.evaluate import checkpoint_step
-
-    step = checkpoint_step(checkpoint)
-    tag = f"{checkpoint.parent.parent.parent.name}-step{step}" if step is not None else checkpoint.name
-    seeds = [int(s) for s in seeds]
-    stag = "-".join(map(str, seeds))
-    return [{"config_json": cfg.to_json(), "checkpoint": str(checkpoint), "task": t, "split": split, "seeds": seeds,
-             "out": str(folder / f"{split}-{tag}-{t}-seeds{stag}.json"),
-             "frames_dir": str(frames_dir) if frames_dir else None}
-            for t in tasks]
-
-
-def train_seeds(cfg: DNActConfig) -> list[int]:
-    """Training seeds of a method: one policy per evaluation seed when ``eval.train_per_seed`` (the paper's
-    3 seeds), else the single ``train.seed``."""
-    return [int(s) for s in cfg.eval.seeds] if cfg.eval.train_per_seed else [int(cfg.train.seed)]
-
-
-def seed_config(cfg: DNActConfig, seed: int) -> DNActConfig:
-    return cfg.replace(**{"train.seed": int(seed)}) if cfg.train.seed != seed else cfg
-
-
-def _reset_units_if_stale(units_dir: Path, train_dirs: Sequence[str | Path]) -> None:
-    """Finished evaluation units are reused on resume, but only for the same trained checkpoints."""
-    import shutil
-
-    stamp = units_dir / "train_manifests.sha256"
-    sha = ",".join(sha256_file(Path(d) / MANIFEST) for d in train_dirs)
-    if units_dir.exists() and (not stamp.is_file() or stamp.read_text() != sha):
-        shutil.rmtree(units_dir)
-    units_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(stamp, sha)
-
-
-def evaluate_stage(cfg: DNActConfig, workdir: str | Path, train_dirs: dict[int, str | Path] | str | Path, name: str = "dnact",
-                   logger: Any = None, run_units: RunUnits | None = None) -> Path:
-    """The one evaluation protocol for a trained method, fanned out over checkpoints × tasks × seeds.
-
-    ``train_dirs`` maps each training seed (:func:`train_seeds`) to its train stage folder (a single
-    folder means one policy for every evaluation seed). For each seed's run:
-
-    1. every checkpoint on that seed's **validation** episodes → its best checkpoint (highest mean
-       success over all tasks; ties: the later one), never chosen on test episodes;
-    2. the final and the best checkpoint on the **test** episodes, reported separately;
-    3. the final checkpoint on the generalization variants (``eval.generalization``).
-
-    Results merge over seeds (mean ± std over seeds, Wilson interval over episodes). Writes
-    ``{final,best,generalization}/results.{md,csv,json}`` and ``evaluation.json``.
+    ``train_dirs`` maps each training seed (:func:`~dnact_rl.evaluation.protocol.train_seeds`) to its
+    train stage folder (a single folder means one policy for every evaluation seed); each folder's
+    checkpoints (:func:`train_checkpoints`) are one policy. ``inference_overrides`` change only how the
+    trained weights act (``dnact compare``'s "actions from diffusion"). Writes what
+    :func:`dnact_rl.evaluation.run` writes and the manifest (outputs ``results`` = the final table's
+    JSON, ``evaluation``), recording the train stages' manifests as upstream.
     """
-    import envs
-    from dnact_rl.evaluate import EvalResult, best_checkpoint, checkpoint_step, generalization_tasks, write_results
+    from dnact_rl.evaluation import PolicyRun, assign_seeds, run
 
-    if not isinstance(train_dirs, dict) or (not cfg.eval.train_per_seed and len(train_dirs) == 1):
-        only = next(iter(train_dirs.values())) if isinstance(train_dirs, dict) else train_dirs
-        train_dirs = {s: only for s in cfg.eval.seeds}  # one policy serves every evaluation seed
     key, out = stage_key(cfg, "evaluate"), stage_dir(workdir, cfg, "evaluate", name)
     if manifest_valid(out, key):
         return out
-    run = run_units or run_units_in_processes(eval_unit, eval_workers(cfg))
-    units_dir = out / "units"
-    dirs = list(dict.fromkeys(str(d) for d in train_dirs.values()))
-    _reset_units_if_stale(units_dir, dirs)
-    tasks = list(cfg.demos.tasks) or envs.list_tasks()
-    # one policy per distinct train folder; the evaluation seeds it serves
-    runs: dict[str, list[int]] = {}
-    for s in cfg.eval.seeds:
-        if s not in train_dirs:
-            raise StageError(f"evaluate: no trained policy for evaluation seed {s}; have seeds {sorted(train_dirs)}")
-        runs.setdefault(str(train_dirs[s]), []).append(int(s))
-    cks = {d: train_checkpoints(d) for d in runs}
-
-    # 1. validation of every checkpoint of every run (skipped for a run with one checkpoint)
-    val_units = [u for d, seeds in runs.items() if len(cks[d]) > 1 for ck in cks[d]
-                 for u in _units(cfg, ck, tasks, "validation", seeds, units_dir)]
-    val_paths = run(val_units) if val_units else []
-    val: dict[str, dict[Path, list[EvalResult]]] = {}
-    for u, p in zip(val_units, val_paths):
-        d = next(d for d in runs if u["checkpoint"] in map(str, cks[d]))
-        val.setdefault(d, {}).setdefault(Path(u["checkpoint"]), []).append(EvalResult.load(p))
-    best_ck: dict[str, Path] = {}
-    curves: dict[str, list] = {}
-    for d in runs:
-        if d not in val:
-            best_ck[d] = cks[d][-1]
-            continue
-        merged = {ck: EvalResult.merge(rs) for ck, rs in val[d].items()}
-        best_ck[d] = best_checkpoint(merged)
-        curves[d] = [(checkpoint_step(ck), r.overall().mean) for ck, r in merged.items()]
-        if logger is not None:
-            for i, (ck, r) in enumerate(merged.items()):
-                step = checkpoint_step(ck)
-                logger.log_metrics(r.metrics("val/"), step=step if step is not None else i)
-
-    # 2. test episodes: final and best of each run; 3. generalization of the final checkpoints
-    frames = out / "frames"
-    gen_tasks = generalization_tasks(tasks) if cfg.eval.generalization else []
-    groups: dict[str, list[dict[str, Any]]] = {"final": [], "best": [], "generalization": []}
-    for d, seeds in runs.items():
-        groups["final"] += _units(cfg, cks[d][-1], tasks, "test", seeds, units_dir, frames)
-        if best_ck[d] != cks[d][-1]:
-            groups["best"] += _units(cfg, best_ck[d], tasks, "test", seeds, units_dir)
-        if gen_tasks:
-            groups["generalization"] += _units(cfg, cks[d][-1], gen_tasks, "test", seeds, units_dir)
-    flat = [u for g in groups.values() for u in g]
-    paths = iter(run(flat))
-    loaded = {g: [EvalResult.load(next(paths)) for _ in us] for g, us in groups.items()}
-    final = EvalResult.merge(loaded["final"])
-    # a run whose best checkpoint is its final one contributes its final test episodes to "best"
-    same = [u for u in groups["final"] if any(u["checkpoint"] == str(best_ck[d]) for d in runs)]
-    best_parts = loaded["best"] + [EvalResult.load(u["out"]) for u in same]
-    best = EvalResult.merge(best_parts)
-    extra: dict[str, Any] = {"train_dirs": {str(s): str(d) for s, d in train_dirs.items()},
-                             "final_checkpoints": {d: str(c[-1]) for d, c in cks.items()},
-                             "best_checkpoints": {d: str(c) for d, c in best_ck.items()},
-                             "validation_curves": curves}
-    tables = {"final": ({name: final}, f"{name}: final checkpoint"),
-              "best": ({f"{name} (best)": best}, f"{name}: best checkpoint on validation")}
-    if loaded["generalization"]:
-        gen = EvalResult.merge(loaded["generalization"])
-        tables["generalization"] = ({f"{name} (generalization)": gen}, f"{name}: generalization (final checkpoint)")
-    files = {sub: write_results(res, out / sub, title=title, extra=extra) for sub, (res, title) in tables.items()}
-    if logger is not None:
-        logger.log_metrics(final.metrics())
-        logger.log_metrics(best.metrics("best/"))
-        if "generalization" in tables:
-            logger.log_metrics(next(iter(tables["generalization"][0].values())).metrics("generalization/"))
-    summary = {"final": final.to_dict(), "best": best.to_dict(), **extra}
-    atomic_write_text(out / "evaluation.json", json.dumps(summary, indent=1, default=str))
-    write_manifest(out, "evaluate", key, {"results": files["final"]["json"], "evaluation": out / "evaluation.json"},
-                   info={"success_mean": final.overall().mean, "best_success_mean": best.overall().mean, **extra},
+    policies = {int(s): str(d) for s, d in train_dirs.items()} if isinstance(train_dirs, Mapping) else str(train_dirs)
+    runs = [PolicyRun(d, tuple(str(c) for c in train_checkpoints(d)), tuple(seeds))
+            for d, seeds in assign_seeds(cfg, policies).items()]
+    dirs = [r.name for r in runs]
+    ev = run(cfg, runs, out, name=name, logger=logger, run_units=run_units, inference_overrides=inference_overrides,
+             fingerprint=",".join(sha256_file(Path(d) / MANIFEST) for d in dirs))
+    write_manifest(out, "evaluate", key, {"results": ev.files["final"]["json"], "evaluation": out / "evaluation.json"},
+                   info={"success_mean": ev.final.overall().mean, "best_success_mean": ev.best.overall().mean, **ev.extra()},
                    upstream=dirs)
     return out
+
+
+# ----------------------------------------------------------------------------- running a stage
+@dataclass(frozen=True)
+class StageStatus:
+    """Where a stage of a config writes and whether it is done (a valid manifest for its key)."""
+
+    stage: str
+    key: str
+    folder: Path
+    done: bool
+
+
+@dataclass(frozen=True)
+class StageRun:
+    """The folder of a stage after :func:`run_stage`; ``ran`` is False when its output was reused."""
+
+    stage: str
+    key: str
+    folder: Path
+    ran: bool
+
+
+def stage_status(cfg: DNActConfig, workdir: str | Path, stage: str, name: str | None = None) -> StageStatus:
+    """The stage's key, folder (:func:`stage_dir`) and whether :func:`manifest_valid` holds there."""
+    key, folder = stage_key(cfg, stage), stage_dir(workdir, cfg, stage, name)
+    return StageStatus(stage, key, folder, manifest_valid(folder, key))
+
+
+STAGE_FUNCTIONS: dict[str, Callable[..., Path]] = {"collect": collect_stage, "features": features_stage,
+                                                    "pretrain": pretrain_stage, "train": train_stage,
+                                                    "evaluate": evaluate_stage}
+#: stages whose folder is named by the method (``name``), not the preset
+NAMED_STAGES = ("train", "evaluate")
+#: stages that log metrics and artifacts to a ``logger``
+LOGGED_STAGES = ("pretrain", "train", "evaluate")
+
+
+def run_stage(stage: str, cfg: DNActConfig, workdir: str | Path, *, name: str | None = None,
+              tracking: Callable[[], ContextManager[Any]] | None = None,
+              after: Callable[[Path, Any], None] | None = None, **inputs: Any) -> StageRun:
+    """Run one stage, or reuse its output when its manifest is valid: the one way flows and ``dnact compare`` run stages.
+
+    ``inputs`` are the stage function's arguments (:data:`STAGE_FUNCTIONS`: upstream folders, ``run_units``,
+    ``progress`` ...). ``tracking()`` is entered only when the stage runs and yields the logger the stage
+    writes to (e.g. a nested MLflow run); ``after(folder, logger)`` runs inside it once the stage finished.
+    """
+    if stage not in STAGE_FUNCTIONS:
+        raise StageError(f"unknown stage {stage!r}; stages: {list(STAGES)}")
+    kwargs = dict(inputs)
+    if stage in NAMED_STAGES:
+        name = kwargs["name"] = name or "dnact"  # the stage functions' default method name
+    status = stage_status(cfg, workdir, stage, name if stage in NAMED_STAGES else None)
+    if status.done:
+        return StageRun(stage, status.key, status.folder, ran=False)
+    with (tracking() if tracking is not None else contextlib.nullcontext()) as logger:
+        if stage in LOGGED_STAGES:
+            kwargs["logger"] = logger
+        folder = Path(STAGE_FUNCTIONS[stage](cfg, workdir, **kwargs))
+        if after is not None:
+            after(folder, logger)
+    return StageRun(stage, status.key, folder, ran=True)

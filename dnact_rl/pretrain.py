@@ -55,6 +55,7 @@ from torch import Tensor
 
 from dnact_rl.config import DNActConfig, ConfigError, EncoderConfig
 from dnact_rl.data.voxelize import as_bounds, voxelize_observation
+from dnact_rl.evaluation.report import pretrain_curves_chart, pyplot, save_figure
 from dnact_rl.modules.nerf import NeuralFeatureField, camera_rays, pixel_centers
 from dnact_rl.modules.voxel_unet3d import VoxelUNet3D, count_parameters
 from dnact_rl.objectives.rendering_loss import RenderingLoss, psnr, total_loss
@@ -323,11 +324,6 @@ def render_scene_views(loss_fn: RenderingLoss, scene: SceneViews, cfg: DNActConf
 
 def save_views_png(path: Path, loss_fn: RenderingLoss, scenes: Sequence[SceneViews], cfg: DNActConfig, max_views: int = 3) -> Path:
     """PNG grid, one row per held-out view: GT RGB, rendered RGB, GT feature PCA, rendered feature PCA, GT depth, rendered depth."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     from dnact_rl.features.pca import feature_pca_rgb, fit_pca_basis
 
     rows = []
@@ -335,7 +331,7 @@ def save_views_png(path: Path, loss_fn: RenderingLoss, scenes: Sequence[SceneVie
         for c in range(scene.point_mask.shape[0]):
             if len(rows) < max_views:
                 rows.append((scene, c))
-    fig, axes = plt.subplots(len(rows), 6, figsize=(13, 2.3 * len(rows)), squeeze=False)
+    fig, axes = pyplot().subplots(len(rows), 6, figsize=(13, 2.3 * len(rows)), squeeze=False)
     titles = ["GT RGB", "rendered RGB", "GT feature (PCA)", "rendered feature (PCA)", "GT depth", "rendered depth"]
     for r, (scene, c) in enumerate(rows):
         rend = render_scene_views(loss_fn, scene, cfg, cameras=[c])
@@ -358,41 +354,7 @@ def save_views_png(path: Path, loss_fn: RenderingLoss, scenes: Sequence[SceneVie
             if r == 0:
                 ax.set_title(titles[j], fontsize=9)
         axes[r, 0].set_ylabel(f"{scene.name} cam {c}", fontsize=7)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
-
-
-def save_curves_png(path: Path, history: list[dict[str, float]]) -> Path:
-    """Training loss and PSNR, and held-out PSNR, against the step."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    train = [h for h in history if "train/loss" in h]
-    held = [h for h in history if "eval/psnr" in h]
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.5))
-    if train:
-        steps = [h["step"] for h in train]
-        a.plot(steps, [h["train/loss_rgb"] for h in train], label="loss_rgb")
-        a.plot(steps, [h["train/loss_feature"] for h in train], label="loss_feature (×λ)")
-        if "train/loss_depth" in train[0]:
-            a.plot(steps, [h["train/loss_depth"] for h in train], label="loss_depth (×λ_depth)")
-        a.plot(steps, [h["train/loss"] for h in train], label="total")
-        a.set_yscale("log")
-        b.plot(steps, [h["train/psnr"] for h in train], label="train PSNR (batch)")
-    if held:
-        b.plot([h["step"] for h in held], [h["eval/psnr"] for h in held], "o-", label="evaluation PSNR (fixed rays)")
-    a.set_xlabel("step"), a.set_title("rendering loss"), a.legend(fontsize=8)
-    b.set_xlabel("step"), b.set_ylabel("dB"), b.set_title("PSNR"), b.legend(fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=90)
 
 
 # ----------------------------------------------------------------------------- training
@@ -590,7 +552,7 @@ def pretrain_on_scenes(cfg: DNActConfig, train_scenes: Sequence[SceneViews], hol
         "feature_dim": feature_dim, "samples_per_ray": cfg.render.num_samples, "importance_samples_per_ray": cfg.render.num_importance,
     }
     artifacts = {
-        "curves": save_curves_png(out_dir / "curves.png", history),
+        "curves": pretrain_curves_chart(history, out_dir / "curves.png"),
         "views": save_views_png(out_dir / "views.png", loss_fn, eval_scenes, cfg),
     }
     metrics_path = out_dir / "metrics.json"

@@ -9,12 +9,18 @@
   device with no variables exported by hand.
 
 Values the user already set are kept.
+
+Work units (one task's demo collection, one checkpoint × task evaluation) fan out over spawned
+processes with :func:`run_units_in_processes` (:func:`default_workers` of them), or run in turn
+with :func:`run_units_locally`; a ``RunUnits`` is either, or a Prefect mapping of a task.
 """
 from __future__ import annotations
 
 import glob
 import os
 import sys
+from collections.abc import Callable
+from typing import Any
 
 DEFAULTS = {
     "OMP_WAIT_POLICY": "PASSIVE",
@@ -92,3 +98,51 @@ def keep_render_system_alive() -> None:
         _RENDER_SYSTEMS.append(sapien.render.RenderSystem(sapien.Device(device)))
     except Exception:  # noqa: BLE001 - purely an optimisation
         _RENDER_SYSTEMS.append(None)
+
+
+# ----------------------------------------------------------------------------- work units
+RunUnits = Callable[[list[dict[str, Any]]], list[Any]]
+
+
+def run_units_locally(fn: Callable[[dict[str, Any]], Any]) -> RunUnits:
+    """A ``run_units`` that calls ``fn`` on each unit in turn."""
+    return lambda units: [fn(u) for u in units]
+
+
+def _init_unit_worker() -> None:
+    import torch
+
+    torch.set_num_threads(1)  # one process per core: its own threads would only contend
+
+
+def run_units_in_processes(fn: Callable[[dict[str, Any]], Any], workers: int, progress: bool = False,
+                           desc: str = "units") -> RunUnits:
+    """A ``run_units`` that fans ``fn`` (a module-level function) over ``workers`` spawned processes.
+
+    Rollouts hold the GIL and SAPIEN is not thread-safe (evaluation serialises them under a lock),
+    so on one machine processes are what runs units side by side; results keep the units' order.
+    ``workers <= 1`` or a single unit runs in this process.
+    """
+    def run(units: list[dict[str, Any]]) -> list[Any]:
+        if workers <= 1 or len(units) <= 1:
+            return [fn(u) for u in units]
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        from tqdm.auto import tqdm
+
+        results: list[Any] = [None] * len(units)
+        ctx = multiprocessing.get_context("spawn")  # fork after torch / SAPIEN initialisation is unsafe
+        with ProcessPoolExecutor(max_workers=min(workers, len(units)), mp_context=ctx, initializer=_init_unit_worker) as pool:
+            futures = {pool.submit(fn, u): i for i, u in enumerate(units)}
+            with tqdm(total=len(units), desc=desc, unit="unit", disable=not progress) as bar:
+                for f in as_completed(futures):
+                    results[futures[f]] = f.result()
+                    bar.update(1)
+        return results
+    return run
+
+
+def default_workers() -> int:
+    """One worker per CPU core, at most 4: the default fan-out of units on one machine."""
+    return max(1, min(4, os.cpu_count() or 1))

@@ -16,7 +16,7 @@ MLflow layout written by :class:`MLflowTracker`
   ``config.json`` as an artifact (:meth:`MLflowTracker.log_config`).
 * Metrics with steps; evaluation metric names are the same for every method
   (``success/mean``, ``success/<task>``, ``success/<task>/v<k>``, see
-  :meth:`dnact_rl.evaluate.EvalResult.metrics`).
+  :meth:`dnact_rl.evaluation.EvalResult.metrics`).
 * The trained policy as an MLflow **pyfunc** model (:meth:`MLflowTracker.log_policy_model`):
   the safetensors checkpoint folder is the model's artifact and
   :class:`PolicyPythonModel` loads it with ``dnact_rl.train.load_policy`` and maps a dict

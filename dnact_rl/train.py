@@ -555,7 +555,7 @@ def train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path,
 
         dist.destroy_process_group()
     if info.rank == 0 and history.is_file():
-        from dnact_rl.plots import loss_curve_chart
+        from dnact_rl.evaluation.report import loss_curve_chart
 
         png = loss_curve_chart(read_history(history), out_dir / "loss_curves.png",
                                title=f"training losses ({cfg.preset}, seed {cfg.train.seed})")

@@ -8,7 +8,8 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from dnact_rl.config import DNActConfig, make_config
-from dnact_rl.pipeline import default_workers, stage_dir, stage_key
+from dnact_rl.pipeline import stage_status
+from dnact_rl.runtime import default_workers
 
 log = logging.getLogger(__name__)
 
@@ -24,18 +25,15 @@ def call_stage(task, cfg: DNActConfig, workdir: str | Path, stage: str, name: st
     """Call a stage ``task`` with its cache key; Prefect's cache is refreshed when the stage's manifest is invalid.
 
     The task receives ``config_json``, ``workdir``, ``stage``, ``key`` and ``params`` (paths of
-    upstream outputs, tracking ids) and returns the stage folder. Its body calls the library
-    stage function, which itself skips work whose manifest is valid. ``submit=True`` returns a
-    Prefect future instead (to run several stages side by side on the flow's task runner).
+    upstream outputs, tracking ids) and returns the stage folder. Its body calls
+    ``dnact_rl.pipeline.run_stage``, which itself skips work whose manifest is valid. ``submit=True``
+    returns a Prefect future instead (to run several stages side by side on the flow's task runner).
     """
-    from dnact_rl.pipeline import manifest_valid
-
-    key = stage_key(cfg, stage)
-    valid = manifest_valid(stage_dir(workdir, cfg, stage, name), key)
-    log.info("stage %s: %s", stage, "cached" if valid else "runs")
-    t = task.with_options(refresh_cache=not valid)
+    status = stage_status(cfg, workdir, stage, name)
+    log.info("stage %s: %s", stage, "cached" if status.done else "runs")
+    t = task.with_options(refresh_cache=not status.done)
     call = t.submit if submit else t
-    return call(config_json=cfg.to_json(), workdir=str(workdir), stage=stage, key=key, **params)
+    return call(config_json=cfg.to_json(), workdir=str(workdir), stage=stage, key=status.key, **params)
 
 
 def mapped(task):
@@ -99,6 +97,11 @@ def stage_logger(tracking: dict[str, Any] | None, stage: str, cfg: DNActConfig) 
     with tracker.attach(tracking["parent_run_id"]), tracker.stage_run(stage):
         tracker.log_config(cfg)
         yield tracker
+
+
+def stage_tracking(tracking: dict[str, Any] | None, stage: str, cfg: DNActConfig):
+    """``run_stage``'s ``tracking``: :func:`stage_logger`, opened only when the stage runs."""
+    return lambda: stage_logger(tracking, stage, cfg)
 
 
 def tracking_ids(tracking: dict[str, Any] | None) -> dict[str, Any] | None:

@@ -17,7 +17,7 @@ def collect_task_demos(unit: dict) -> dict:
 @task(name="collect-demos", cache_key_fn=cache_key_from_params, persist_result=True)
 def collect_stage_task(config_json: str, workdir: str, stage: str, key: str) -> str:
     cfg = resolve_config(config_json, "tiny")
-    return str(pipeline.collect_stage(cfg, workdir, run_units=mapped(collect_task_demos)))
+    return str(pipeline.run_stage("collect", cfg, workdir, run_units=mapped(collect_task_demos)).folder)
 
 
 def collect(cfg, workdir) -> str:

@@ -83,7 +83,7 @@ def _log_summary(tracking: dict, results_dir) -> None:
     """The headline numbers on the parent run too, so runs compare at a glance in MLflow."""
     import json
 
-    from dnact_rl.evaluate import EvalResult
+    from dnact_rl.evaluation import EvalResult
 
     final = Path(results_dir) / "final" / "results.json"
     doc = json.loads(final.read_text())

@@ -8,25 +8,29 @@ from prefect import flow, task
 from prefect.artifacts import create_markdown_artifact
 
 from dnact_rl import pipeline
+from dnact_rl.evaluation import eval_unit, eval_workers
 from dnact_rl.pipeline import cache_key_from_params, read_manifest
-from flows._runner import call_stage, mapped, resolve_config, stage_logger, task_runner_for, tracking_ids
+from dnact_rl.runtime import run_units_in_processes
+from flows._runner import call_stage, mapped, resolve_config, stage_tracking, task_runner_for, tracking_ids
 
 
 @task(name="evaluate-unit", retries=1, retry_delay_seconds=2)
 def evaluate_unit(unit: dict) -> str:
     """One checkpoint × task × seed; returns the EvalResult JSON path."""
-    return pipeline.eval_unit(unit)
+    return eval_unit(unit)
 
 
 @task(name="evaluate-policy", cache_key_fn=cache_key_from_params, persist_result=True)
 def evaluate_stage_task(config_json: str, workdir: str, stage: str, key: str, train_dirs: dict[int, str], name: str = "dnact",
                         tracking: dict | None = None) -> str:
     cfg = resolve_config(config_json, "tiny")
-    with stage_logger(tracking, "evaluate", cfg) as logger:
-        out = pipeline.evaluate_stage(cfg, workdir, train_dirs, name=name, logger=logger, run_units=_unit_runner(cfg))
+
+    def register(out: Path, logger) -> None:
         if logger is not None:
-            _log_evaluation(logger, cfg, out, train_dirs)
-    return str(out)
+            _register_champion(logger, cfg, out, train_dirs)
+
+    return str(pipeline.run_stage("evaluate", cfg, workdir, name=name, tracking=stage_tracking(tracking, "evaluate", cfg),
+                                  after=register, train_dirs=train_dirs, run_units=_unit_runner(cfg)).folder)
 
 
 #: registered-model alias of the newest best-on-validation policy: ``models:/dnact-policy@champion``
@@ -38,48 +42,29 @@ def _unit_runner(cfg):
     where rollouts run one at a time (SAPIEN is not thread-safe), so they go to ``eval.workers`` processes."""
     import os
 
-    workers = pipeline.eval_workers(cfg)
+    workers = eval_workers(cfg)
     if workers > 1 and os.environ.get("DNACT_TASK_RUNNER", "threads") == "threads":
-        return pipeline.run_units_in_processes(pipeline.eval_unit, workers, progress=True, desc="evaluate units")
+        return run_units_in_processes(eval_unit, workers, progress=True, desc="evaluate units")
     return mapped(evaluate_unit)
 
 
-def _log_evaluation(tracker, cfg, out: Path, train_dirs: dict[int, str]) -> None:
-    """Artifacts of the evaluate stage: tables, bar chart, rollout frames, and the registered policy."""
-    from dnact_rl.evaluate import EvalResult
-    from dnact_rl.plots import success_bar_chart
+def _register_champion(tracker, cfg, out: Path, train_dirs: dict[int, str]) -> None:
+    """Register the best-on-validation policy of the first training seed, with alias ``champion``
+    (the evaluate stage itself logged the tables, charts and rollout frames)."""
+    if not cfg.tracking.register_model:
+        return
+    import json
 
-    out = Path(out)
-    results = {}
-    for sub in ("final", "best", "generalization"):
-        folder = out / sub
-        if (folder / "results.json").is_file():
-            for f in ("results.md", "results.csv", "results.json"):
-                tracker.log_artifact(folder / f, f"results/{sub}")
-            import json
-
-            doc = json.loads((folder / "results.json").read_text())
-            results.update({m: EvalResult.from_dict(r) for m, r in doc["results"].items()})
-    if results:
-        png = success_bar_chart(results, out / "success.png", title="success rate per task")
-        tracker.log_artifact(png, "plots")
-    frames = out / "frames"
-    if frames.is_dir():
-        for f in sorted(frames.iterdir()):
-            tracker.log_artifact(f, "rollouts")
-    if cfg.tracking.register_model:  # the best-on-validation policy of the first training seed, alias "champion"
-        import json
-
-        first = str(train_dirs[min(train_dirs)])
-        trained = read_manifest(first)
-        best = json.loads((out / "evaluation.json").read_text()).get("best_checkpoints", {}).get(first)
-        checkpoint = Path(best) if best else trained.path("checkpoint")
-        demos_dir = next(iter(trained.upstream), None)  # the collect stage the policy trained on
-        example = pipeline.policy_input_example(demos_dir, cfg) if demos_dir else None
-        info = tracker.log_policy_model(checkpoint, registered_model_name=cfg.tracking.model_name, input_example=example)
-        version = getattr(info, "registered_model_version", None)
-        if version is not None:
-            tracker.set_model_alias(cfg.tracking.model_name, CHAMPION, version)
+    first = str(train_dirs[min(train_dirs)])
+    trained = read_manifest(first)
+    best = json.loads((Path(out) / "evaluation.json").read_text()).get("best_checkpoints", {}).get(first)
+    checkpoint = Path(best) if best else trained.path("checkpoint")
+    demos_dir = next(iter(trained.upstream), None)  # the collect stage the policy trained on
+    example = pipeline.policy_input_example(demos_dir, cfg) if demos_dir else None
+    info = tracker.log_policy_model(checkpoint, registered_model_name=cfg.tracking.model_name, input_example=example)
+    version = getattr(info, "registered_model_version", None)
+    if version is not None:
+        tracker.set_model_alias(cfg.tracking.model_name, CHAMPION, version)
 
 
 def evaluate(cfg, workdir, train_dirs: dict[int, str], name: str = "dnact", tracking: dict | None = None) -> dict:

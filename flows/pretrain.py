@@ -5,21 +5,15 @@ from prefect import flow, task
 
 from dnact_rl import pipeline
 from dnact_rl.pipeline import cache_key_from_params
-from flows._runner import call_stage, resolve_config, stage_logger, tracking_ids
+from flows._runner import call_stage, resolve_config, stage_tracking, tracking_ids
 
 
 @task(name="pretrain-encoder", cache_key_fn=cache_key_from_params, persist_result=True)
 def pretrain_stage_task(config_json: str, workdir: str, stage: str, key: str, demos_dir: str, features_dir: str,
                         tracking: dict | None = None) -> str:
-    from pathlib import Path
-
     cfg = resolve_config(config_json, "tiny")
-    with stage_logger(tracking, "pretrain", cfg) as logger:
-        out = pipeline.pretrain_stage(cfg, workdir, demos_dir, features_dir, logger=logger)
-        if logger is not None:  # rendered views + feature PCA next to ground truth, loss / PSNR curves
-            for png in sorted((Path(out) / "run").glob("*.png")):
-                logger.log_artifact(png, "pretrain")
-    return str(out)
+    return str(pipeline.run_stage("pretrain", cfg, workdir, tracking=stage_tracking(tracking, "pretrain", cfg),
+                                  after=pipeline.log_pretrain_pictures, demos_dir=demos_dir, features_dir=features_dir).folder)
 
 
 def pretrain(cfg, workdir, demos_dir: str, features_dir: str, tracking: dict | None = None) -> str:

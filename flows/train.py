@@ -4,24 +4,26 @@ from __future__ import annotations
 from prefect import flow, task
 
 from dnact_rl import pipeline
+from dnact_rl.evaluation.protocol import seed_config, train_seeds
 from dnact_rl.pipeline import cache_key_from_params
-from flows._runner import call_stage, resolve_config, stage_logger, tracking_ids
+from flows._runner import call_stage, resolve_config, stage_tracking, tracking_ids
 
 
 @task(name="train-policy", cache_key_fn=cache_key_from_params, persist_result=True)
 def train_stage_task(config_json: str, workdir: str, stage: str, key: str, demos_dir: str, pretrain_dir: str | None,
                      name: str = "dnact", tracking: dict | None = None) -> str:
     cfg = resolve_config(config_json, "tiny")
-    with stage_logger(tracking, f"train/seed{cfg.train.seed}", cfg) as logger:
-        return str(pipeline.train_stage(cfg, workdir, demos_dir, pretrain_dir, name=name, logger=logger))
+    logger = stage_tracking(tracking, f"train/seed{cfg.train.seed}", cfg)
+    return str(pipeline.run_stage("train", cfg, workdir, name=name, tracking=logger, demos_dir=demos_dir,
+                                  pretrain_dir=pretrain_dir).folder)
 
 
 def train(cfg, workdir, demos_dir: str, pretrain_dir: str | None, name: str = "dnact",
           tracking: dict | None = None) -> dict[int, str]:
-    """One policy per training seed (``pipeline.train_seeds``), side by side; returns seed → stage folder."""
-    futures = {s: call_stage(train_stage_task, pipeline.seed_config(cfg, s), workdir, "train", name=name, submit=True,
+    """One policy per training seed (``evaluation.protocol.train_seeds``), side by side; returns seed → stage folder."""
+    futures = {s: call_stage(train_stage_task, seed_config(cfg, s), workdir, "train", name=name, submit=True,
                              demos_dir=demos_dir, pretrain_dir=pretrain_dir, tracking=tracking_ids(tracking))
-               for s in pipeline.train_seeds(cfg)}
+               for s in train_seeds(cfg)}
     return {s: f.result() for s, f in futures.items()}
 
 

@@ -17,8 +17,25 @@ def test_every_method_makes_a_valid_config_of_every_preset():
             for k, v in {**spec.overrides, **spec.inference_overrides}.items():
                 section, field = k.split(".")
                 assert getattr(getattr(eval_cfg, section), field) == v
-    assert set(METHODS) == {"dnact", "lfs", "no-diffusion", "dinov2", "clip", "task-agnostic", "diffusion-actions"}
-    assert METHODS["dnact"].paper_success == 59.6 and METHODS["diffusion-actions"].paper_success == 14.2
+
+
+def test_every_method_is_its_own_experiment():
+    """No two methods train and evaluate the same thing, and each has its own results folder."""
+    from dnact_rl.pipeline import method_name, stage_key
+
+    cfg = make_config("smoke")
+    seen: dict[tuple, str] = {}
+    folders: dict[str, str] = {}
+    for name, spec in METHODS.items():
+        assert spec.name == name and spec.label
+        assert spec.paper_success is None or 0 < spec.paper_success < 100
+        _, eval_cfg = method_config(cfg, spec, tasks=SUITE[:1], suite=SUITE)
+        experiment = (stage_key(eval_cfg, "evaluate"),)
+        assert experiment not in seen, f"{name} evaluates the same configuration as {seen.get(experiment)}"
+        seen[experiment] = name
+        assert method_name(eval_cfg) not in folders, f"{name} and {folders.get(method_name(eval_cfg))} share a folder name"
+        folders[method_name(eval_cfg)] = name
+    assert "dnact" in METHODS and method_name(method_config(cfg, METHODS["dnact"], SUITE[:1], SUITE)[1]) == "dnact"
 
 
 def test_task_agnostic_pretraining_uses_only_other_tasks():
@@ -69,7 +86,7 @@ def test_comparison_at_the_smoke_preset_gives_one_run_per_method_with_matching_m
     assert set(res.methods) == {"dnact", "lfs", "diffusion-actions"}
     ran = [s for s, _ in res.stages_ran]
     assert ran.count("collect") == 1 and ran.count("pretrain") == 1 and ran.count("train") == 2  # shared stages ran once
-    for sub in ("", "best/"):
+    for sub in ("final", "best"):
         for ext in ("md", "csv", "json"):
             assert (tmp_path / "eval" / "compare" / sub / f"results.{ext}").is_file()
     assert "| DNAct-SlideBlock-v0 |" in res.markdown and (tmp_path / "eval" / "compare" / "success_final.png").is_file()
@@ -137,6 +154,60 @@ def test_cli_evaluate_oracle_writes_the_tables(tmp_path, capsys):
                "--max-keyframes", "12", "--workdir", str(tmp_path), "--track", "--no-progress"])
     out = capsys.readouterr().out
     assert rc == 0 and "| DNAct-SlideBlock-v0 | 100.0 [" in out
-    doc = json.loads((tmp_path / "eval" / "oracle" / "results.json").read_text())
+    doc = json.loads((tmp_path / "eval" / "oracle" / "final" / "results.json").read_text())
     assert doc["results"]["oracle"]["summary"]["overall"]["mean"] == 1.0
-    assert (tmp_path / "eval" / "oracle" / "success.png").is_file() and (tmp_path / "mlflow.db").is_file()
+    assert (tmp_path / "eval" / "oracle" / "success_final.png").is_file() and (tmp_path / "mlflow.db").is_file()
+
+
+# ============================================================================ compare and the pipeline: one protocol
+GEN_TASK = "DNAct-SlideBlock-v0"  # a suite task with a generalization variant
+
+
+@pytest.fixture(scope="module")
+def compared(tmp_path_factory):
+    """``compare_methods`` for LfS at the smoke preset, with generalization on (~2-4 min on 2 cores)."""
+    cfg = make_config("smoke", **{"eval.generalization": True})
+    workdir = tmp_path_factory.mktemp("compare")
+    return cfg, workdir, compare_methods(cfg, "lfs", workdir, tasks=[GEN_TASK], logger_factory=lambda c, w: None)
+
+
+def _outcomes(result):
+    return [(e.task, e.variation, e.seed, e.episode, e.env_seed, e.success, e.keyframes, e.planner_failures, e.truncated)
+            for e in result.episodes]
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_compare_and_the_pipeline_evaluate_the_same_checkpoint_identically(compared, tmp_path):
+    """The flows' config for LfS trains the very checkpoint compare trained; the pipeline's evaluate stage
+    (in another run folder) plays the same generalization tasks and gives the same episodes."""
+    import envs
+    from dnact_rl import pipeline
+    from dnact_rl.evaluation import Evaluation, seed_config, train_seeds
+    from flows.dnact_pipeline import pipeline_config
+
+    cfg, workdir, res = compared
+    lfs = res.methods["lfs"]
+    flow_cfg = pipeline_config("smoke", [GEN_TASK], lfs=True, overrides={"eval.generalization": True})
+    seeds = train_seeds(flow_cfg)
+    assert [pipeline.stage_dir(workdir, seed_config(flow_cfg, s), "train", pipeline.method_name(flow_cfg))
+            for s in seeds] == lfs.train_dirs
+    out = pipeline.run_stage("evaluate", flow_cfg, tmp_path, name=pipeline.method_name(flow_cfg),
+                             train_dirs=dict(zip(seeds, map(str, lfs.train_dirs)))).folder
+    flow_ev = Evaluation.load(out)
+    variants = [v for v in envs.list_generalization_tasks() if envs.task_spec(v).generalization_of == GEN_TASK]
+    assert lfs.generalization is not None and list(lfs.generalization.tasks) == list(flow_ev.generalization.tasks) == variants
+    for kind in ("final", "best", "generalization"):
+        assert _outcomes(getattr(flow_ev, kind)) == _outcomes(getattr(lfs, kind)), kind
+    assert flow_ev.best_checkpoints == lfs.evaluation.best_checkpoints
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_a_rerun_of_compare_skips_finished_methods(compared):
+    cfg, workdir, res = compared
+    table = res.tables["final"]["md"].read_text()
+    again = compare_methods(cfg, "lfs", workdir, tasks=[GEN_TASK], logger_factory=lambda c, w: None)
+    assert res.stages_ran and again.stages_ran == [] and again.methods["lfs"].reused and not res.methods["lfs"].reused
+    assert _outcomes(again.methods["lfs"].final) == _outcomes(res.methods["lfs"].final)
+    assert again.tables["final"]["md"].read_text() == table

@@ -6,7 +6,7 @@ import time
 import pytest
 
 from dnact_rl.config import make_config
-from dnact_rl.pipeline import STAGES, StageError, manifest_valid, read_manifest, stage_key, train_seeds, write_manifest
+from dnact_rl.pipeline import STAGES, StageError, manifest_valid, read_manifest, stage_key, write_manifest
 
 
 def _keys(cfg):
@@ -62,40 +62,23 @@ def test_missing_or_corrupt_manifest_names_the_path(tmp_path):
     assert not manifest_valid(tmp_path, "k")
 
 
-def test_train_seeds_follow_the_protocol():
-    paper, tiny = make_config("paper"), make_config("tiny")
-    assert train_seeds(paper) == list(paper.eval.seeds)  # one policy per evaluation seed
-    assert train_seeds(tiny) == [tiny.train.seed]
+def test_run_stage_reuses_a_done_stage_without_opening_its_tracking(tmp_path):
+    import contextlib
 
+    from dnact_rl.pipeline import run_stage, stage_dir
 
-def _pid_and_square(unit):
-    import os
+    cfg = make_config("smoke", **{"demos.tasks": ("DNAct-SlideBlock-v0",)})
+    folder = stage_dir(tmp_path, cfg, "collect")
+    (folder / "store").mkdir(parents=True)
+    write_manifest(folder, "collect", stage_key(cfg, "collect"), {"store": folder / "store"})
+    opened = []
 
-    import torch
+    @contextlib.contextmanager
+    def tracking():
+        opened.append(True)
+        yield None
 
-    return os.getpid(), unit["x"] ** 2, torch.get_num_threads()
-
-
-def test_units_in_processes_keep_their_order_and_run_in_workers():
-    import os
-
-    from dnact_rl.pipeline import run_units_in_processes
-
-    units = [{"x": i} for i in range(6)]
-    out = run_units_in_processes(_pid_and_square, workers=2)(units)
-    assert [sq for _, sq, _ in out] == [i * i for i in range(6)]
-    assert all(pid != os.getpid() for pid, _, _ in out)
-    assert all(threads == 1 for _, _, threads in out)
-    # one worker (or one unit) runs here, in order
-    local = run_units_in_processes(_pid_and_square, workers=1)(units[:2])
-    assert [pid for pid, _, _ in local] == [os.getpid()] * 2
-
-
-def test_eval_workers_must_be_a_non_negative_int():
-    from dnact_rl.config import ConfigError
-    from dnact_rl.pipeline import eval_workers
-
-    assert eval_workers(make_config("tiny", **{"eval.workers": 3})) == 3
-    assert 1 <= eval_workers(make_config("tiny")) <= 4
-    with pytest.raises(ConfigError, match="eval.workers"):
-        make_config("tiny", **{"eval.workers": -1})
+    res = run_stage("collect", cfg, tmp_path, tracking=tracking)
+    assert (res.folder, res.key, res.ran) == (folder, stage_key(cfg, "collect"), False) and not opened
+    with pytest.raises(StageError, match="unknown stage 'deploy'"):
+        run_stage("deploy", cfg, tmp_path)

@@ -4,7 +4,7 @@ import os
 
 import numpy as np
 
-from dnact_rl.runtime import configure_process_env, vulkan_icd_files
+from dnact_rl.runtime import configure_process_env, run_units_in_processes, vulkan_icd_files
 
 
 def test_process_env_defaults_are_set_without_overriding(monkeypatch):
@@ -70,3 +70,20 @@ def test_torchrl_log_lines_go_to_stderr_not_stdout():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout == "" and "from torchrl" in out.stderr
+
+
+def _pid_and_square(unit):
+    import torch
+
+    return os.getpid(), unit["x"] ** 2, torch.get_num_threads()
+
+
+def test_units_in_processes_keep_their_order_and_run_in_workers():
+    units = [{"x": i} for i in range(6)]
+    out = run_units_in_processes(_pid_and_square, workers=2)(units)
+    assert [sq for _, sq, _ in out] == [i * i for i in range(6)]
+    assert all(pid != os.getpid() for pid, _, _ in out)
+    assert all(threads == 1 for _, _, threads in out)
+    # one worker (or one unit) runs here, in order
+    local = run_units_in_processes(_pid_and_square, workers=1)(units[:2])
+    assert [pid for pid, _, _ in local] == [os.getpid()] * 2

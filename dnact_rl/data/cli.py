@@ -47,7 +47,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _collect(args: argparse.Namespace) -> int:
-    from dnact_rl.data.collect import collect_demos, episode_png
+    from dnact_rl.data.collect import collect_demos
+    from dnact_rl.evaluation.report import episode_png
     from storage.demo_store import DemoStore
 
     overrides = {}

@@ -50,7 +50,7 @@ from dnact_rl.data.keyframes import arrival_frames, extract_keyframes
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CANDIDATES_EXTRA", "CollectReport", "ExpertRun", "TaskCollectStats", "build_episode", "collect_demos", "episode_png",
+__all__ = ["CANDIDATES_EXTRA", "CollectReport", "ExpertRun", "TaskCollectStats", "build_episode", "collect_demos",
            "expert_candidates", "keyframe_targets", "run_expert_episode"]
 
 ARM_JOINTS = 7
@@ -388,37 +388,3 @@ def collect_demos(cfg: Any, out_dir: str | Path, tasks: Sequence[str] | None = N
                 sim.close()
     atomic_write_text(Path(out_dir) / "collect_report.json", json.dumps(report.to_dict(), indent=1) + "\n")
     return report
-
-
-def episode_png(episode: Any, path: str | Path, scale: int = 2) -> Path:
-    """A picture of a stored episode: one column per keyframe sample, one row per camera, the
-    target (gripper state, collision flag) in each column title."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    kf = episode.keyframes
-    rgb = kf[keys.RGB].numpy()
-    K, C, H, W, _ = rgb.shape
-    names = episode.meta.get("camera_names") or [str(c) for c in range(C)]
-    fig, axes = plt.subplots(C, K, figsize=(scale * K, scale * C + 0.6), squeeze=False)
-    frames = kf["frame"].tolist() if "frame" in kf.keys() else list(range(K))
-    for j in range(K):
-        a = kf[keys.ACTION][j].tolist()
-        for c in range(C):
-            ax = axes[c][j]
-            ax.imshow(rgb[j, c])
-            ax.set_xticks([])
-            ax.set_yticks([])
-            if c == 0:
-                ax.set_title(f"k{j} f{frames[j]}\n→ {'open' if a[7] > 0.5 else 'close'}{' ign' if a[8] > 0.5 else ''}", fontsize=7)
-            if j == 0:
-                ax.set_ylabel(str(names[c]), fontsize=7)
-    fig.suptitle(f"{episode.episode_id}: {episode.meta.get('instruction', '')}", fontsize=8)
-    fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out

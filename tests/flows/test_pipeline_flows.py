@@ -85,7 +85,7 @@ def test_pipeline_produces_checkpoint_table_and_mlflow_runs(first_run):
 
     rc = main(["evaluate", "--model", f"models:/{cfg.tracking.model_name}@champion", "--tracking-uri", out["tracking_uri"],
                "--preset", "smoke", "--tasks", TASK, "--episodes", "1", "--workdir", str(workdir / "by-alias"), "--no-progress"])
-    assert rc == 0 and list((workdir / "by-alias" / "eval").glob("*/results.json"))
+    assert rc == 0 and list((workdir / "by-alias" / "eval").glob("*/final/results.json"))
 
 
 def test_second_run_skips_every_cached_stage(first_run):

@@ -1,0 +1,114 @@
+"""Reports: tables round trip, every picture is written and decodes to the expected kind of image,
+and ``write_report`` writes, charts and logs each table."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from dnact_rl.config import make_config
+from dnact_rl.evaluation import OraclePolicy, RandomKeyframePolicy
+from dnact_rl.evaluation.report import (
+    format_results_markdown,
+    loss_curve_chart,
+    pretrain_curves_chart,
+    save_frame_strip,
+    save_gif,
+    success_bar_chart,
+    validation_curve_chart,
+    write_report,
+    write_results,
+)
+from dnact_rl.evaluation.results import EpisodeOutcome, EvalResult
+from dnact_rl.tracking import MemoryLogger
+from toy_suite import evaluate_toy
+
+
+def test_results_tables_round_trip(tmp_path):
+    a = evaluate_toy(OraclePolicy())
+    b = evaluate_toy(RandomKeyframePolicy(make_config("smoke").env.bounds))
+    paths = write_results({"oracle": a, "random": b}, tmp_path, title="toy")
+    md = paths["md"].read_text()
+    assert "| Toy-ReachA-v0 | 100.0 ± 0.0 [" in md and "| **Average** |" in md and "random" in md
+    rows = paths["csv"].read_text().splitlines()
+    assert rows[0].startswith("method,task,variation,mean,std")
+    assert sum(1 for r in rows if r.startswith("oracle,Toy-ReachB-v0,")) == 1 + 3  # task row + 3 variations
+    doc = json.loads(paths["json"].read_text())
+    back = EvalResult.from_dict(doc["results"]["oracle"])
+    assert back.metrics() == a.metrics()
+    assert format_results_markdown({"oracle": a}).count("\n|") >= 3
+
+
+def _result(rates: dict[str, float], seeds=(0, 1), n=10) -> EvalResult:
+    eps = []
+    for t, r in rates.items():
+        for s in seeds:
+            for e in range(n):
+                ok = e < round(r * n)
+                eps.append(EpisodeOutcome(t, 0, s, e, 10_000 + 1000 * s + e, ok, 2, 0, not ok))
+    return EvalResult("test", tuple(rates), tuple(seeds), eps)
+
+
+def test_success_bar_chart_draws_one_bar_group_per_task(tmp_path):
+    res = {"dnact": _result({"DNAct-SlideBlock-v0": 0.8, "DNAct-PutInSafe-v0": 0.3}),
+           "lfs": _result({"DNAct-SlideBlock-v0": 0.4, "DNAct-PutInSafe-v0": 0.0})}
+    p = success_bar_chart(res, tmp_path / "bars.png")
+    img = np.asarray(Image.open(p).convert("RGB"))
+    assert img.ndim == 3 and img.shape[0] > 200 and img.shape[1] > 300
+    # two methods' colours (matplotlib C0 blue, C1 orange) both appear
+    blue = ((img[..., 0] < 60) & (img[..., 2] > 150)).sum()
+    orange = ((img[..., 0] > 220) & (img[..., 1] > 100) & (img[..., 1] < 160) & (img[..., 2] < 60)).sum()
+    assert blue > 100 and orange > 100
+    with pytest.raises(ValueError, match="at least one"):
+        success_bar_chart({}, tmp_path / "none.png")
+
+
+def test_frame_strip_and_gif_hold_the_frames(tmp_path):
+    frames = [np.full((16, 16, 3), 20 * i, dtype=np.uint8) for i in range(5)]
+    png = save_frame_strip(frames, tmp_path / "strip.png", title="ep")
+    assert Image.open(png).size[0] > Image.open(png).size[1]  # a horizontal strip
+    gif = Image.open(save_gif(frames, tmp_path / "roll.gif"))
+    assert gif.n_frames == 5
+    with pytest.raises(ValueError, match=r"\(H, W, 3\)"):
+        save_gif([np.zeros((4, 4))], tmp_path / "bad.gif")
+
+
+def test_validation_curve_chart_is_written(tmp_path):
+    p = validation_curve_chart({"dnact/seed0": [(100, 0.2), (200, 0.6), (300, 0.4)]}, tmp_path / "v.png",
+                               best={"dnact/seed0": 200})
+    assert Image.open(p).size[0] > 100
+
+
+def test_loss_curve_chart_draws_every_term_and_refuses_an_empty_history(tmp_path):
+    hist = [{"step": s, "loss_trans": 1.0 / s, "loss_diffusion": 0.5 / s, "lr": 1e-3} for s in (25, 50, 75)]
+    png = loss_curve_chart(hist, tmp_path / "c.png", title="t")
+    assert png.stat().st_size > 0
+    with pytest.raises(ValueError, match="at least one"):
+        loss_curve_chart([], tmp_path / "d.png")
+    with pytest.raises(ValueError, match="loss_"):
+        loss_curve_chart([{"step": 1, "lr": 1.0}], tmp_path / "e.png")
+
+
+def test_pretrain_curves_chart_draws_loss_and_psnr(tmp_path):
+    hist = [{"step": s, "train/loss": 1.0 / s, "train/loss_rgb": 0.6 / s, "train/loss_feature": 0.4 / s,
+             "train/psnr": 10.0 + s} for s in (1, 2, 3)] + [{"step": 3, "eval/psnr": 12.0}]
+    img = Image.open(pretrain_curves_chart(hist, tmp_path / "curves.png"))
+    assert img.size[0] > 2 * img.size[1]  # two panels side by side
+
+
+def test_write_report_writes_charts_and_logs_every_table(tmp_path):
+    res = {"final": ({"m": _result({"DNAct-SlideBlock-v0": 0.5})}, "final"),
+           "best": ({"m (best)": _result({"DNAct-SlideBlock-v0": 0.7})}, "best")}
+    logger = MemoryLogger()
+    files = write_report(res, tmp_path, extra={"note": 1}, logger=logger)
+    assert set(files) == {"final", "best"}
+    for kind, paths in files.items():
+        assert paths["json"] == tmp_path / kind / "results.json" and paths["png"] == tmp_path / f"success_{kind}.png"
+        doc = json.loads(paths["json"].read_text())
+        assert doc["note"] == 1 and doc["title"] == kind
+        assert Image.open(paths["png"]).size[0] > 100
+    logged = {(p.name, a) for p, a in logger.artifacts}
+    assert logged == {(f"results.{e}", f"results/{k}") for k in files for e in ("md", "csv", "json")} | \
+        {(f"success_{k}.png", "plots") for k in files}
