@@ -18,8 +18,9 @@ Prints, in one run (all numbers measured here, medians over ``--repeats``):
    line [1] gives the recompute cost).
 
 Inputs are synthetic observations of the preset's camera / image sizes (speed does not
-depend on the content). Wall-clock medians: on a CPU shared with other jobs compare the
-ratios of one run, not absolute times across runs. Usage::
+depend on the content). Wall-clock medians (``--cpu-time``: CPU-time medians of [1] and [2],
+which with ``--threads 1`` leave out the time other jobs hold the core; [3] stays wall-clock):
+on a CPU shared with other jobs compare the ratios of one run, not absolute times across runs. Usage::
 
     python benchmarks/bench_policy.py --preset tiny
     python benchmarks/bench_policy.py --preset paper --batch-size 2 --repeats 2
@@ -54,16 +55,19 @@ def _sync() -> None:
         torch.cuda.synchronize()
 
 
+_clock = time.perf_counter  # --cpu-time: time.process_time (this process's CPU seconds)
+
+
 def _median_time(fn, repeats: int, warmup: int = 1) -> float:
     for _ in range(warmup):
         fn()
     times = []
     for _ in range(repeats):
         _sync()
-        t0 = time.perf_counter()
+        t0 = _clock()
         fn()
         _sync()
-        times.append(time.perf_counter() - t0)
+        times.append(_clock() - t0)
     return statistics.median(times)
 
 
@@ -125,7 +129,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's choice)")
     ap.add_argument("--device", default="cpu", help="cpu or cuda")
     ap.add_argument("--train-steps", type=int, default=30, help="steps of the train_policy run in [3] (0 = skip)")
+    ap.add_argument("--cpu-time", action="store_true",
+                    help="time [1] and [2] in this process's CPU seconds (time.process_time), not wall-clock: with "
+                         "--threads 1 on a CPU other jobs share, the compute without the time spent preempted")
     args = ap.parse_args(argv)
+    global _clock
+    _clock = time.process_time if args.cpu_time else time.perf_counter
     logging.basicConfig(level=logging.WARNING)
     if args.threads:
         torch.set_num_threads(args.threads)
