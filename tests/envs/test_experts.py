@@ -72,3 +72,19 @@ def test_expert_reads_the_current_state():
         assert not np.allclose(moved[:2], first[:2], atol=1e-3)
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("drop", [0.004])
+def test_turn_tap_turn_tolerates_a_grasp_a_few_mm_low(simulators, drop):
+    """A policy's grasp is millimetres off: with the grasp and the turn ``drop`` m below the expert's, the handle
+    still turns (grasping the bar at its centre, 3 mm low put the fingertips beside the stem and every turn's IK
+    goal collided with the tap's base)."""
+    sim = simulators("DNAct-TurnTap-v0")
+    for variation in (0, 1):
+        sim.reset(seed=200 + variation, variation=variation)
+        keyframes = [np.array(k, dtype=np.float64) for k in sim.unwrapped.expert_keyframes()]
+        assert len(keyframes) == 3
+        for k in keyframes[1:]:
+            k[2] -= drop
+        errors = [r.error for r in map(sim.execute_keyframe, keyframes) if r.planner_failed]
+        assert sim.success() and not errors, f"variation {variation}: handle not turned; planner errors: {errors}"
