@@ -364,13 +364,14 @@ class PolicyConfig(_Section):
     instruction_whitening: bool = False  # LANG_EMB whitened over the distinct training instructions, for every consumer
     language_film: bool = False  # the instruction FiLM-modulates every point's feature in the point vote
     pooled_heads: bool = False  # rotation / open / collision also read the vote-pooled point feature
+    relational_vote: bool = False  # every point also reads its vector to an instruction-located anchor point
 
     def __post_init__(self) -> None:
         _positive(self, "hidden_dim", "rotation_bins", "vote_offset")
         _check(self.translation in ("mlp", "point_vote"), "policy.translation", "must be 'mlp' or 'point_vote'", self.translation)
-        for f in ("instruction_whitening", "language_film", "pooled_heads"):
+        for f in ("instruction_whitening", "language_film", "pooled_heads", "relational_vote"):
             _check(isinstance(getattr(self, f), bool), f"policy.{f}", "must be a bool", getattr(self, f))
-        for f in ("language_film", "pooled_heads"):
+        for f in ("language_film", "pooled_heads", "relational_vote"):
             _check(not getattr(self, f) or self.translation == "point_vote", f"policy.{f}",
                    f"needs policy.translation='point_vote' (it acts on the point vote; with 'mlp' set policy.{f}=false)",
                    getattr(self, f))

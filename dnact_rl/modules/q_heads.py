@@ -26,6 +26,10 @@ Language that selects (departures from the paper, flags the tiny preset turns on
   win the vote instead of reaching them only through the max-pooled v_f.
 * ``pooled_heads`` — the rotation / open / collision MLP also reads ``Σ_i w_i ReLU(h_i)``, the
   point features pooled with the vote's own weights: the features of the object the vote picked.
+* ``relational`` — a first, instruction-conditioned soft-argmax over the points locates an *anchor*
+  ``a = Σ_j softmax(u · ReLU(h_j)) x_j`` (e.g. the target of the named colour), and every point's hidden
+  feature gains an embedding of ``a − x_i`` before it scores and offsets itself. SlideBlock's push must start
+  on the block's side *opposite* the named target, 15–18 cm away: a relation no point's neighbourhood holds.
 """
 from __future__ import annotations
 
@@ -120,9 +124,16 @@ class PointVoteTranslationHead(nn.Module):
     and an offset ``o_i = max_offset · tanh(·)`` (metres); the translation is
     ``Σ_i softmax(s)_i (x_i + o_i)``, so it stays within ``max_offset`` of the points' hull.
     ``pooled = Σ_i softmax(s)_i ReLU(h_i)`` is the vote-weighted point feature; ``logits`` are the s_i.
+    With ``relational``: ``h_i ← h_i + E(RELATION_SCALE · (a − x_i))`` before the MLP, where the anchor
+    ``a = Σ_j softmax(u · ReLU(h_j)) x_j`` (..., 3) is located by its own score ``u`` (``E``'s last layer starts
+    at zero, so the head starts as without it). Relative vectors only: the vote still moves exactly with the points.
     """
 
-    def __init__(self, in_dim: int, point_dim: int, hidden_dim: int, max_offset: float, language_dim: int = 0) -> None:
+    #: metres → decimetres for the relation embedding's input (scene relations are 0.05–0.3 m)
+    RELATION_SCALE = 10.0
+
+    def __init__(self, in_dim: int, point_dim: int, hidden_dim: int, max_offset: float, language_dim: int = 0,
+                 relational: bool = False) -> None:
         super().__init__()
         if point_dim <= 0:
             raise ValueError(f"point-vote translation needs per-point features (point_dim > 0), got {point_dim}")
@@ -139,6 +150,12 @@ class PointVoteTranslationHead(nn.Module):
             nn.init.zeros_(self.film.bias)
         self.mlp = nn.Sequential(nn.ReLU(inplace=False), nn.Linear(hidden_dim, hidden_dim), nn.ReLU(inplace=True),
                                  nn.Linear(hidden_dim, 4))
+        self.anchor_score = self.relation = None
+        if relational:
+            self.anchor_score = nn.Linear(hidden_dim, 1)
+            self.relation = nn.Sequential(nn.Linear(3, hidden_dim), nn.ReLU(inplace=True), nn.Linear(hidden_dim, hidden_dim))
+            nn.init.zeros_(self.relation[-1].weight)
+            nn.init.zeros_(self.relation[-1].bias)
 
     def forward(self, fused: Tensor, xyz: Tensor, point_features: Tensor, lang: Tensor | None = None) -> tuple[Tensor, Tensor]:
         lead = fused.shape[:-1]
@@ -154,12 +171,21 @@ class PointVoteTranslationHead(nn.Module):
                 raise ValueError(f"expected a language code of shape {(*lead, self.language_dim)} for FiLM, "
                                  f"got {None if lang is None else tuple(lang.shape)}")
             h = self._film_hidden(features, fused, lang.to(fused.dtype))
+        xyz = xyz.to(fused.dtype)
+        if self.relation is not None:
+            h = h + self.relation(self.RELATION_SCALE * (self.anchor(h, xyz).unsqueeze(-2) - xyz))
         r = torch.relu(h)  # ReLU(h_i): read by the score / offset MLP (its first layer) and by the pooled feature
         out = self.mlp[1:](r)
         weights = torch.softmax(out[..., 0], dim=-1).unsqueeze(-2)  # (..., 1, N)
-        votes = xyz.to(fused.dtype) + self.max_offset * torch.tanh(out[..., 1:])
+        votes = xyz + self.max_offset * torch.tanh(out[..., 1:])
         pooled = (weights @ r).squeeze(-2)  # Σ_i w_i ReLU(h_i) as one batched matmul, no (..., N, H) product
         return (weights @ votes).squeeze(-2), pooled, out[..., 0]
+
+    def anchor(self, h: Tensor, xyz: Tensor) -> Tensor:
+        """The relational anchor: hidden features h (..., N, H), points xyz (..., N, 3) → (..., 3), the points'
+        mean under the softmax of their anchor scores."""
+        weights = torch.softmax(self.anchor_score(torch.relu(h)).squeeze(-1), dim=-1).unsqueeze(-2)  # (..., 1, N)
+        return (weights @ xyz).squeeze(-2)
 
     def _film_hidden(self, features: Tensor, fused: Tensor, lang: Tensor) -> Tensor:
         """``h_i = (W_p f_i + b_p + W_f v_f) ⊙ (1 + γ) + β`` as one batched matmul-add: (1 + γ) folded into a
@@ -201,22 +227,25 @@ class PolicyMLP(nn.Module):
         vote_offset: largest offset (m) a point may propose.
         language_dim: L of the instruction code that FiLM-modulates the vote (0 = none).
         pooled_heads: the rotation / open / collision MLP also reads the vote-pooled point feature.
+        relational: the vote reads every point's vector to an instruction-located anchor (see
+            :class:`PointVoteTranslationHead`).
     """
 
     def __init__(self, in_dim: int, hidden_dim: int, rotation_bins: int, bounds: Sequence[Sequence[float]],
                  translation: str = "mlp", point_dim: int = 0, semantic_dim: int = 0, vote_offset: float = 0.1,
-                 language_dim: int = 0, pooled_heads: bool = False) -> None:
+                 language_dim: int = 0, pooled_heads: bool = False, relational: bool = False) -> None:
         super().__init__()
         if translation not in ("mlp", "point_vote"):
             raise ValueError(f"translation must be 'mlp' or 'point_vote', got {translation!r}")
-        if translation == "mlp" and (language_dim or pooled_heads):
-            raise ValueError("language FiLM and pooled heads need translation='point_vote' (they act on the vote)")
+        if translation == "mlp" and (language_dim or pooled_heads or relational):
+            raise ValueError("language FiLM, pooled heads and the relational vote need translation='point_vote' (they act on the vote)")
         self.in_dim, self.mode, self.semantic_dim = in_dim, translation, semantic_dim
         self.language_dim, self.pooled_heads = int(language_dim), bool(pooled_heads)
         if translation == "mlp":
             self.translation = TranslationHead(in_dim, hidden_dim, bounds)
         else:
-            self.translation = PointVoteTranslationHead(in_dim, 3 + point_dim + semantic_dim, hidden_dim, vote_offset, language_dim)
+            self.translation = PointVoteTranslationHead(in_dim, 3 + point_dim + semantic_dim, hidden_dim, vote_offset, language_dim,
+                                                        relational=relational)
         self.discrete = DiscreteActionHead(in_dim + (hidden_dim if pooled_heads else 0), hidden_dim, rotation_bins)
 
     def forward(self, fused: Tensor, xyz: Tensor | None = None, point_rgb: Tensor | None = None,

@@ -166,3 +166,57 @@ def test_language_film_needs_the_instruction_and_the_vote():
         _film_head()(torch.randn(2, 16), torch.rand(2, 10, 3), torch.rand(2, 10, 3), torch.randn(2, 10, 8))
     with pytest.raises(ValueError, match="need translation='point_vote'"):
         PolicyMLP(16, 32, 72, BOUNDS, language_dim=6)
+
+
+# ----------------------------------------------------------------------------- relational vote
+def _relational_head() -> PolicyMLP:
+    return PolicyMLP(16, 32, 72, BOUNDS, translation="point_vote", point_dim=8, vote_offset=0.05, language_dim=6,
+                     pooled_heads=True, relational=True)
+
+
+def test_relational_vote_starts_as_the_plain_vote_and_keeps_its_shapes():
+    torch.manual_seed(4)
+    head, plain = _relational_head(), PolicyMLP(16, 32, 72, BOUNDS, translation="point_vote", point_dim=8, vote_offset=0.05,
+                                                language_dim=6, pooled_heads=True)
+    plain.load_state_dict({k: v for k, v in head.state_dict().items() if "anchor_score" not in k and "relation" not in k})
+    args = (torch.randn(2, 3, 16), torch.rand(2, 3, 40, 3), torch.rand(2, 3, 40, 3), torch.randn(2, 3, 40, 8))
+    lang = torch.randn(2, 3, 6)
+    for a, b in zip(head(*args, lang=lang), plain(*args, lang=lang)):
+        assert a.shape == b.shape and torch.allclose(a, b)  # the relation embedding's last layer starts at zero
+
+
+def test_relational_vote_moves_exactly_with_the_points_and_ignores_their_order():
+    torch.manual_seed(5)
+    head = _relational_head()
+    with torch.no_grad():
+        head.translation.relation[-1].weight.normal_()
+    fused, xyz, rgb, feats, lang = torch.randn(3, 16), torch.rand(3, 30, 3), torch.rand(3, 30, 3), torch.randn(3, 30, 8), torch.randn(3, 6)
+    shift = torch.tensor([0.2, 0.1, -0.3])
+    a = head(fused, xyz, rgb, feats, lang=lang)[0]
+    assert torch.allclose(head(fused, xyz + shift, rgb, feats, lang=lang)[0] - a, shift.expand(3, 3), atol=1e-5)
+    perm = torch.randperm(30)
+    assert torch.allclose(head(fused, xyz[:, perm], rgb[:, perm], feats[:, perm], lang=lang)[0], a, atol=1e-5)
+
+
+def test_relational_vote_reads_where_the_anchor_is():
+    """Moving only the points the anchor attends to (other points fixed) moves every point's vote: the relation is
+    read from afar; after one step the anchor score gets gradients."""
+    torch.manual_seed(6)
+    head = _relational_head()
+    with torch.no_grad():
+        head.translation.relation[-1].weight.normal_()
+        head.translation.anchor_score.weight.zero_()
+        head.translation.anchor_score.bias.zero_()
+    fused, rgb, feats, lang = torch.randn(1, 16), torch.rand(1, 30, 3), torch.randn(1, 30, 8), torch.randn(1, 6)
+    xyz = torch.rand(1, 30, 3)
+    far = xyz.clone()
+    far[:, :10] += torch.tensor([0.0, 0.15, 0.0])  # a third of the points move 15 cm; the uniform anchor moves 5 cm
+    a, b = head(fused, xyz, rgb, feats, lang=lang), head(fused, far, rgb, feats, lang=lang)
+    assert not torch.allclose(a[-1][:, 10:], b[-1][:, 10:])  # the unmoved points score themselves differently
+    a[0].sum().backward()
+    assert head.translation.anchor_score.weight.grad.abs().sum() > 0
+
+
+def test_relational_vote_needs_the_point_vote():
+    with pytest.raises(ValueError, match="relational vote need translation='point_vote'"):
+        PolicyMLP(16, 32, 72, BOUNDS, relational=True)
