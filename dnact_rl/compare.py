@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from dnact_rl.config import DNActConfig
+from dnact_rl.errors import DNActError
 from dnact_rl.evaluation import EvalResult, Evaluation, default_tasks, seed_config, train_seeds
 
 log = logging.getLogger(__name__)
@@ -71,7 +72,7 @@ METHODS: dict[str, MethodSpec] = {m.name: m for m in (
 )}
 
 
-class CompareError(RuntimeError):
+class CompareError(DNActError, RuntimeError):
     """The comparison cannot run as asked (unknown method, impossible split of tasks, ...)."""
 
 

@@ -23,12 +23,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_type_hints
 
+from dnact_rl.errors import DNActError
+
 PRESETS = ("tiny", "paper", "smoke")
 FEATURE_EXTRACTORS = ("efficientnet", "stable-diffusion", "clip", "dinov2")
 LANGUAGE_ENCODERS = ("minilm", "clip")
 
 
-class ConfigError(ValueError):
+class ConfigError(DNActError, ValueError):
     """A configuration value is invalid; the message names the field and the value."""
 
 

@@ -45,6 +45,7 @@ import torch
 from tensordict import TensorDict
 
 from dnact_rl import keys as K
+from dnact_rl.errors import DNActError
 
 log = logging.getLogger(__name__)
 
@@ -95,7 +96,7 @@ METRICS: dict[str, str] = {
 _COLUMNS = ("split", "task", "keyframe", "n", "swap_n", *METRICS)
 
 
-class DiagnoseError(ValueError):
+class DiagnoseError(DNActError, ValueError):
     """Bad input to the diagnostic (unknown task, empty store, ...); the message names the value."""
 
 

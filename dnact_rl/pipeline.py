@@ -29,6 +29,7 @@ from typing import Any, ContextManager
 from dnact_rl.config import DNActConfig
 from dnact_rl.runtime import RunUnits, run_units_locally
 from storage.atomic import atomic_write_text, sha256_file
+from dnact_rl.errors import DNActError
 
 MANIFEST = "stage.json"
 #: the collect stage's sub-folder of held-out demos (``demos.holdout_*``): read by the diagnostic, never by training
@@ -54,7 +55,7 @@ UPSTREAM: dict[str, str | None] = {
 STAGES = tuple(STAGE_SECTIONS)
 
 
-class StageError(RuntimeError):
+class StageError(DNActError, RuntimeError):
     """A stage's output is missing or inconsistent; the message names the path."""
 
 

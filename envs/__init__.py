@@ -25,6 +25,16 @@ def list_generalization_tasks() -> list[str]:
     return list(GENERALIZATION)
 
 
+def check_tasks(tasks: list[str] | tuple[str, ...]) -> None:
+    """Raise :class:`dnact_rl.errors.UnknownTaskError` listing the ids when a task is in neither table."""
+    from dnact_rl.errors import UnknownTaskError
+
+    suite, general = list_tasks(), list_generalization_tasks()
+    unknown = [t for t in tasks if t not in suite and t not in general]
+    if unknown:
+        raise UnknownTaskError(f"unknown task(s) {unknown}; tasks: {suite}; generalization tasks: {general}")
+
+
 def task_spec(task_id: str) -> "TaskSpec":
     """The ``TaskSpec`` of a task or generalization variant; unknown id → ``KeyError`` listing the ids."""
     from envs.tasks import get_task_class
@@ -48,4 +58,4 @@ def make_env(task: str | list[str] | tuple[str, ...], variation: int | None = No
     return DNActEnv(tasks, variation=variation, seed=seed, config=config, language_encoder=language_encoder, **kw)
 
 
-__all__ = ["list_tasks", "list_generalization_tasks", "task_spec", "make_env"]
+__all__ = ["check_tasks", "list_tasks", "list_generalization_tasks", "task_spec", "make_env"]

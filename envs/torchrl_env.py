@@ -54,7 +54,7 @@ class DNActEnv(EnvBase):
     def __init__(self, tasks: Sequence[str], variation: int | None = None, seed: int | None = None,
                  config: EnvConfig | None = None, language_encoder: Callable[[list[str]], torch.Tensor] | None = None,
                  terminate_on_planner_failure: bool = True, env_kwargs: dict[str, Any] | None = None) -> None:
-        from envs import list_generalization_tasks, list_tasks
+        from envs import check_tasks, list_tasks
         from envs.tasks import get_task_class
 
         super().__init__(device="cpu", batch_size=torch.Size([]))
@@ -64,11 +64,8 @@ class DNActEnv(EnvBase):
         tasks = list(tasks)
         if not tasks:
             raise ValueError("expected at least one task id, got none")
+        check_tasks(tasks)
         suite = list_tasks()
-        known = set(suite) | set(list_generalization_tasks())
-        unknown = [t for t in tasks if t not in known]
-        if unknown:
-            raise KeyError(f"unknown task(s) {unknown}; tasks: {suite}; generalization tasks: {list_generalization_tasks()}")
         self.tasks = tasks
         self.suite = suite
         self._classes = {t: get_task_class(t) for t in tasks}

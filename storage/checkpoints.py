@@ -19,12 +19,14 @@ from typing import Any
 import numpy as np
 import torch
 
+from dnact_rl.errors import DNActError
+
 FORMAT_VERSION = 1
 _TENSORS = "tensors.safetensors"
 _META = "meta.json"
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(DNActError, RuntimeError):
     """A checkpoint is missing, incomplete or corrupt; the message names the path."""
 
 

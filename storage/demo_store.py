@@ -75,6 +75,7 @@ import torch
 from tensordict import TensorDict
 
 from dnact_rl import keys
+from dnact_rl.errors import DNActError
 from storage.atomic import atomic_path, atomic_write_text
 
 FORMAT_VERSION = 1
@@ -91,7 +92,7 @@ STORED_KEYFRAME_KEYS = (keys.RGB, keys.DEPTH, keys.INTRINSICS, keys.EXTRINSICS, 
 REQUIRED_META = ("env_id", "task", "task_id", "env_kwargs", "seed", "variation", "instruction", "bounds", "action_seq_len")
 
 
-class DemoStoreError(RuntimeError):
+class DemoStoreError(DNActError, RuntimeError):
     """An episode file (or the store) is missing, corrupt, truncated or of another version; names the path."""
 
 

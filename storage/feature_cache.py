@@ -38,6 +38,7 @@ import numpy as np
 import torch
 
 from storage.atomic import atomic_path, atomic_write_text, sha256_file
+from dnact_rl.errors import DNActError
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +49,7 @@ EPISODES = "episodes"
 TENSOR_KEY = "features"
 
 
-class FeatureCacheError(RuntimeError):
+class FeatureCacheError(DNActError, RuntimeError):
     """A feature cache is missing, corrupt or incomplete; the message names the path."""
 
 

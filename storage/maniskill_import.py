@@ -43,13 +43,14 @@ from typing import Any, Sequence
 import numpy as np
 
 from dnact_rl import keys
+from dnact_rl.errors import DNActError
 
 log = logging.getLogger(__name__)
 
 __all__ = ["ImportReport", "import_maniskill_trajectories", "read_trajectory_json"]
 
 
-class ManiSkillImportError(RuntimeError):
+class ManiSkillImportError(DNActError, RuntimeError):
     """A trajectory file is missing, unreadable or inconsistent with its JSON; names the file."""
 
 

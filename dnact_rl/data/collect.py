@@ -302,12 +302,8 @@ def collect_demos(cfg: Any, out_dir: str | Path, tasks: Sequence[str] | None = N
     from storage.atomic import atomic_write_text
     from storage.demo_store import DemoStore, expert_episode_id
 
-    suite = envs.list_tasks()
-    known = set(suite) | set(envs.list_generalization_tasks())
-    task_list = list(tasks) if tasks else (list(cfg.demos.tasks) or suite)
-    unknown = [t for t in task_list if t not in known]
-    if unknown:
-        raise KeyError(f"unknown task(s) {unknown}; tasks: {suite}; generalization tasks: {envs.list_generalization_tasks()}")
+    task_list = list(tasks) if tasks else (list(cfg.demos.tasks) or envs.list_tasks())
+    envs.check_tasks(task_list)
     store = DemoStore(out_dir)
     N = int(cfg.demos.demos_per_task if demos_per_task is None else demos_per_task)
     first_seed = int(cfg.demos.seed_offset if seed_offset is None else seed_offset)

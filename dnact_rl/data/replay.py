@@ -58,6 +58,7 @@ from torchrl.data.replay_buffers.samplers import Sampler
 
 from dnact_rl import keys
 from dnact_rl.data.points import point_seed, sample_points
+from dnact_rl.errors import UnknownTaskError
 
 log = logging.getLogger(__name__)
 
@@ -123,7 +124,7 @@ def build_keyframe_dataset(
         if wanted:
             missing = sorted(set(wanted) - {e.split("/")[0] for e in ids})
             if missing:
-                raise KeyError(f"no episodes of {missing} in the demo store {store_dir} (it has {sorted({e.split('/')[0] for e in all_ids})})")
+                raise UnknownTaskError(f"no episodes of {missing} in the demo store {store_dir} (it has {sorted({e.split('/')[0] for e in all_ids})})")
     if not ids:
         raise ValueError(f"the demo store {store_dir} has no episodes to build a dataset from")
     episode_index = {eid: all_ids.index(eid) for eid in ids}

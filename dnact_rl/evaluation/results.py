@@ -12,10 +12,11 @@ from typing import Any
 
 import numpy as np
 
+from dnact_rl.errors import DNActError
 from dnact_rl.evaluation.stats import SuccessStats, stats_from_rates, success_stats
 
 
-class EvaluationError(RuntimeError):
+class EvaluationError(DNActError, RuntimeError):
     """Evaluation cannot run as asked (bad split, overlapping seeds, env mismatch, ...)."""
 
 

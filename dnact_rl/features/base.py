@@ -41,6 +41,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dnact_rl.errors import DNActError
+
 #: Bumped whenever a change to the extractors changes the features they produce; part of
 #: every extractor's config hash, so caches built by older code are detected as stale.
 FEATURES_VERSION = 1
@@ -48,7 +50,7 @@ FEATURES_VERSION = 1
 T = TypeVar("T")
 
 
-class FeatureModelUnavailable(RuntimeError):
+class FeatureModelUnavailable(DNActError, RuntimeError):
     """The weights of a requested foundation model cannot be found locally or on the hub."""
 
 

@@ -14,6 +14,7 @@ import importlib
 import inspect
 import pkgutil
 
+from dnact_rl.errors import UnknownTaskError
 from envs.base import DNActTaskEnv
 
 
@@ -42,12 +43,12 @@ TASKS, GENERALIZATION = _discover()
 
 
 def get_task_class(env_id: str) -> type[DNActTaskEnv]:
-    """The class of a task or generalization variant; unknown id -> ``KeyError`` listing the ids."""
+    """The class of a task or generalization variant; unknown id -> ``UnknownTaskError`` (a ``KeyError``) listing the ids."""
     if env_id in TASKS:
         return TASKS[env_id]
     if env_id in GENERALIZATION:
         return GENERALIZATION[env_id]
-    raise KeyError(f"unknown task {env_id!r}; tasks: {sorted(TASKS)}; generalization tasks: {sorted(GENERALIZATION)}")
+    raise UnknownTaskError(f"unknown task {env_id!r}; tasks: {sorted(TASKS)}; generalization tasks: {sorted(GENERALIZATION)}")
 
 
 __all__ = ["TASKS", "GENERALIZATION", "get_task_class"]
