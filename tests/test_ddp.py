@@ -26,7 +26,7 @@ from test_train import synthetic_dataset, smoke_cfg
 def union_batch(cfg):
     data = synthetic_dataset(cfg, num_tasks=2, episodes_per_task=1, keyframes=2).exclude(K.POINT_MAP, K.POINT_MASK, K.RGB)
     g = torch.Generator().manual_seed(5)
-    B, N = data.shape[0], cfg.pointnext.num_points
+    B, N = data.shape[0], cfg.pointnext.num_points * cfg.train.point_pool  # the stored point pool
     data[K.SEMANTIC_FEATURES] = torch.randn(B, N, cfg.encoder.out_channels, generator=g)
     data["diffusion_noise"] = torch.randn(B, cfg.demos.action_seq_len, 9, generator=g)
     data["diffusion_timestep"] = torch.randint(0, 100, (B,), generator=g)
