@@ -18,23 +18,23 @@ DEFAULT_WORKDIR = "runs/{preset}"
 
 def pipeline_config(preset: str = "tiny", tasks: list[str] | None = None, features: str | None = None,
                     lfs: bool = False, no_diffusion: bool = False, actions_from_diffusion: bool = False,
-                    pretrain_tasks: list[str] | None = None, overrides: dict[str, Any] | None = None):
-    """The config a pipeline run uses: a preset, the CLI's options, then dotted overrides."""
+                    pretrain_tasks: list[str] | None = None, overrides: dict[str, Any] | None = None, base=None):
+    """The config a pipeline run uses: ``base`` (or a preset), the CLI's options, then dotted overrides.
+
+    The ablation flags map to overrides through :func:`dnact_rl.overrides.ablation_overrides`, as on every command.
+    """
     from dnact_rl.config import make_config
+    from dnact_rl.overrides import ablation_overrides
 
     o: dict[str, Any] = {"demos.tasks": tuple(tasks)} if tasks else {}  # default: the preset's demos.tasks
     if features:
         o["features.extractor"] = features
-    if lfs:
-        o["variant.use_pretrained_encoder"] = False
-    if no_diffusion:
-        o["variant.use_diffusion"] = False
-    if actions_from_diffusion:
-        o["variant.actions_from_diffusion"] = True
+    o.update(ablation_overrides({"lfs": lfs, "no_diffusion": no_diffusion, "actions_from_diffusion": actions_from_diffusion}))
     if pretrain_tasks:
         o["pretrain.tasks"] = tuple(pretrain_tasks)
     o.update(overrides or {})
-    return make_config(preset, **o)
+    cfg = base if base is not None else make_config(preset)
+    return cfg.replace(**o) if o else cfg
 
 
 @flow(name="dnact_pipeline", task_runner=task_runner_for())

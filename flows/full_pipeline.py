@@ -1,9 +1,9 @@
 """The main job: collect → features → pretrain → train → evaluate, as one Prefect flow.
 
-``python -m flows.full_pipeline`` runs the tiny preset with embedded defaults that need no
-setup: Prefect's temporary local server, MLflow on SQLite in the run folder, all data
-under one run folder (``runs/<preset>`` unless ``--workdir``). Stages whose outputs exist
-and are valid are skipped (see :mod:`dnact_rl.pipeline`).
+``python -m flows.full_pipeline`` (or ``dnact pipeline``, the same options) runs the tiny preset
+with embedded defaults that need no setup: Prefect's temporary local server, MLflow on SQLite in
+the run folder, all data under one run folder (``runs/<preset>`` unless ``--workdir``). Stages
+whose outputs exist and are valid are skipped (see :mod:`dnact_rl.pipeline`).
 """
 from __future__ import annotations
 
@@ -12,59 +12,47 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 
-def build_parser() -> argparse.ArgumentParser:
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The pipeline's options (shared by ``dnact pipeline``); flags mean what they mean in :mod:`dnact_rl.overrides`."""
     from dnact_rl.config import FEATURE_EXTRACTORS, PRESETS
+    from dnact_rl.overrides import add_ablation_flags, add_set_flag
 
-    p = argparse.ArgumentParser(prog="python -m flows.full_pipeline", description=__doc__.splitlines()[0])
     p.add_argument("--preset", default="tiny", choices=PRESETS, help="config preset (default: tiny; paper = the paper's run, for a GPU)")
+    p.add_argument("--config", type=Path, default=None, help="a config JSON (dnact config show) instead of --preset")
     p.add_argument("--tasks", nargs="+", default=None, help="task ids (default: the preset's tasks; see `dnact tasks`)")
     p.add_argument("--workdir", default=None, help="run folder (default: runs/<preset>)")
     p.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default: sqlite:///<workdir>/mlflow.db)")
     p.add_argument("--features", default=None, choices=FEATURE_EXTRACTORS, help="2D feature extractor distilled in pretraining")
-    p.add_argument("--lfs", action="store_true", help="ablation: learning from scratch (no pretrained 3D encoder)")
-    p.add_argument("--no-diffusion", action="store_true", help="ablation: without the diffusion objective")
-    p.add_argument("--actions-from-diffusion", action="store_true", help="ablation: act with DDPM samples")
+    add_ablation_flags(p)
     p.add_argument("--pretrain-tasks", nargs="+", default=None, help="ablation: pretrain the encoder on these tasks' demos")
-    p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE", help="config overrides, JSON values")
+    add_set_flag(p)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m flows.full_pipeline", description=__doc__.splitlines()[0])
+    add_arguments(p)
     return p
 
 
-def _parse_overrides(items: list[str]) -> dict[str, Any]:
-    import json
+def run(args: argparse.Namespace) -> int:
+    """Build the config from ``args``, run the pipeline flow, print the tables; project errors propagate."""
+    from dnact_rl.config import DNActConfig
+    from dnact_rl.overrides import ablation_overrides, parse_set
 
-    out = {}
-    for item in items:
-        if "=" not in item:
-            raise SystemExit(f"--set expects SECTION.FIELD=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        try:
-            out[k] = json.loads(v)
-        except json.JSONDecodeError:
-            out[k] = v
-    return out
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    workdir = Path(args.workdir or f"runs/{args.preset}").resolve()
+    base = DNActConfig.from_json(args.config) if args.config is not None else None
+    preset = base.preset if base is not None else args.preset
+    workdir = Path(args.workdir or f"runs/{preset}").resolve()
     workdir.mkdir(parents=True, exist_ok=True)
-    # Prefect's temporary server and its results live in the run folder too.
+    # Prefect's temporary server and its results live in the run folder too (set before Prefect is imported).
     os.environ.setdefault("PREFECT_HOME", str(workdir / ".prefect"))
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", "INFO")
-    import dnact_rl  # noqa: F401  (process environment)
-    from dnact_rl.config import ConfigError
     from flows.dnact_pipeline import pipeline_config, run_pipeline
 
-    try:
-        cfg = pipeline_config(args.preset, args.tasks, args.features, args.lfs, args.no_diffusion, args.actions_from_diffusion,
-                              args.pretrain_tasks, _parse_overrides(args.set))
-    except ConfigError as e:
-        sys.stderr.write(f"configuration error: {e}\n")
-        return 2
+    cfg = pipeline_config(preset, args.tasks, args.features, pretrain_tasks=args.pretrain_tasks,
+                          overrides={**ablation_overrides(args), **parse_set(args.set)}, base=base)
     start = time.time()
     out = run_pipeline(cfg, workdir, args.tracking_uri)
     minutes = (time.time() - start) / 60
@@ -76,6 +64,18 @@ def main(argv: list[str] | None = None) -> int:
     if uri:
         sys.stdout.write(f"open the MLflow UI:  .venv/bin/mlflow ui --backend-store-uri {uri} --host 127.0.0.1 --port 5000\n")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m flows.full_pipeline``: a project error is one line on stderr and exit 1."""
+    from dnact_rl.errors import DNActError, one_line
+
+    args = build_parser().parse_args(argv)
+    try:
+        return run(args)
+    except (DNActError, OSError) as e:
+        sys.stderr.write(f"pipeline: {one_line(e)}\n")
+        return getattr(e, "exit_code", 1)
 
 
 if __name__ == "__main__":

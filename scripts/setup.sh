@@ -77,7 +77,7 @@ else
   log "virtual environment up to date"
 fi
 # The editable install must resolve the packages as regular packages from any folder.
-if ! (cd / && "$VENV/bin/python" -c "import dnact_rl.cli, envs.cli, flows.cli, storage.checkpoints") >/dev/null 2>&1; then
+if ! (cd / && "$VENV/bin/python" -c "import dnact_rl.cli, flows.full_pipeline, storage.checkpoints") >/dev/null 2>&1; then
   log "re-linking the editable install"
   "$VENV/bin/python" -m pip install -q --no-deps -e .
 fi

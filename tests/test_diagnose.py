@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -247,30 +246,6 @@ def test_cli_prints_the_table_and_writes_csv_and_png_for_fit_and_heldout(tmp_pat
                "--out", str(tmp_path / "d2"), "--json"])
     doc = json.loads(capsys.readouterr().out)
     assert rc == 0 and doc["samples"] == {"fit": 6} and {r["task"] for r in doc["rows"]} == {"Synthetic-B-v0", "all"}
-
-
-def test_cli_bad_input_gives_one_line_and_exit_code_1(tmp_path, small_checkpoint, capsys):
-    from dnact_rl.cli import main
-
-    store = _write_store(tmp_path / "store", range(0, 2))
-    bad_ck = tmp_path / "bad_ck"
-    shutil.copytree(small_checkpoint, bad_ck)
-    (bad_ck / "tensors.safetensors").write_bytes(b"not a safetensors file")
-    bad_store = tmp_path / "bad_store"
-    shutil.copytree(store, bad_store)
-    victim = next((bad_store / "episodes" / "Synthetic-A-v0").glob("*.safetensors"))
-    victim.write_bytes(victim.read_bytes()[:200])
-    cases = {
-        "corrupt": (["--checkpoint", str(bad_ck), "--demos", str(store)], "bad_ck"),
-        "store": (["--checkpoint", str(small_checkpoint), "--demos", str(bad_store)], victim.name),
-        "task": (["--checkpoint", str(small_checkpoint), "--demos", str(store), "--tasks", "Nope-v0"], "Nope-v0"),
-        "folder": (["--checkpoint", str(small_checkpoint), "--demos", str(tmp_path / "missing")], "missing"),
-    }
-    for name, (args, named) in cases.items():
-        rc = main(["diagnose", *args, "--out", str(tmp_path / "o")])
-        err = capsys.readouterr().err.strip().splitlines()
-        assert rc == 1, name
-        assert len(err) == 1 and err[0].startswith("dnact diagnose: ") and named in err[0], (name, err)
 
 
 def test_train_stage_diagnostic_logs_heldout_metrics_and_the_png_to_its_run(tmp_path, small_checkpoint):

@@ -1,7 +1,6 @@
 """Pretraining by neural rendering: it learns (held-out PSNR up), checkpoints resume exactly, the encoder loads frozen."""
 from __future__ import annotations
 
-import argparse
 
 import pytest
 import torch
@@ -163,16 +162,12 @@ def test_load_encoder_rejects_other_checkpoints(tmp_path):
         load_encoder(tmp_path / "ck")
 
 
-def test_cli_reports_missing_folders(tmp_path, capsys):
-    from dnact_rl.pretrain_cli import _config, register
+def test_cli_reports_missing_folders_as_usage_errors(tmp_path, capsys):
+    from dnact_rl.cli import main
 
-    parser = argparse.ArgumentParser(prog="dnact")
-    register(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["pretrain", "--demos", str(tmp_path / "none"), "--features", str(tmp_path), "--out", str(tmp_path / "out"),
-                              "--tasks", "DNAct-SlideBlock-v0", "--iterations", "3"])
-    assert args.func(args) == 2 and "--demos folder" in capsys.readouterr().err
-    cfg = _config(args)
-    assert cfg.pretrain.tasks == ("DNAct-SlideBlock-v0",) and cfg.pretrain.iterations == 3 and cfg.preset == "tiny"
+    argv = ["pretrain", "--demos", str(tmp_path / "none"), "--features", str(tmp_path), "--out", str(tmp_path / "out"),
+            "--tasks", "DNAct-SlideBlock-v0", "--iterations", "3"]
+    assert main(argv) == 2 and "--demos folder" in capsys.readouterr().err
 
 
 @pytest.mark.slow

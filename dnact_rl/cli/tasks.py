@@ -2,8 +2,9 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
+
+from dnact_rl.cli.common import add_json_flag, emit_json
 
 
 def task_rows(include_generalization: bool = True) -> list[dict]:
@@ -43,18 +44,17 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("tasks", help="list the task suite (variation type, count, language template)")
+    add_json_flag(p, "the rows")
+    p.add_argument("--train-only", action="store_true", help="leave out the generalization variants")
+    p.set_defaults(func=_tasks)
+
+
 def _tasks(args: argparse.Namespace) -> int:
     rows = task_rows(include_generalization=not args.train_only)
     if args.json:
-        sys.stdout.write(json.dumps(rows, indent=2) + "\n")
+        emit_json(args, rows)
     else:
         sys.stdout.write(format_table(rows) + "\n")
     return 0
-
-
-def register(subparsers) -> None:
-    """Add ``dnact tasks``."""
-    p = subparsers.add_parser("tasks", help="list the task suite (variation type, count, language template)")
-    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    p.add_argument("--train-only", action="store_true", help="leave out the generalization variants")
-    p.set_defaults(func=_tasks)

@@ -1,21 +1,22 @@
-"""``dnact evaluate`` and ``dnact compare``: the one evaluation protocol from the command line.
+"""``dnact evaluate``: a policy checkpoint (or the oracle/random reference) through the one evaluation protocol.
 
 Examples::
 
     dnact evaluate --checkpoint runs/tiny/train/x/run/checkpoints/step_001500 --episodes 25 --seeds 0,1,2
     dnact evaluate --checkpoint CK1 --checkpoint CK2 --workdir runs/tiny      # + best checkpoint on validation
     dnact evaluate --oracle --preset smoke --tasks DNAct-SlideBlock-v0        # the protocol's sanity check
-    dnact compare --preset tiny --methods dnact,lfs,no-diffusion --workdir runs/compare-tiny
-    dnact compare --preset paper --workdir runs/compare-paper                 # on a GPU machine: every method
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from pathlib import Path
 
-from dnact_rl.config import PRESETS, DNActConfig, make_config
+from dnact_rl.cli.common import add_config_flags, make_command_config
+from dnact_rl.config import DNActConfig
+from dnact_rl.errors import UsageError
 
 
 def _seeds(text: str) -> tuple[int, ...]:
@@ -28,15 +29,22 @@ def _seeds(text: str) -> tuple[int, ...]:
     return seeds
 
 
-def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="tiny", choices=PRESETS, help="configuration preset (default: tiny)")
-    p.add_argument("--config", type=Path, default=None, help="a config JSON (dnact config show) instead of --preset")
+def add_protocol_flags(p: argparse.ArgumentParser) -> None:
+    """The flags ``evaluate`` and ``compare`` share: config, tasks, episodes, seeds, keyframe budget, run folder."""
+    add_config_flags(p)
     p.add_argument("--tasks", nargs="+", default=None, metavar="TASK", help="tasks (default: demos.tasks or the whole suite)")
     p.add_argument("--episodes", type=int, default=None, help="episodes per task and seed (eval.episodes_per_task)")
     p.add_argument("--seeds", type=_seeds, default=None, help="evaluation seeds, e.g. 0,1,2 (eval.seeds)")
     p.add_argument("--max-keyframes", type=int, default=None, help="keyframe budget per episode (env.max_keyframes)")
     p.add_argument("--workdir", type=Path, default=Path("runs/eval"), help="run folder (results in WORKDIR/eval/NAME)")
     p.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default: sqlite:///WORKDIR/mlflow.db)")
+
+
+def protocol_config(args: argparse.Namespace, base: DNActConfig | None = None) -> DNActConfig:
+    """The config of an evaluation: ``base`` (a checkpoint's) or the preset / ``--config``, with the protocol flags."""
+    return make_command_config(args, {"eval.episodes_per_task": args.episodes, "eval.seeds": args.seeds,
+                                      "env.max_keyframes": args.max_keyframes, "tracking.tracking_uri": args.tracking_uri,
+                                      "demos.tasks": tuple(args.tasks) if args.tasks is not None else None}, base=base)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -53,7 +61,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                      help="a logged policy model, e.g. models:/dnact-policy@champion (from --tracking-uri)")
     src.add_argument("--oracle", action="store_true", help="the scripted expert (expects ~100%%)")
     src.add_argument("--random", action="store_true", help="uniformly random keyframes (expects ~0%%)")
-    _common(e)
+    add_protocol_flags(e)
     e.add_argument("--split", choices=("test", "validation"), default="test")
     e.add_argument("--generalization", action="store_true",
                    help="also evaluate the generalization variants of the evaluated tasks")
@@ -62,68 +70,35 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("--no-progress", action="store_true")
     e.set_defaults(func=_evaluate)
 
-    c = subparsers.add_parser(
-        "compare", help="train and evaluate DNAct and its ablations under one protocol",
-        description="Every method (dnact, lfs, no-diffusion, dinov2, clip, task-agnostic, diffusion-actions) on the "
-                    "same demos and seeds, sharing stage outputs; tables in WORKDIR/eval/compare, one MLflow run "
-                    "per method. On a GPU machine the paper preset trains on CUDA.")
-    c.add_argument("--methods", default="all", help="comma-separated method names or 'all' (default)")
-    _common(c)
-    c.add_argument("--keep-going", action="store_true", help="record a failing method and continue")
-    c.add_argument("--no-track", action="store_true", help="no MLflow tracking")
-    c.add_argument("--progress", action="store_true", help="progress bars for each stage")
-    c.set_defaults(func=_compare)
-
-
-def _config(args: argparse.Namespace, base: DNActConfig | None = None) -> DNActConfig:
-    cfg = base if base is not None else (DNActConfig.from_json(args.config) if args.config else make_config(args.preset))
-    over: dict = {}
-    if args.episodes is not None:
-        over["eval.episodes_per_task"] = args.episodes
-    if args.seeds is not None:
-        over["eval.seeds"] = args.seeds
-    if args.max_keyframes is not None:
-        over["env.max_keyframes"] = args.max_keyframes
-    if args.tracking_uri is not None:
-        over["tracking.tracking_uri"] = args.tracking_uri
-    if args.tasks is not None:
-        over["demos.tasks"] = tuple(args.tasks)
-    return cfg.replace(**over) if over else cfg
-
 
 def _evaluate(args: argparse.Namespace) -> int:
-    import contextlib
-
     from dnact_rl.evaluation import PolicyRun, eval_unit, eval_workers, run
     from dnact_rl.runtime import run_units_in_processes
     from dnact_rl.tracking import MLflowTracker
-    from storage.paths import RunPaths
 
-    paths = RunPaths.at(args.workdir)
+    workdir = Path(args.workdir).expanduser().resolve()
     if args.model:
-        registry = MLflowTracker.from_config(_config(args), paths.root)
+        registry = MLflowTracker.from_config(protocol_config(args), workdir)
         try:
-            args.checkpoint = [registry.model_checkpoint(args.model, paths.root / "models")]
+            args.checkpoint = [registry.model_checkpoint(args.model, workdir / "models")]
         except Exception as e:  # noqa: BLE001 - an unknown name/alias/URI is a usage error, not a traceback
-            sys.stderr.write(f"dnact evaluate: cannot load the model {args.model!r} from {registry.tracking_uri}: {e}\n")
-            return 2
+            raise UsageError(f"cannot load the model {args.model!r} from {registry.tracking_uri}: {e}") from e
     if args.checkpoint:
         missing = [c for c in args.checkpoint if not c.is_dir()]
         if missing:
-            sys.stderr.write(f"dnact evaluate: checkpoint folder(s) {[str(m) for m in missing]} do not exist\n")
-            return 2
+            raise UsageError(f"checkpoint folder(s) {[str(m) for m in missing]} do not exist")
         from dnact_rl.train import load_policy
 
         _, ck_cfg = load_policy(args.checkpoint[-1])
-        cfg = _config(args, ck_cfg)
+        cfg = protocol_config(args, ck_cfg)
         name = args.name or args.checkpoint[-1].name
         sources = tuple(str(c.resolve()) for c in args.checkpoint)
     else:
-        cfg = _config(args)
+        cfg = protocol_config(args)
         name = args.name or ("oracle" if args.oracle else "random")
         sources = ("oracle" if args.oracle else "random",)
-    out = paths.eval(name)
-    tracker = MLflowTracker.from_config(cfg, paths.root) if args.track else None
+    out = workdir / "eval" / name
+    tracker = MLflowTracker.from_config(cfg, workdir) if args.track else None
     progress = not args.no_progress
     policy = PolicyRun(sources[-1], sources, tuple(int(s) for s in cfg.eval.seeds))
     parent = tracker.parent_run(f"evaluate-{name}") if tracker else contextlib.nullcontext()
@@ -149,22 +124,3 @@ def _episodes_per_minute(result) -> float:
     parts = result.info.get("merged", [result.info])
     wall = sum(float(p.get("wall_s", 0.0)) for p in parts)
     return 60.0 * len(result.episodes) / wall if wall > 0 else 0.0
-
-
-def _compare(args: argparse.Namespace) -> int:
-    from dnact_rl.compare import CompareError, compare_methods
-
-    cfg = _config(args)
-    try:
-        res = compare_methods(cfg, args.methods, args.workdir, tasks=args.tasks,
-                              logger_factory=(lambda c, w: None) if args.no_track else None,
-                              keep_going=args.keep_going, progress=args.progress)
-    except CompareError as e:
-        sys.stderr.write(f"dnact compare: {e}\n")
-        return 2
-    sys.stdout.write(res.markdown)
-    sys.stdout.write(f"tables: {res.tables['final']['md'].parent}\n")
-    if res.mlflow_run_id:
-        sys.stdout.write(f"MLflow parent run {res.mlflow_run_id} (mlflow ui --backend-store-uri "
-                         f"sqlite:///{Path(args.workdir).resolve() / 'mlflow.db'})\n")
-    return 1 if res.failures else 0

@@ -5,7 +5,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from dnact_rl.config import FEATURE_EXTRACTORS, PRESETS, make_config
+from dnact_rl.cli.common import add_config_flags, add_progress_flag, make_command_config, require_dir
+from dnact_rl.config import FEATURE_EXTRACTORS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -13,9 +14,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "extract-features", help="compute the 2D foundation-model features of every demo keyframe (cached)",
         description="Compute (or reuse) the dense 2D features of every keyframe image of a demo store into a feature "
                     "cache folder. Features already cached for the same extractor configuration and demo content are reused.")
-    p.add_argument("--demos", required=True, type=Path, help="demo store folder (dnact collect-demos output)")
+    p.add_argument("--demos", required=True, type=Path, help="demo store folder (dnact collect output)")
     p.add_argument("--out", required=True, type=Path, help="feature cache folder")
-    p.add_argument("--preset", default="tiny", choices=PRESETS, help="configuration preset (default: tiny)")
+    add_config_flags(p)
     p.add_argument("--extractor", choices=FEATURE_EXTRACTORS, default=None, help="override features.extractor")
     p.add_argument("--model-path", default=None, help="override features.model_path (local snapshot directory or hub id)")
     p.add_argument("--feature-dim", type=int, default=None, help="override features.feature_dim")
@@ -23,27 +24,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--rebuild", action="store_true", help="replace a cache of another extractor configuration in --out")
     p.add_argument("--png", type=int, default=2, metavar="N",
                    help="write PCA pictures of the first keyframe of N episodes to OUT/pca/ (default 2; 0 = none)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_progress_flag(p)
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
-    from dnact_rl.features.base import FeatureModelUnavailable
     from dnact_rl.features.pca import feature_pca_png
-    from storage.feature_cache import FeatureCache, FeatureCacheError, build_feature_cache
+    from storage.feature_cache import FeatureCache, build_feature_cache
 
-    overrides = {f"features.{k}": v for k, v in (("extractor", args.extractor), ("model_path", args.model_path),
-                                                  ("feature_dim", args.feature_dim), ("batch_size", args.batch_size))
-                 if v is not None}
-    cfg = make_config(args.preset, **overrides)
-    if not args.demos.is_dir():
-        sys.stderr.write(f"dnact extract-features: demo folder {args.demos} does not exist\n")
-        return 2
-    try:
-        root = build_feature_cache(args.demos, args.out, cfg, progress=not args.no_progress, rebuild=args.rebuild)
-    except (FeatureCacheError, FeatureModelUnavailable) as e:
-        sys.stderr.write(f"dnact extract-features: {e}\n")
-        return 1
+    cfg = make_command_config(args, {"features.extractor": args.extractor, "features.model_path": args.model_path,
+                                     "features.feature_dim": args.feature_dim, "features.batch_size": args.batch_size})
+    require_dir(args.demos, "demo")
+    root = build_feature_cache(args.demos, args.out, cfg, progress=not args.no_progress, rebuild=args.rebuild)
     cache = FeatureCache.for_config(root, cfg)
     info = cache.manifest.get("last_build", {})
     pngs = []

@@ -8,9 +8,10 @@ Examples::
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
+
+from dnact_rl.cli.common import add_json_flag, emit_json
 
 #: sub-folders of a pipeline collect stage: the training store and the held-out store (``demos.holdout_*``)
 _STAGE_SPLITS = (("fit", "store"), ("heldout", "holdout"))
@@ -35,7 +36,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=None, help="folder for diagnosis.csv / .png (default: runs/diagnose/<checkpoint name>)")
     p.add_argument("--no-simulate", action="store_true",
                    help="do not recompute missing candidate targets through the simulator (stores collected before they were cached)")
-    p.add_argument("--json", action="store_true", help="print the summary rows as JSON instead of the table")
+    add_json_flag(p, "the summary rows")
     p.set_defaults(func=_diagnose)
 
 
@@ -56,24 +57,17 @@ def resolve_splits(demos: Path, heldout: Path | None) -> dict[str, Path]:
 
 
 def _diagnose(args: argparse.Namespace) -> int:
-    from dnact_rl.config import ConfigError
     from dnact_rl.diagnose import DiagnoseError, diagnose_checkpoint, format_table
-    from storage.checkpoints import CheckpointError
-    from storage.demo_store import DemoStoreError
 
     out = args.out if args.out is not None else Path("runs/diagnose") / args.checkpoint.name
-    try:
-        if args.max_episodes < 0:
-            raise DiagnoseError(f"--max-episodes must be >= 0 (0 = all), got {args.max_episodes}")
-        splits = resolve_splits(args.demos, args.heldout)
-        res = diagnose_checkpoint(args.checkpoint, splits, tasks=args.tasks, max_episodes=args.max_episodes or None,
-                                  out_dir=out, simulate=not args.no_simulate)
-    except (DiagnoseError, DemoStoreError, CheckpointError, ConfigError, FileNotFoundError) as e:
-        sys.stderr.write(f"dnact diagnose: {e}\n")
-        return 1
+    if args.max_episodes < 0:
+        raise DiagnoseError(f"--max-episodes must be >= 0 (0 = all), got {args.max_episodes}")
+    splits = resolve_splits(args.demos, args.heldout)
+    res = diagnose_checkpoint(args.checkpoint, splits, tasks=args.tasks, max_episodes=args.max_episodes or None,
+                              out_dir=out, simulate=not args.no_simulate)
     if args.json:
-        sys.stdout.write(json.dumps({"rows": res.rows, "files": {k: str(v) for k, v in res.files.items()},
-                                     "samples": res.samples, "simulated_candidates": res.simulated}, indent=1) + "\n")
+        emit_json(args, {"rows": res.rows, "files": {k: str(v) for k, v in res.files.items()},
+                         "samples": res.samples, "simulated_candidates": res.simulated})
         return 0
     sys.stdout.write(format_table(res.rows) + "\n")
     sizes = ", ".join(f"{k}: {v} keyframe samples" for k, v in res.samples.items())

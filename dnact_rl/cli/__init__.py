@@ -1,0 +1,38 @@
+"""The ``dnact`` command line: one module per command, over :mod:`dnact_rl.cli.common`.
+
+Each module in :data:`COMMANDS` has ``register(subparsers)``; :func:`main` parses, runs the
+command through :func:`dnact_rl.cli.common.run` (project errors → one line, exit 1; usage
+errors → exit 2) and prints the help with exit 2 when no command is given. ``python -m dnact_rl``
+and ``python -m dnact_rl.cli`` are the same as ``dnact``.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from dnact_rl import __version__
+from dnact_rl.cli.common import run
+
+#: The command modules, in the order of the help (task suite, demos, features, pretraining, training,
+#: evaluation, diagnosis, pipeline).
+COMMANDS = ("config", "tasks", "collect", "import_maniskill", "demos_info", "extract_features", "pretrain", "train",
+            "params", "evaluate", "compare", "diagnose", "pipeline")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="dnact", description="DNAct: diffusion-guided multi-task 3D policy learning")
+    parser.add_argument("--version", action="version", version=f"dnact-rl {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMANDS:
+        importlib.import_module(f"dnact_rl.cli.{name}").register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    if not hasattr(args, "func"):
+        parser.print_help(sys.stderr)
+        return 2
+    return run(args)

@@ -1,0 +1,104 @@
+"""The ``dnact`` command line: one line and exit 1 for every project error, usage errors exit 2, ``--json`` alone on stdout."""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+TESTS = Path(__file__).resolve().parent
+sys.path.insert(0, str(TESTS))
+from test_diagnose import _write_store, small_checkpoint  # noqa: E402,F401  (fixture)
+
+BAD_SET = ["--set", "train.batch_size=-1"]
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory, small_checkpoint):  # noqa: F811
+    root = tmp_path_factory.mktemp("cli")
+    store = _write_store(root / "store", range(0, 2))
+    bad_ck = root / "bad_ck"
+    shutil.copytree(small_checkpoint, bad_ck)
+    (bad_ck / "tensors.safetensors").write_bytes(b"not a safetensors file")
+    bad_store = root / "bad_store"
+    shutil.copytree(store, bad_store)
+    victim = next((bad_store / "episodes" / "Synthetic-A-v0").glob("*.safetensors"))
+    victim.write_bytes(victim.read_bytes()[:200])
+    return {"root": root, "store": store, "ck": small_checkpoint, "bad_ck": bad_ck, "bad_store": bad_store, "victim": victim.name}
+
+
+#: (command line, what the one line must name); ``{name}`` is filled from the ``inputs`` fixture.
+CASES = {
+    "train/set": ("train --demos {store} --out {root}/t --lfs --preset smoke " + " ".join(BAD_SET), "train.batch_size"),
+    "train/store": ("train --demos {bad_store} --out {root}/t --lfs --preset smoke --set demos.tasks=[] --no-progress", "{victim}"),
+    "train/task": ("train --demos {store} --out {root}/t --lfs --preset smoke --set demos.tasks=[\"Nope-v0\"]", "Nope-v0"),
+    "train/checkpoint": ("train --demos {store} --out {root}/t --encoder {bad_ck} --preset smoke", "bad_ck"),
+    "pretrain/set": ("pretrain --demos {store} --features {root} --out {root}/p " + " ".join(BAD_SET), "train.batch_size"),
+    "evaluate/set": ("evaluate --oracle --workdir {root}/e " + " ".join(BAD_SET), "train.batch_size"),
+    "evaluate/task": ("evaluate --oracle --preset smoke --workdir {root}/e --tasks DNAct-Nope-v0", "DNAct-Nope-v0"),
+    "evaluate/checkpoint": ("evaluate --checkpoint {bad_ck} --workdir {root}/e", "bad_ck"),
+    "diagnose/checkpoint": ("diagnose --checkpoint {bad_ck} --demos {store} --out {root}/d", "bad_ck"),
+    "diagnose/store": ("diagnose --checkpoint {ck} --demos {bad_store} --out {root}/d", "{victim}"),
+    "diagnose/folder": ("diagnose --checkpoint {ck} --demos {root}/missing --out {root}/d", "missing"),
+    "diagnose/task": ("diagnose --checkpoint {ck} --demos {store} --tasks Nope-v0 --out {root}/d", "Nope-v0"),
+    "collect/set": ("collect --out {root}/c " + " ".join(BAD_SET), "train.batch_size"),
+    "collect/task": ("collect --out {root}/c --preset smoke --tasks DNAct-Nope-v0", "DNAct-Nope-v0"),
+    "extract-features/set": ("extract-features --demos {store} --out {root}/f " + " ".join(BAD_SET), "train.batch_size"),
+    "params/set": ("params " + " ".join(BAD_SET), "train.batch_size"),
+    "compare/set": ("compare --workdir {root}/cmp --no-track " + " ".join(BAD_SET), "train.batch_size"),
+    "config/set": ("config show " + " ".join(BAD_SET), "train.batch_size"),
+    "pipeline/set": ("pipeline --workdir {root}/pl " + " ".join(BAD_SET), "train.batch_size"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_a_project_error_is_one_line_naming_the_value_and_exit_1(case, inputs, capsys):
+    from dnact_rl.cli import main
+
+    line, named = CASES[case]
+    argv = line.format(**inputs).split()
+    rc = main(argv)
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.startswith(f"dnact {argv[0]}: ")]  # (model loaders may draw bars too)
+    assert rc == 1, (case, err[-2000:])
+    assert "Traceback" not in err and len(lines) == 1 and named.format(**inputs) in lines[0], (case, err[-2000:])
+
+
+def test_bare_dnact_prints_the_help_and_exits_2():
+    out = subprocess.run([sys.executable, "-m", "dnact_rl"], capture_output=True, text=True)
+    assert out.returncode == 2 and "COMMAND" in out.stderr and out.stdout == ""
+
+
+def test_usage_errors_exit_2(inputs, capsys):
+    from dnact_rl.cli import main
+
+    assert main(["train", "--demos", str(inputs["store"]), "--out", str(inputs["root"] / "t"), "--preset", "smoke"]) == 2
+    assert "--encoder CKPT is required" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(["train", "--bogus"])
+    assert e.value.code == 2
+
+
+def test_ablation_flags_and_set_build_the_same_config_on_a_command_and_in_the_pipeline():
+    from dnact_rl.cli import build_parser
+    from dnact_rl.cli.common import make_command_config
+    from flows.dnact_pipeline import pipeline_config
+
+    args = build_parser().parse_args(["params", "--preset", "smoke", "--lfs", "--no-diffusion", "--set", "train.lr=0.5"])
+    cli_cfg = make_command_config(args)
+    flow_cfg = pipeline_config("smoke", lfs=True, no_diffusion=True, overrides={"train.lr": 0.5})
+    assert cli_cfg.to_dict() == flow_cfg.to_dict()
+    assert not cli_cfg.variant.use_pretrained_encoder and not cli_cfg.variant.use_diffusion and cli_cfg.train.lr == 0.5
+
+
+def test_train_json_is_the_only_thing_on_stdout(inputs):
+    cmd = [sys.executable, "-m", "dnact_rl", "train", "--demos", str(inputs["store"]), "--out", str(inputs["root"] / "tj"),
+           "--lfs", "--preset", "smoke", "--set", "demos.tasks=[]", "train.iterations=1", "train.checkpoint_every=1",
+           "train.buffer_storage=\"memory\"", "--json"]
+    out = subprocess.run(cmd, capture_output=True, text=True, env={**__import__("os").environ, "OMP_NUM_THREADS": "1"})
+    assert out.returncode == 0, out.stderr[-3000:]
+    doc = json.loads(out.stdout)  # the whole of stdout is one JSON document
+    assert Path(doc["checkpoint"]).is_dir()
