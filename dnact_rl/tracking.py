@@ -285,19 +285,6 @@ class MLflowTracker:
 
     @contextlib.contextmanager
     def attach(self, run_id: str) -> Iterator[str]:
-        """Make an existing run (e.g. a pipeline's parent, opened in another process) the current one.
-
-        Runs opened inside nest under it; it is neither created nor terminated here.
-        """
-        run = self.client.get_run(run_id)
-        self._stack.append(_Run(run.info.run_id, run.info.run_name or run_id))
-        try:
-            yield run.info.run_id
-        finally:
-            self._stack.pop()
-
-    @contextlib.contextmanager
-    def attach(self, run_id: str) -> Iterator[str]:
         """Make an existing run (e.g. the parent opened by another process) the current one, without ending it.
 
         ``with tracker.attach(parent_id), tracker.stage_run("train"): ...`` nests a stage run under
@@ -362,10 +349,6 @@ class MLflowTracker:
             self.client.log_artifact(self.run_id, str(path), artifact_path=artifact_path)
 
     # -- conveniences
-    def set_tags(self, tags: Mapping[str, Any]) -> None:
-        for k, v in tags.items():
-            self.client.set_tag(self.run_id, k, str(v))
-
     def log_config(self, cfg: Any) -> None:
         """The whole config as flattened params plus ``config.json`` as an artifact."""
         data = cfg.to_dict() if hasattr(cfg, "to_dict") else dict(cfg)

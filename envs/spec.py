@@ -47,13 +47,6 @@ VARIATION_TYPES: tuple[str, ...] = ("placement", "color", "size", "category")
 _ENV_ID = re.compile(r"^DNAct-[A-Z][A-Za-z0-9]*-v\d+$")
 
 
-def color_name(index: int) -> str:
-    """The ``index``-th colour of the paper's colour set (wraps around after 20)."""
-    if not isinstance(index, (int,)) or isinstance(index, bool):
-        raise TypeError(f"colour index must be an int, got {type(index).__name__}")
-    return COLOR_NAMES[index % len(COLOR_NAMES)]
-
-
 def color_rgba(name: str, alpha: float = 1.0) -> list[float]:
     """RGBA in [0, 1] of a colour of the paper's set; unknown name -> ``KeyError`` listing the set."""
     if name not in COLORS:

@@ -11,12 +11,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-pytest.importorskip("mani_skill")
-
-import envs.tasks as suite  # noqa: E402  (registers the envs)
-from envs.base import yaw_quat  # noqa: E402
-from envs.spec import COLOR_NAMES, SIZES, color_rgba  # noqa: E402
-from envs.tasks._builders import local_to_world, place_discs, world_to_local  # noqa: E402
+import envs.tasks as suite  # (registers the envs)
+from envs.base import yaw_quat
+from envs.spec import COLOR_NAMES, SIZES, color_rgba
+from envs.tasks._builders import local_to_world, place_discs, world_to_local
 
 SEEDS = (0, 1, 2, 3, 4, 5)
 
