@@ -302,7 +302,8 @@ def collect_demos(cfg: Any, out_dir: str | Path, tasks: Sequence[str] | None = N
     from storage.atomic import atomic_write_text
     from storage.demo_store import DemoStore, expert_episode_id
 
-    task_list = list(tasks) if tasks else (list(cfg.demos.tasks) or envs.list_tasks())
+    suite = envs.list_tasks()
+    task_list = list(tasks) if tasks else (list(cfg.demos.tasks) or suite)
     envs.check_tasks(task_list)
     store = DemoStore(out_dir)
     N = int(cfg.demos.demos_per_task if demos_per_task is None else demos_per_task)
