@@ -26,7 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     from dnact_rl import keys
     from dnact_rl.config import PRESETS, make_config
     from dnact_rl.data.collect import collect_demos, keyframe_targets
-    from dnact_rl.data.rotation import quaternion_angle
+    from dnact_rl.geometry import quaternion_angle
     from storage.demo_store import DemoStore
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -83,8 +83,8 @@ def bench_physics(task: str, steps: int) -> dict[str, float]:
         planner._linear_path = original
         del planner._motion_valid
     # reach accuracy: random top-down-ish poses above the table
-    from envs.base import top_down_quat
-    from envs.planner import quat_multiply
+    from dnact_rl.geometry import top_down_quat
+    from dnact_rl.geometry import quat_multiply
 
     sim.reset(seed=1)
     errs_p, errs_r, failed = [], [], 0
@@ -153,7 +153,7 @@ def bench_keyframe_step(task: str, cameras: tuple[str, ...], image_size: int, ep
 
 def bench_point_cloud(image_size: int) -> dict[str, float]:
     """SlideBlock's block seen by the 4 cameras: how far its points lie outside its true box."""
-    from envs.planner import quat_to_matrix
+    from dnact_rl.geometry import quat_to_matrix
     from envs.simulator import KeyframeSimulator
 
     sim = KeyframeSimulator("DNAct-SlideBlock-v0", EnvConfig(image_size=image_size))

@@ -187,7 +187,8 @@ def augment_batch(batch: TensorDictBase, cfg: DNActConfig, max_tries: int = 10,
     keeps each point's cached v_s attached to the moved point (``train.augment_recompute=False``).
     """
     from dnact_rl.data.actions import denormalize_action, normalize_action
-    from dnact_rl.data.rotation import bins_to_quaternion, matrix_to_quaternion, quaternion_to_bins, quaternion_to_matrix
+    from dnact_rl.data.rotation import bins_to_quaternion, quaternion_to_bins
+    from dnact_rl.geometry import matrix_to_quaternion, quaternion_to_matrix
 
     td = batch.clone(False)
     B = td.shape[0]

@@ -42,54 +42,6 @@ def variation_from_seed(seed: int, num_variations: int) -> int:
     return int(np.random.default_rng([int(seed), 0xDA]).integers(num_variations))
 
 
-def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of wxyz quaternions ``a * b``."""
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return np.array(
-        [
-            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-        ]
-    )
-
-
-def yaw_quat(yaw: float) -> np.ndarray:
-    """wxyz quaternion of a rotation by ``yaw`` about the world z axis."""
-    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
-
-
-def quat_yaw(q: np.ndarray) -> float:
-    """Yaw (rotation about z) of a wxyz quaternion whose rotation is mostly about z."""
-    w, x, y, z = q
-    return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
-
-
-def wrap_angle(a: float) -> float:
-    """Angle wrapped to [-pi, pi)."""
-    return float((a + np.pi) % (2 * np.pi) - np.pi)
-
-
-#: TCP orientation pointing straight down with the fingers closing along world y (yaw 0).
-TOP_DOWN_QUAT = np.array([0.0, 1.0, 0.0, 0.0])
-
-
-def top_down_quat(yaw: float, symmetry: float = np.pi) -> np.ndarray:
-    """TCP quaternion (wxyz) pointing down, fingers closing along the direction ``yaw + pi/2``.
-
-    ``yaw`` is the yaw of the object frame whose *y* axis the fingers should close along
-    (yaw 0: closing along world y). Because a parallel gripper is symmetric under a half turn
-    (and a square block under a quarter turn, ``symmetry=pi/2``), the equivalent yaw closest
-    to 0 — the Panda's rest wrist angle — is used, which keeps the wrist far from its limits.
-    """
-    y = wrap_angle(yaw)
-    y = (y + symmetry / 2) % symmetry - symmetry / 2
-    # rotate the top-down orientation about the world z axis
-    return quat_multiply(yaw_quat(y), TOP_DOWN_QUAT)
-
-
 def keyframe(position, quat, open_gripper: bool | float, ignore_collisions: bool | float) -> np.ndarray:
     """A 9-d keyframe action ``(x, y, z, qw, qx, qy, qz, open, ignore_collisions)`` (float32)."""
     p = np.asarray(position, dtype=np.float64).reshape(-1)
@@ -322,25 +274,3 @@ class DNActTaskEnv(BaseEnv):
         yield keyframe(p, quat, 0, 1)
         lift = pre_height if lift_height is None else lift_height
         yield keyframe(p + np.array([0.0, 0.0, lift]), quat, 0, 1)
-
-
-def axes_quat(approach, closing) -> np.ndarray:
-    """wxyz quaternion of the TCP frame whose z axis is ``approach`` and y axis is ``closing``.
-
-    (The Panda TCP frame: z points out of the hand between the fingers, y is the finger
-    closing direction, x completes a right-handed frame.) ``closing`` is orthogonalised
-    against ``approach``.
-    """
-    from transforms3d.quaternions import mat2quat
-
-    z = np.asarray(approach, dtype=float)
-    z = z / np.linalg.norm(z)
-    y = np.asarray(closing, dtype=float)
-    y = y - z * (y @ z)
-    n = np.linalg.norm(y)
-    if n < 1e-6:
-        raise ValueError(f"closing direction {closing} is parallel to the approach direction {approach}")
-    y = y / n
-    x = np.cross(y, z)
-    q = mat2quat(np.stack([x, y, z], axis=1))
-    return q if q[0] >= 0 else -q

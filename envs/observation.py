@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from dnact_rl import keys
+from dnact_rl.geometry import to_numpy
 
 #: Proprioception layout (indices into keys.PROPRIO), P = 18.
 PROPRIO_SLICES: dict[str, slice] = {
@@ -137,12 +138,6 @@ def proprio_vector(tcp_pose: np.ndarray, gripper_open: float, qpos: np.ndarray, 
     return out
 
 
-def _numpy(x: Any) -> np.ndarray:
-    if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
-    return np.asarray(x)
-
-
 def render_cameras(env: Any, camera_names: tuple[str, ...], segmentation: bool = False) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, dict[str, np.ndarray]]]:
     """Render the named sensors of a ManiSkill env now (any ``obs_mode``), once each.
 
@@ -166,11 +161,11 @@ def render_cameras(env: Any, camera_names: tuple[str, ...], segmentation: bool =
     for name in camera_names:
         sensor = sensors[name]
         obs = sensor.get_obs(rgb=True, depth=True, position=False, segmentation=segmentation)
-        images[name] = {k: _numpy(v)[0] for k, v in obs.items()}
+        images[name] = {k: to_numpy(v)[0] for k, v in obs.items()}
         p = sensor.get_params()
         params[name] = {
-            "intrinsic_cv": _numpy(p["intrinsic_cv"])[0].astype(np.float32),
-            "cam2world_gl": _numpy(p["cam2world_gl"])[0].astype(np.float32),
+            "intrinsic_cv": to_numpy(p["intrinsic_cv"])[0].astype(np.float32),
+            "cam2world_gl": to_numpy(p["cam2world_gl"])[0].astype(np.float32),
             "far": np.float32(sensor.config.far),
         }
     return images, params

@@ -41,6 +41,8 @@ from typing import Any
 
 import numpy as np
 
+from dnact_rl.geometry import pose_inverse, pose_multiply, quat_multiply, quat_to_matrix, rotation_angle, slerp, to_numpy
+
 log = logging.getLogger(__name__)
 
 ARM_DOF = 7
@@ -53,67 +55,6 @@ BASE_LINK = "panda_link0"
 
 
 # ----------------------------------------------------------------------------- pose helpers
-def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of wxyz quaternions ``(..., 4)``."""
-    aw, ax, ay, az = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
-    bw, bx, by, bz = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
-    return np.stack([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ], axis=-1)
-
-
-def quat_conjugate(q: np.ndarray) -> np.ndarray:
-    q = np.asarray(q, dtype=np.float64)
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
-
-
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """wxyz ``(4,)`` → rotation ``(3, 3)``."""
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def rotation_angle(q1: np.ndarray, q2: np.ndarray) -> float:
-    """Angle in radians of the rotation between two wxyz quaternions (sign-invariant)."""
-    q1 = np.asarray(q1, dtype=np.float64) / np.linalg.norm(q1)
-    q2 = np.asarray(q2, dtype=np.float64) / np.linalg.norm(q2)
-    d = min(abs(float(np.dot(q1, q2))), 1.0)
-    return 2.0 * math.acos(d)
-
-
-def slerp(q1: np.ndarray, q2: np.ndarray, t: float) -> np.ndarray:
-    """Spherical interpolation between wxyz quaternions (shortest arc)."""
-    q1 = np.asarray(q1, dtype=np.float64) / np.linalg.norm(q1)
-    q2 = np.asarray(q2, dtype=np.float64) / np.linalg.norm(q2)
-    d = float(np.dot(q1, q2))
-    if d < 0:
-        q2, d = -q2, -d
-    if d > 0.9995:
-        q = q1 + t * (q2 - q1)
-        return q / np.linalg.norm(q)
-    theta = math.acos(d)
-    return (math.sin((1 - t) * theta) * q1 + math.sin(t * theta) * q2) / math.sin(theta)
-
-
-def pose_inverse(pose: np.ndarray) -> np.ndarray:
-    """Inverse of a ``(7,)`` pose (xyz + wxyz)."""
-    p, q = np.asarray(pose[:3], dtype=np.float64), np.asarray(pose[3:], dtype=np.float64)
-    qi = quat_conjugate(q)
-    return np.concatenate([-quat_to_matrix(qi) @ p, qi])
-
-
-def pose_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Composition ``a * b`` of ``(7,)`` poses."""
-    return np.concatenate([quat_to_matrix(a[3:]) @ np.asarray(b[:3], dtype=np.float64) + a[:3], quat_multiply(a[3:], b[3:])])
-
-
 def _entity_pose(entity: Any) -> np.ndarray:
     p = entity.pose
     return np.concatenate([np.asarray(p.p, dtype=np.float64), np.asarray(p.q, dtype=np.float64)])
@@ -281,7 +222,7 @@ class PandaPlanner:
             if obj.environment or obj.actor is None:
                 continue
             try:
-                held = bool(np.asarray(_to_numpy(agent.is_grasping(obj.actor))).reshape(-1)[0])
+                held = bool(np.asarray(to_numpy(agent.is_grasping(obj.actor))).reshape(-1)[0])
             except Exception:  # an actor ManiSkill cannot test (e.g. without contacts)
                 held = False
             if not held:
@@ -590,10 +531,6 @@ def _bounding_sphere(geom: Any, pose: np.ndarray) -> tuple[np.ndarray, float]:
     return quat_to_matrix(pose[3:]) @ center + pose[:3], float(geom.aabb_radius)
 
 
-def _to_numpy(x: Any) -> np.ndarray:
-    return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
-
-
 def _robot_base_pose(robot: Any) -> np.ndarray:
     p = robot.pose
     return np.concatenate([p.p[0].cpu().numpy(), p.q[0].cpu().numpy()]).astype(np.float64)
@@ -667,7 +604,7 @@ def _scene_objects(env: Any) -> list[_SceneObject]:
     for art_name, art in env.scene.articulations.items():
         if art_name in robot_names:
             continue
-        fixed = bool(np.asarray(_to_numpy(getattr(art, "fixed_root_link", False))).reshape(-1)[0])
+        fixed = bool(np.asarray(to_numpy(getattr(art, "fixed_root_link", False))).reshape(-1)[0])
         root = art.root.name if hasattr(art, "root") else None
         for link in art.get_links():
             ent = link._objs[0].entity

@@ -29,9 +29,10 @@ import numpy as np
 
 from dnact_rl import keys
 from dnact_rl.config import EnvConfig
+from dnact_rl.geometry import rotation_angle, to_numpy
 from dnact_rl.runtime import render_backend
 from envs.observation import camera_observation, proprio_vector, render_cameras
-from envs.planner import ARM_DOF, PandaPlanner, rotation_angle
+from envs.planner import ARM_DOF, PandaPlanner
 
 log = logging.getLogger(__name__)
 
@@ -158,11 +159,11 @@ class KeyframeSimulator:
         return self.observe()
 
     def success(self) -> bool:
-        return bool(np.asarray(_numpy(self.unwrapped.evaluate()["success"])).reshape(-1)[0])
+        return bool(np.asarray(to_numpy(self.unwrapped.evaluate()["success"])).reshape(-1)[0])
 
     def get_state(self) -> np.ndarray:
         """Flat ManiSkill sim state ``(S,)`` float32."""
-        return _numpy(self.unwrapped.get_state())[0].astype(np.float32)
+        return to_numpy(self.unwrapped.get_state())[0].astype(np.float32)
 
     def set_state(self, state: np.ndarray) -> None:
         import torch
@@ -175,9 +176,9 @@ class KeyframeSimulator:
         base = self.unwrapped
         robot = base.agent.robot
         return {
-            "qpos": _numpy(robot.get_qpos())[0].astype(np.float32),
-            "qvel": _numpy(robot.get_qvel())[0].astype(np.float32),
-            "tcp_pose": _numpy(base.agent.tcp.pose.raw_pose)[0].astype(np.float32),
+            "qpos": to_numpy(robot.get_qpos())[0].astype(np.float32),
+            "qvel": to_numpy(robot.get_qvel())[0].astype(np.float32),
+            "tcp_pose": to_numpy(base.agent.tcp.pose.raw_pose)[0].astype(np.float32),
         }
 
     def proprio(self) -> np.ndarray:
@@ -213,7 +214,7 @@ class KeyframeSimulator:
         while n < budget:
             self._step(q_arm, record, steps)
             n += 1
-            qvel = _numpy(self.unwrapped.agent.robot.get_qvel())[0, :ARM_DOF]
+            qvel = to_numpy(self.unwrapped.agent.robot.get_qvel())[0, :ARM_DOF]
             calm = calm + 1 if float(np.max(np.abs(qvel))) < SETTLE_VELOCITY else 0
             if calm >= SETTLE_STEPS:
                 break
@@ -221,11 +222,11 @@ class KeyframeSimulator:
 
     def _actuate_gripper(self, q_arm: np.ndarray, budget: int, record: bool, steps: list) -> int:
         n = 0
-        fingers = _numpy(self.unwrapped.agent.robot.get_qpos())[0, ARM_DOF:]
+        fingers = to_numpy(self.unwrapped.agent.robot.get_qpos())[0, ARM_DOF:]
         while n < min(budget, GRIPPER_MAX_STEPS):
             self._step(q_arm, record, steps)
             n += 1
-            now = _numpy(self.unwrapped.agent.robot.get_qpos())[0, ARM_DOF:]
+            now = to_numpy(self.unwrapped.agent.robot.get_qpos())[0, ARM_DOF:]
             travel = float(np.max(np.abs(now - fingers)))
             fingers = now
             if n >= GRIPPER_MIN_STEPS and travel < GRIPPER_STOP_TRAVEL:
@@ -274,9 +275,3 @@ class KeyframeSimulator:
         rot_err = rotation_angle(tcp[3:], q)
         reached = pos_err < REACH_POSITION_TOL and rot_err < REACH_ROTATION_TOL
         return KeyframeResult(reached, False, None, steps, pos_err, rot_err, n, plan.method, timings)
-
-
-def _numpy(x: Any) -> np.ndarray:
-    if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
-    return np.asarray(x)

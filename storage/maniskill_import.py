@@ -44,6 +44,7 @@ import numpy as np
 
 from dnact_rl import keys
 from dnact_rl.errors import DNActError
+from dnact_rl.geometry import to_numpy
 
 log = logging.getLogger(__name__)
 
@@ -115,12 +116,6 @@ def _batched_state(state: dict) -> dict:
     import torch
 
     return {k: _batched_state(v) if isinstance(v, dict) else torch.as_tensor(np.asarray(v))[None] for k, v in state.items()}
-
-
-def _numpy(x: Any) -> np.ndarray:
-    if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
-    return np.asarray(x)
 
 
 def import_maniskill_trajectories(
@@ -207,12 +202,12 @@ def import_maniskill_trajectories(
                 base.set_state_dict(_batched_state(st))
                 robot = base.agent.robot
                 cmd = actions[max(t - 1, 0)]
-                rows["qpos"].append(_numpy(robot.get_qpos())[0].astype(np.float32))
-                rows["qvel"].append(_numpy(robot.get_qvel())[0].astype(np.float32))
-                rows["tcp_pose"].append(_numpy(base.agent.tcp.pose.raw_pose)[0].astype(np.float32))
+                rows["qpos"].append(to_numpy(robot.get_qpos())[0].astype(np.float32))
+                rows["qvel"].append(to_numpy(robot.get_qvel())[0].astype(np.float32))
+                rows["tcp_pose"].append(to_numpy(base.agent.tcp.pose.raw_pose)[0].astype(np.float32))
                 rows["gripper_open"].append(np.float32(1.0 if cmd[-1] > 0 else 0.0))
                 rows["action"].append(actions[t] if t < len(actions) else actions[-1])
-                rows["state"].append(_numpy(base.get_state())[0].astype(np.float32))
+                rows["state"].append(to_numpy(base.get_state())[0].astype(np.float32))
                 rows["keyframe_action"].append(np.zeros(9, np.float32))
             steps = {k: np.stack(v).astype(np.float32) for k, v in rows.items()}
             samples, kfs, targets = keyframe_targets(steps, cfg.demos.velocity_threshold, cfg.demos.stopped_buffer, "measured")

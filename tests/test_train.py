@@ -18,7 +18,8 @@ from dnact_rl.agent import DNActModel, SemanticFeatures, make_network
 from dnact_rl.config import make_config
 from dnact_rl.data.actions import action_sequences
 from dnact_rl.data.points import sample_points
-from dnact_rl.data.rotation import bins_to_quaternion, quaternion_angle, quaternion_to_bins
+from dnact_rl.data.rotation import bins_to_quaternion, quaternion_to_bins
+from dnact_rl.geometry import quaternion_angle
 from dnact_rl.modules.voxel_unet3d import VoxelUNet3D
 from dnact_rl.objectives.dnact_loss import DNActLoss
 from dnact_rl.tracking import MemoryLogger

@@ -28,7 +28,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from dnact_rl.data.rotation import canonical_quaternion, normalize_quaternion
+from dnact_rl.geometry import canonical_quaternion, normalize_quaternion
 
 __all__ = ["ACTION_DIM", "QUAT_REFERENCE", "action_sequences", "as_bounds", "denormalize_action", "normalize_action"]
 

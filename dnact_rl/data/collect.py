@@ -169,7 +169,7 @@ def keyframe_targets(steps: dict[str, np.ndarray], velocity_threshold: float = 0
     measured pose is millimetres off and replaying it can fail). Quaternions are stored with
     ``w ≥ 0``.
     """
-    from dnact_rl.data.rotation import canonical_quaternion
+    from dnact_rl.geometry import canonical_quaternion
 
     if target_pose not in ("measured", "commanded"):
         raise ValueError(f"target_pose must be 'measured' or 'commanded', got {target_pose!r}")

@@ -11,7 +11,7 @@ axis. Conventions (tested in ``tests/data/test_rotation.py``):
 * bin ``b`` of an axis stands for the angle ``b · 5° − 180°``; angles are shifted by 180°,
   divided by the bin size and rounded, and bin 72 wraps to 0 (±180° are the same angle);
 * ``q`` and ``−q`` are the same rotation and give the same bins; decoded quaternions are
-  returned in the canonical hemisphere ``w ≥ 0`` (:func:`canonical_quaternion`).
+  returned in the canonical hemisphere ``w ≥ 0`` (:func:`dnact_rl.geometry.canonical_quaternion`).
 
 Per-axis rounding alone can be up to 5.4° away from the input rotation near gimbal lock
 (β → ±90°, where the x and z axes align and their rounding errors add up).
@@ -31,101 +31,23 @@ import math
 import numpy as np
 import torch
 
+from dnact_rl.geometry import _as_tensor, _out, canonical_quaternion, quaternion_angle, quaternion_to_matrix
+
 __all__ = [
     "bins_to_euler",
     "bins_to_quaternion",
-    "canonical_quaternion",
     "euler_to_bins",
     "euler_to_quaternion",
-    "matrix_to_quaternion",
-    "normalize_quaternion",
-    "quaternion_angle",
     "quaternion_to_bins",
     "quaternion_to_euler",
-    "quaternion_to_matrix",
 ]
 
 _NEIGHBOURS = torch.tensor(list(itertools.product((-1, 0, 1), repeat=3)), dtype=torch.int64)  # (27, 3)
 
 
-def _as_tensor(x: torch.Tensor | np.ndarray, name: str, last: int | tuple[int, ...]) -> tuple[torch.Tensor, bool]:
-    is_np = isinstance(x, np.ndarray)
-    t = torch.from_numpy(np.asarray(x)) if is_np else x
-    if not isinstance(t, torch.Tensor):
-        t = torch.as_tensor(t)
-    want = (last,) if isinstance(last, int) else last
-    if t.ndim < len(want) or tuple(t.shape[t.ndim - len(want):]) != want:
-        shape = "(..., " + ", ".join(map(str, want)) + ")"
-        raise ValueError(f"expected {name} of shape {shape}, got {tuple(t.shape)}")
-    return t, is_np
-
-
-def _out(t: torch.Tensor, is_np: bool) -> torch.Tensor | np.ndarray:
-    return t.numpy() if is_np else t
-
-
 def _check_bins(num_bins: int) -> None:
     if not isinstance(num_bins, int) or num_bins <= 0 or 360 % num_bins != 0:
         raise ValueError(f"num_bins must be a positive divisor of 360, got {num_bins!r}")
-
-
-def normalize_quaternion(q: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
-    """Unit-normalise quaternions ``(..., 4)``; a zero quaternion is an error."""
-    t, is_np = _as_tensor(q, "quaternions", 4)
-    t = t.to(torch.float64) if not t.is_floating_point() else t
-    n = t.norm(dim=-1, keepdim=True)
-    if bool((n < 1e-12).any()):
-        raise ValueError("cannot normalise a zero quaternion")
-    return _out(t / n, is_np)
-
-
-def canonical_quaternion(q: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
-    """Normalise and flip the sign of wxyz quaternions into the hemisphere ``w ≥ 0``.
-
-    Ties (``w == 0``) are broken by the first non-zero of x, y, z being positive, so every
-    rotation has exactly one canonical quaternion.
-    """
-    t, is_np = _as_tensor(normalize_quaternion(q), "quaternions", 4)
-    sign = torch.ones_like(t[..., 0])
-    decided = torch.zeros_like(sign, dtype=torch.bool)
-    for i in range(4):
-        c = t[..., i]
-        pick = (~decided) & (c.abs() > 1e-12)
-        sign = torch.where(pick & (c < 0), -torch.ones_like(sign), sign)
-        decided = decided | pick
-    return _out(t * sign.unsqueeze(-1), is_np)
-
-
-def quaternion_to_matrix(q: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
-    """Rotation matrices ``(..., 3, 3)`` of wxyz quaternions ``(..., 4)`` (normalised first)."""
-    t, is_np = _as_tensor(normalize_quaternion(q), "quaternions", 4)
-    w, x, y, z = t.unbind(-1)
-    m = torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], dim=-1)
-    return _out(m.reshape(*t.shape[:-1], 3, 3), is_np)
-
-
-def matrix_to_quaternion(m: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
-    """Canonical (``w ≥ 0``) wxyz quaternions ``(..., 4)`` of rotation matrices ``(..., 3, 3)``."""
-    t, is_np = _as_tensor(m, "rotation matrices", (3, 3))
-    t = t.to(torch.float64) if not t.is_floating_point() else t
-    m00, m01, m02 = t[..., 0, 0], t[..., 0, 1], t[..., 0, 2]
-    m10, m11, m12 = t[..., 1, 0], t[..., 1, 1], t[..., 1, 2]
-    m20, m21, m22 = t[..., 2, 0], t[..., 2, 1], t[..., 2, 2]
-    # four candidate solutions, pick the numerically best-conditioned one (largest |component|)
-    cand = torch.stack([
-        torch.stack([1 + m00 + m11 + m22, m21 - m12, m02 - m20, m10 - m01], -1),
-        torch.stack([m21 - m12, 1 + m00 - m11 - m22, m01 + m10, m02 + m20], -1),
-        torch.stack([m02 - m20, m01 + m10, 1 - m00 + m11 - m22, m12 + m21], -1),
-        torch.stack([m10 - m01, m02 + m20, m12 + m21, 1 - m00 - m11 + m22], -1),
-    ], dim=-2)  # (..., 4, 4); row i has component i equal to 4 q_i^2
-    diag = torch.stack([cand[..., 0, 0], cand[..., 1, 1], cand[..., 2, 2], cand[..., 3, 3]], -1)
-    best = diag.argmax(-1, keepdim=True)
-    row = torch.take_along_dim(cand, best.unsqueeze(-1).expand(*best.shape[:-1], 1, 4), dim=-2).squeeze(-2)
-    return _out(canonical_quaternion(row), is_np)
 
 
 def quaternion_to_euler(q: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
@@ -186,14 +108,6 @@ def bins_to_quaternion(bins: torch.Tensor | np.ndarray, num_bins: int = 72) -> t
     q = euler_to_quaternion(bins_to_euler(bins, num_bins))
     q = q.astype(np.float32) if is_np else q.to(torch.float32)
     return q
-
-
-def quaternion_angle(q1: torch.Tensor | np.ndarray, q2: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
-    """Geodesic angle in degrees between two rotations given as wxyz quaternions ``(..., 4)``."""
-    a, is_np = _as_tensor(normalize_quaternion(q1), "quaternions", 4)
-    b, _ = _as_tensor(normalize_quaternion(q2), "quaternions", 4)
-    dot = (a.to(torch.float64) * b.to(torch.float64)).sum(-1).abs().clamp(max=1.0)
-    return _out(torch.rad2deg(2 * torch.acos(dot)), is_np)
 
 
 def quaternion_to_bins(q: torch.Tensor | np.ndarray, num_bins: int = 72) -> torch.Tensor | np.ndarray:

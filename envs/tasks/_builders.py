@@ -1,4 +1,4 @@
-"""Primitive-built fixtures and pose arithmetic shared by the second half of the task suite.
+"""Primitive-built fixtures and scene placement shared by the second half of the task suite.
 
 Every fixture is assembled from SAPIEN boxes / cylinders (nothing to download) and is
 described by a small frozen geometry dataclass, so that scene building, the scripted experts
@@ -6,7 +6,7 @@ and the success checks all read the same numbers. Fixture frames: origin at the 
 the footprint on the table (z = 0 is the table top), local +x away from the robot, +y to the
 robot's left, unless a builder says otherwise.
 
-Quaternions are wxyz, as everywhere in dnact-rl. Nothing here imports SAPIEN at module import
+Quaternions are wxyz, as everywhere in dnact-rl; pose arithmetic is :mod:`dnact_rl.geometry`. Nothing here imports SAPIEN at module import
 time; builders import it when called.
 """
 from __future__ import annotations
@@ -16,47 +16,6 @@ from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
-
-# ----------------------------------------------------------------------------- pose arithmetic
-
-
-def quat_to_matrix(q: Sequence[float]) -> np.ndarray:
-    """(3, 3) rotation matrix of a wxyz quaternion (normalised first)."""
-    from transforms3d.quaternions import quat2mat
-
-    q = np.asarray(q, dtype=np.float64)
-    return quat2mat(q / np.linalg.norm(q))
-
-
-def matrix_to_quat(m: np.ndarray) -> np.ndarray:
-    """(4,) wxyz unit quaternion (w >= 0) of a (3, 3) rotation matrix."""
-    from transforms3d.quaternions import mat2quat
-
-    q = mat2quat(np.asarray(m, dtype=np.float64))
-    return q if q[0] >= 0 else -q
-
-
-def pose_matrix(p: Sequence[float], q: Sequence[float]) -> np.ndarray:
-    """(4, 4) homogeneous transform of position ``p`` and wxyz orientation ``q``."""
-    t = np.eye(4)
-    t[:3, :3] = quat_to_matrix(q)
-    t[:3, 3] = np.asarray(p, dtype=np.float64)
-    return t
-
-
-def local_to_world(p: Sequence[float], q: Sequence[float], offset: Sequence[float]) -> np.ndarray:
-    """World position of the point ``offset`` given in the frame (p, q)."""
-    return np.asarray(p, dtype=np.float64) + quat_to_matrix(q) @ np.asarray(offset, dtype=np.float64)
-
-
-def world_to_local(p: Sequence[float], q: Sequence[float], point: Sequence[float]) -> np.ndarray:
-    """Coordinates of a world ``point`` in the frame (p, q)."""
-    return quat_to_matrix(q).T @ (np.asarray(point, dtype=np.float64) - np.asarray(p, dtype=np.float64))
-
-
-def tilt_angle(q: Sequence[float], axis: int = 2) -> float:
-    """Angle (radians) between the local ``axis`` of orientation ``q`` and world +z."""
-    return float(np.arccos(np.clip(quat_to_matrix(q)[2, axis], -1.0, 1.0)))
 
 
 def place_discs(
@@ -86,13 +45,6 @@ def place_discs(
         if ok:
             return xy
     raise RuntimeError(f"could not place {len(radii)} objects of radii {list(radii)} {gap} m apart in {list(regions)}")
-
-
-def carried_tcp_target(obj_pose: tuple[np.ndarray, np.ndarray], tcp_pose: tuple[np.ndarray, np.ndarray], target_pose: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """TCP pose that puts a rigidly held object at ``target_pose``, from the current object and
-    TCP poses (each a (position, wxyz) pair): T_tcp' = T_target · T_obj⁻¹ · T_tcp."""
-    t = pose_matrix(*target_pose) @ np.linalg.inv(pose_matrix(*obj_pose)) @ pose_matrix(*tcp_pose)
-    return t[:3, 3].copy(), matrix_to_quat(t[:3, :3])
 
 
 # ----------------------------------------------------------------------------- building blocks

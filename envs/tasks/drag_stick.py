@@ -8,9 +8,10 @@ import torch
 
 from mani_skill.utils.registration import register_env
 
-from envs.base import DNActTaskEnv, keyframe, quat_yaw, top_down_quat, yaw_quat
+from dnact_rl.geometry import carried_tcp_target, local_to_world, quat_yaw, top_down_quat, yaw_quat
+from envs.base import DNActTaskEnv, keyframe
 from envs.spec import COLOR_NAMES, TaskSpec, distinct_colors
-from envs.tasks._builders import LToolGeometry, build_l_tool, carried_tcp_target, local_to_world
+from envs.tasks._builders import LToolGeometry, build_l_tool
 
 
 @register_env("DNAct-DragStick-v0", max_episode_steps=2000)

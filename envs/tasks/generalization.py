@@ -23,9 +23,9 @@ import torch
 
 from mani_skill.utils.registration import register_env
 
-from envs.base import yaw_quat
+from dnact_rl.geometry import local_to_world, yaw_quat
 from envs.spec import COLOR_NAMES, distinct_colors
-from envs.tasks._builders import build_upright_cylinder, local_to_world, place_discs
+from envs.tasks._builders import build_upright_cylinder, place_discs
 from envs.tasks.meat_off_grill import MeatOffGrillEnv
 from envs.tasks.pick_and_place import PutInBowlEnv
 from envs.tasks.place_wine import PlaceWineEnv

@@ -8,7 +8,8 @@ import torch
 
 from mani_skill.utils.registration import register_env
 
-from envs.base import DNActTaskEnv, top_down_quat
+from dnact_rl.geometry import top_down_quat
+from envs.base import DNActTaskEnv
 from envs.spec import SIZES, TaskSpec
 from envs.tasks._builders import build_upright_cylinder
 

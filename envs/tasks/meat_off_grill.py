@@ -8,9 +8,10 @@ import torch
 
 from mani_skill.utils.registration import register_env
 
-from envs.base import DNActTaskEnv, keyframe, quat_yaw, top_down_quat, yaw_quat
+from dnact_rl.geometry import carried_tcp_target, local_to_world, quat_yaw, top_down_quat, world_to_local, yaw_quat
+from envs.base import DNActTaskEnv, keyframe
 from envs.spec import TaskSpec
-from envs.tasks._builders import GrillGeometry, build_grill, build_lying_capsule, carried_tcp_target, local_to_world, world_to_local
+from envs.tasks._builders import GrillGeometry, build_grill, build_lying_capsule
 
 #: Meat words in variation order.
 MEATS: tuple[str, ...] = ("steak", "chicken")

@@ -8,7 +8,8 @@ import torch
 
 from mani_skill.utils.registration import register_env
 
-from envs.base import DNActTaskEnv, axes_quat, keyframe
+from dnact_rl.geometry import axes_quat
+from envs.base import DNActTaskEnv, keyframe
 from envs.spec import TaskSpec
 
 SIDES: tuple[str, ...] = ("left", "right")

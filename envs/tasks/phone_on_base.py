@@ -8,9 +8,10 @@ import torch
 
 from mani_skill.utils.registration import register_env
 
-from envs.base import DNActTaskEnv, keyframe, quat_yaw, top_down_quat, wrap_angle, yaw_quat
+from dnact_rl.geometry import carried_tcp_target, local_to_world, quat_yaw, tilt_angle, top_down_quat, world_to_local, wrap_angle, yaw_quat
+from envs.base import DNActTaskEnv, keyframe
 from envs.spec import TaskSpec
-from envs.tasks._builders import TrayGeometry, build_tray, carried_tcp_target, local_to_world, place_discs, tilt_angle, world_to_local
+from envs.tasks._builders import TrayGeometry, build_tray, place_discs
 
 
 @register_env("DNAct-PhoneOnBase-v0", max_episode_steps=2000)

@@ -8,9 +8,10 @@ import torch
 
 from mani_skill.utils.registration import register_env
 
-from envs.base import DNActTaskEnv, keyframe, quat_yaw, top_down_quat
+from dnact_rl.geometry import quat_yaw, top_down_quat, world_to_local
+from envs.base import DNActTaskEnv, keyframe
 from envs.spec import COLOR_NAMES, TaskSpec, color_rgba, distinct_colors
-from envs.tasks._builders import TrayGeometry, build_tray, place_discs, world_to_local
+from envs.tasks._builders import TrayGeometry, build_tray, place_discs
 
 
 @register_env("DNAct-PutInBowl-v0", max_episode_steps=2000)

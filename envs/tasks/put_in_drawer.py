@@ -8,7 +8,8 @@ import torch
 
 from mani_skill.utils.registration import register_env
 
-from envs.base import DNActTaskEnv, axes_quat, keyframe, quat_yaw, top_down_quat
+from dnact_rl.geometry import axes_quat, quat_yaw, top_down_quat
+from envs.base import DNActTaskEnv, keyframe
 from envs.spec import TaskSpec
 
 #: drawer names, bottom to top (variation v: the v-th name in LEVEL_WORDS order below)

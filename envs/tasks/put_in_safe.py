@@ -8,9 +8,10 @@ import torch
 
 from mani_skill.utils.registration import register_env
 
-from envs.base import DNActTaskEnv, axes_quat, keyframe, quat_yaw, yaw_quat
+from dnact_rl.geometry import axes_quat, carried_tcp_target, local_to_world, quat_yaw, tilt_angle, world_to_local, yaw_quat
+from envs.base import DNActTaskEnv, keyframe
 from envs.spec import TaskSpec
-from envs.tasks._builders import ShelfGeometry, build_shelf_unit, carried_tcp_target, local_to_world, tilt_angle, world_to_local
+from envs.tasks._builders import ShelfGeometry, build_shelf_unit
 
 #: Shelf words in variation order (shelf index = variation, 0 = bottom).
 SHELF_WORDS: tuple[str, ...] = ("bottom", "middle", "top")

@@ -8,7 +8,8 @@ import torch
 
 from mani_skill.utils.registration import register_env
 
-from envs.base import DNActTaskEnv, keyframe, top_down_quat
+from dnact_rl.geometry import top_down_quat
+from envs.base import DNActTaskEnv, keyframe
 from envs.spec import TaskSpec
 
 #: The four target colours (variation v: the block goes to TARGET_COLORS[v]).

@@ -8,7 +8,8 @@ import torch
 
 from mani_skill.utils.registration import register_env
 
-from envs.base import DNActTaskEnv, keyframe, quat_yaw, top_down_quat, wrap_angle
+from dnact_rl.geometry import quat_yaw, top_down_quat, wrap_angle
+from envs.base import DNActTaskEnv, keyframe
 from envs.spec import COLOR_NAMES, TaskSpec, distinct_colors
 
 #: stack heights the instruction can ask for (variation v: colour v % 20, height STACK_HEIGHTS[v // 20])

@@ -8,7 +8,8 @@ import torch
 
 from mani_skill.utils.registration import register_env
 
-from envs.base import DNActTaskEnv, keyframe, top_down_quat, wrap_angle
+from dnact_rl.geometry import quat_yaw, top_down_quat, wrap_angle
+from envs.base import DNActTaskEnv, keyframe
 from envs.spec import TaskSpec
 
 SIDES: tuple[str, ...] = ("left", "right")
@@ -116,7 +117,6 @@ class TurnTapEnv(DNActTaskEnv):
         the wrist a quarter turn about the grasp."""
         handle = self.handles[self.variation]
         p, q = self.actor_pose(handle)
-        from envs.base import quat_yaw
 
         bar_yaw = quat_yaw(q)  # the bar lies along the handle link's x axis
         grasp_yaw = wrap_angle(bar_yaw)

@@ -8,7 +8,7 @@ import torch
 
 from dnact_rl import keys
 from dnact_rl.config import make_config
-from dnact_rl.data.rotation import quaternion_angle
+from dnact_rl.geometry import quaternion_angle
 
 FAST_TASK = "DNAct-SlideBlock-v0"
 

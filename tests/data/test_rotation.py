@@ -8,15 +8,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from dnact_rl.data.rotation import (
-    bins_to_quaternion,
-    canonical_quaternion,
-    matrix_to_quaternion,
-    quaternion_angle,
-    quaternion_to_bins,
-    quaternion_to_euler,
-    quaternion_to_matrix,
-)
+from dnact_rl.data.rotation import bins_to_quaternion, quaternion_to_bins, quaternion_to_euler
+from dnact_rl.geometry import canonical_quaternion, matrix_to_quaternion, quaternion_angle, quaternion_to_matrix
 
 
 def _random_quats(n: int, seed: int = 0) -> np.ndarray:

@@ -134,7 +134,7 @@ def test_fused_point_cloud_of_block_lies_where_simulator_says(sim):
     block = sim.unwrapped.block
     seg_id = int(block.per_scene_id[0])
     p, q = (np.asarray(v, dtype=np.float64) for v in sim.unwrapped.actor_pose(block))
-    from envs.planner import quat_to_matrix
+    from dnact_rl.geometry import quat_to_matrix
 
     rot = quat_to_matrix(q)
     half = sim.unwrapped.block_half

@@ -8,8 +8,10 @@ import pytest
 import torch
 
 from dnact_rl.config import EnvConfig
-from envs.base import DNActTaskEnv, keyframe, top_down_quat
-from envs.planner import ARM_DOF, rotation_angle, slerp, trapezoidal_samples
+from dnact_rl.geometry import top_down_quat
+from envs.base import DNActTaskEnv, keyframe
+from dnact_rl.geometry import rotation_angle, slerp
+from envs.planner import ARM_DOF, trapezoidal_samples
 from envs.spec import TaskSpec
 
 DOWN = top_down_quat(0.0)

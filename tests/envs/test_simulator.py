@@ -8,8 +8,9 @@ import pytest
 
 from dnact_rl import keys
 from dnact_rl.config import EnvConfig
-from envs.base import keyframe, top_down_quat
-from envs.planner import quat_multiply
+from dnact_rl.geometry import top_down_quat
+from envs.base import keyframe
+from dnact_rl.geometry import quat_multiply
 
 SLIDE_BLOCK = "DNAct-SlideBlock-v0"
 pytestmark = pytest.mark.sim

@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 
 import envs.tasks as suite  # (registers the envs)
-from envs.base import yaw_quat
+from dnact_rl.geometry import yaw_quat
 from envs.spec import COLOR_NAMES, SIZES, color_rgba
-from envs.tasks._builders import local_to_world, place_discs, world_to_local
+from dnact_rl.geometry import local_to_world, world_to_local
+from envs.tasks._builders import place_discs
 
 SEEDS = (0, 1, 2, 3, 4, 5)
 
