@@ -24,9 +24,11 @@ from pathlib import Path
 from typing import Any, get_type_hints
 
 from dnact_rl.errors import DNActError
+from dnact_rl.features.registry import EXTRACTORS
 
 PRESETS = ("tiny", "paper", "smoke")
-FEATURE_EXTRACTORS = ("efficientnet", "stable-diffusion", "clip", "dinov2")
+#: Registered feature extractors (dnact_rl/features/registry.py), the choices of features.extractor.
+FEATURE_EXTRACTORS = tuple(EXTRACTORS)
 LANGUAGE_ENCODERS = ("minilm", "clip")
 
 
@@ -185,7 +187,7 @@ class FeatureConfig(_Section):
     projection_seed: int = 0
 
     def __post_init__(self) -> None:
-        _check(self.extractor in FEATURE_EXTRACTORS, "features.extractor", f"must be one of {FEATURE_EXTRACTORS}", self.extractor)
+        _check(self.extractor in EXTRACTORS, "features.extractor", f"must be one of {tuple(EXTRACTORS)}", self.extractor)
         _check(self.language_encoder in LANGUAGE_ENCODERS, "features.language_encoder", f"must be one of {LANGUAGE_ENCODERS}", self.language_encoder)
         _positive(self, "feature_dim", "language_dim", "batch_size")
         _check(all(isinstance(i, int) and not isinstance(i, bool) for i in self.layers), "features.layers", "must be a tuple of ints", self.layers)

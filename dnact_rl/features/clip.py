@@ -25,7 +25,6 @@ from dnact_rl.features.base import (
     resolve_layers,
 )
 
-DEFAULT_MODEL = "openai/clip-vit-base-patch16"
 DEFAULT_INPUT_SIZE = 224
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
@@ -67,7 +66,7 @@ class CLIPExtractor(FeatureExtractor):
     def __init__(self, model: nn.Module | str | Path | None = None, feature_dim: int = 512, layers: Sequence[int] = (),
                  input_size: int = 0, projection_seed: int = 0) -> None:
         if model is None or isinstance(model, (str, Path)):
-            model, model_id = load_vision_model("CLIPVisionModel", model or DEFAULT_MODEL, self.name)
+            model, model_id = load_vision_model("CLIPVisionModel", model or self.default_model(), self.name)
         else:
             model_id = f"object:{module_fingerprint(model)}"
         vision = model.vision_model if hasattr(model, "vision_model") else model  # CLIPVisionModel / CLIPModel

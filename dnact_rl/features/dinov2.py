@@ -18,7 +18,6 @@ from torch import nn
 from dnact_rl.features.base import FeatureExtractor, concat_maps, module_fingerprint, resize_for_backbone, resolve_layers
 from dnact_rl.features.clip import load_vision_model, patch_grid
 
-DEFAULT_MODEL = "facebook/dinov2-base"
 DEFAULT_INPUT_SIZE = 224
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -41,7 +40,7 @@ class DINOv2Extractor(FeatureExtractor):
     def __init__(self, model: nn.Module | str | Path | None = None, feature_dim: int = 512, layers: Sequence[int] = (),
                  input_size: int = 0, projection_seed: int = 0) -> None:
         if model is None or isinstance(model, (str, Path)):
-            model, model_id = load_vision_model("Dinov2Model", model or DEFAULT_MODEL, self.name)
+            model, model_id = load_vision_model("Dinov2Model", model or self.default_model(), self.name)
         else:
             model_id = f"object:{module_fingerprint(model)}"
         cfg = model.config

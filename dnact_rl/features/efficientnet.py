@@ -188,6 +188,11 @@ class EfficientNetExtractor(FeatureExtractor):
     """
 
     name = "efficientnet"
+    MODEL_ARGUMENT = "weights"
+
+    @classmethod
+    def expected_model_id(cls, model_path: str | None) -> str:
+        return weights_model_id(model_path)
 
     def __init__(self, feature_dim: int = 512, weights: str | Path | Mapping[str, torch.Tensor] | EfficientNetLite0 | None = None,
                  layers: Sequence[int] = (), input_size: int = 0, projection_seed: int = 0) -> None:

@@ -30,7 +30,6 @@ from dnact_rl.features.base import (
     resolve_layers,
 )
 
-DEFAULT_MODEL = "stable-diffusion-v1-5/stable-diffusion-v1-5"
 DEFAULT_INPUT_SIZE = 512
 
 
@@ -55,6 +54,7 @@ class StableDiffusionExtractor(FeatureExtractor):
     """
 
     name = "stable-diffusion"
+    EXTRA_DESCRIPTION = {"timestep": 0}
 
     def __init__(self, unet: nn.Module, vae: nn.Module, text_encoder: nn.Module, tokenizer: Any, feature_dim: int = 512,
                  layers: Sequence[int] = (), input_size: int = 0, projection_seed: int = 0, model_id: str | None = None) -> None:
@@ -64,7 +64,7 @@ class StableDiffusionExtractor(FeatureExtractor):
         if model_id is None:
             model_id = "object:" + "-".join(module_fingerprint(m) for m in (unet, vae, text_encoder))
         super().__init__(feature_dim, raw_dim, projection_seed=projection_seed, model_id=model_id,
-                         requested_layers=layers, requested_input_size=input_size, extra_description={"timestep": 0})
+                         requested_layers=layers, requested_input_size=input_size, extra_description=self.EXTRA_DESCRIPTION)
         self.unet, self.vae, self.text_encoder = unet, vae, text_encoder
         self.tokenizer = tokenizer
         self.up_blocks = up_blocks
@@ -78,13 +78,19 @@ class StableDiffusionExtractor(FeatureExtractor):
         self._freeze()
 
     @classmethod
+    def from_config(cls, model_path: str | None, *, feature_dim: int, layers: Sequence[int], input_size: int,
+                    projection_seed: int) -> "StableDiffusionExtractor":
+        return cls.from_pretrained(model_path, feature_dim=feature_dim, layers=layers, input_size=input_size,
+                                   projection_seed=projection_seed)
+
+    @classmethod
     def from_pretrained(cls, model_path: str | Path | None = None, feature_dim: int = 512, layers: Sequence[int] = (),
                         input_size: int = 0, projection_seed: int = 0) -> "StableDiffusionExtractor":
         """Load tokenizer, text encoder, VAE and UNet from a diffusers snapshot (``subfolder=`` layout)."""
         from diffusers import AutoencoderKL, UNet2DConditionModel
         from transformers import AutoTokenizer, CLIPTextModel
 
-        model_id = local_or_hub(model_path or DEFAULT_MODEL)
+        model_id = local_or_hub(model_path or cls.default_model())
 
         def load(mid: str, local_files_only: bool):
             kw = {"local_files_only": local_files_only}

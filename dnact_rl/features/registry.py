@@ -1,0 +1,56 @@
+"""The feature-extractor registry: extractor name → class (by import path) and default model.
+
+Stdlib only, so that :mod:`dnact_rl.config` (``features.extractor`` validation,
+``FEATURE_EXTRACTORS``) and the CLI's ``--extractor`` / ``--features`` choices read it without
+importing torch or any backbone. :func:`dnact_rl.features.make_extractor` and
+:func:`dnact_rl.features.expected_description` look the class up here and call its
+``from_config`` / ``expected_model_id`` (see :class:`dnact_rl.features.base.FeatureExtractor`).
+
+Adding an extractor is one entry below plus its module: a ``FeatureExtractor`` subclass whose
+``name`` is the entry's key.
+"""
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+
+from dnact_rl.errors import DNActError
+
+
+class UnknownExtractorError(DNActError, ValueError):
+    """``features.extractor`` names no registered extractor."""
+
+
+@dataclass(frozen=True)
+class ExtractorEntry:
+    """One registered extractor.
+
+    cls: ``"package.module:ClassName"`` of the ``FeatureExtractor`` subclass;
+    default_model: the Hugging Face hub id loaded when ``features.model_path`` is unset
+    (``None``: the extractor has packaged weights and no hub model).
+    """
+
+    cls: str
+    default_model: str | None = None
+
+    def load_class(self) -> type:
+        module, _, name = self.cls.partition(":")
+        return getattr(importlib.import_module(module), name)
+
+
+#: Every extractor, in the order the CLI lists them; the first is the offline default.
+EXTRACTORS: dict[str, ExtractorEntry] = {
+    "efficientnet": ExtractorEntry("dnact_rl.features.efficientnet:EfficientNetExtractor"),
+    "stable-diffusion": ExtractorEntry("dnact_rl.features.stable_diffusion:StableDiffusionExtractor",
+                                       "stable-diffusion-v1-5/stable-diffusion-v1-5"),
+    "clip": ExtractorEntry("dnact_rl.features.clip:CLIPExtractor", "openai/clip-vit-base-patch16"),
+    "dinov2": ExtractorEntry("dnact_rl.features.dinov2:DINOv2Extractor", "facebook/dinov2-base"),
+}
+
+
+def extractor_entry(name: str) -> ExtractorEntry:
+    """The registry entry of ``name``; an unknown name is an error listing the registered ones."""
+    try:
+        return EXTRACTORS[name]
+    except KeyError:
+        raise UnknownExtractorError(f"unknown feature extractor {name!r}; available: {list(EXTRACTORS)}") from None
