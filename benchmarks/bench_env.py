@@ -120,7 +120,10 @@ def bench_keyframe_step(task: str, cameras: tuple[str, ...], image_size: int, ep
     from envs import make_env
 
     cfg = EnvConfig(camera_names=cameras, image_size=image_size)
-    env = make_env(task, seed=0, config=cfg)  # default language encoder (MiniLM, offline)
+    from dnact_rl.config import FeatureConfig
+    from dnact_rl.features.language import make_language_encoder
+
+    env = make_env(task, seed=0, config=cfg, language_encoder=make_language_encoder(FeatureConfig()))  # MiniLM, offline
     env.reset()  # warm-up: first render compiles the shaders
     sim = env.simulator(task)
     step_times, render_times, exec_times = [], [], []

@@ -37,6 +37,7 @@ from torch import nn
 from dnact_rl import keys as K
 from dnact_rl.agent import DNActModel, SemanticFeatures, make_actor, make_network
 from dnact_rl.config import DNActConfig
+from dnact_rl.evaluation.report import loss_curve_chart
 from dnact_rl.modules.pointnext import num_parameters
 from dnact_rl.objectives.dnact_loss import DNActLoss
 from dnact_rl.tracking import MetricLogger
@@ -556,8 +557,6 @@ def train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path,
 
         dist.destroy_process_group()
     if info.rank == 0 and history.is_file():
-        from dnact_rl.evaluation.report import loss_curve_chart
-
         png = loss_curve_chart(read_history(history), out_dir / "loss_curves.png",
                                title=f"training losses ({cfg.preset}, seed {cfg.train.seed})")
         if logger is not None and hasattr(logger, "log_artifact"):

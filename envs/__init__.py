@@ -43,13 +43,14 @@ def task_spec(task_id: str) -> "TaskSpec":
 
 
 def make_env(task: str | list[str] | tuple[str, ...], variation: int | None = None, seed: int | None = None,
-             config: "EnvConfig | None" = None, language_encoder: Callable[[list[str]], Any] | None = None,
+             config: "EnvConfig | None" = None, *, language_encoder: Callable[[list[str]], Any],
              **kw: Any) -> "DNActEnv":
     """A TorchRL env over one task, or over several (``task`` a list: one task sampled per reset).
 
     ``variation`` / ``seed`` fix the episodes' variation and first seed (None: sampled / drawn);
     ``config`` the ``EnvConfig``; ``language_encoder`` maps instructions to ``LANG_EMB``
-    (default: ``dnact_rl.features.language.make_language_encoder(FeatureConfig())``). Further
+    (required; e.g. ``dnact_rl.features.language.make_language_encoder(cfg.features)``, which
+    :func:`dnact_rl.evaluation.make_env_factory` passes). Further
     keyword arguments go to :class:`envs.torchrl_env.DNActEnv`.
     """
     from envs.torchrl_env import DNActEnv

@@ -46,13 +46,14 @@ class DNActEnv(EnvBase):
     tasks: env ids (``envs.list_tasks()`` / ``envs.list_generalization_tasks()``); variation:
     fixed variation of every episode (None: decided by the seed); seed: seed of the first
     episode (then +1 per episode; None: drawn); config: ``EnvConfig``; language_encoder:
-    ``Callable[[list[str]], Tensor (B, L)]`` (default: the MiniLM encoder of
-    ``dnact_rl.features.language``); terminate_on_planner_failure: end the episode when a
+    ``Callable[[list[str]], Tensor (B, L)]``, required (the env sits below the feature extractors and
+    has no default: pass e.g. ``dnact_rl.features.language.make_language_encoder(cfg.features)``);
+    terminate_on_planner_failure: end the episode when a
     keyframe cannot be planned (default True).
     """
 
     def __init__(self, tasks: Sequence[str], variation: int | None = None, seed: int | None = None,
-                 config: EnvConfig | None = None, language_encoder: Callable[[list[str]], torch.Tensor] | None = None,
+                 config: EnvConfig | None = None, *, language_encoder: Callable[[list[str]], torch.Tensor],
                  terminate_on_planner_failure: bool = True, env_kwargs: dict[str, Any] | None = None) -> None:
         from envs import check_tasks, list_tasks
         from envs.tasks import get_task_class
@@ -76,6 +77,8 @@ class DNActEnv(EnvBase):
         self.base_seed = seed
         self.terminate_on_planner_failure = bool(terminate_on_planner_failure)
         self.env_kwargs = dict(env_kwargs or {})
+        if not callable(language_encoder):
+            raise TypeError(f"language_encoder must map a list of instructions to (B, L) embeddings, got {language_encoder!r}")
         self._language_encoder = language_encoder
         self._lang_cache: dict[str, torch.Tensor] = {}
         self._sims: dict[str, Any] = {}
@@ -95,11 +98,6 @@ class DNActEnv(EnvBase):
 
     def _encode(self, instruction: str) -> torch.Tensor:
         if instruction not in self._lang_cache:
-            if self._language_encoder is None:
-                from dnact_rl.config import FeatureConfig
-                from dnact_rl.features.language import make_language_encoder
-
-                self._language_encoder = make_language_encoder(FeatureConfig())
             with torch.no_grad():
                 emb = torch.as_tensor(self._language_encoder([instruction]), dtype=torch.float32)
             if emb.ndim != 2 or emb.shape[0] != 1:

@@ -75,6 +75,8 @@ import torch
 from tensordict import TensorDict
 
 from dnact_rl import keys
+from dnact_rl.data.actions import action_sequences, as_bounds
+from dnact_rl.data.rotation import quaternion_to_bins
 from dnact_rl.errors import DNActError
 from storage.atomic import atomic_path, atomic_write_text
 
@@ -363,9 +365,6 @@ class DemoStore:
 
         ``bounds`` / ``action_seq_len`` default to the values stored in the episode's meta.
         """
-        from dnact_rl.data.actions import action_sequences, as_bounds
-        from dnact_rl.data.rotation import quaternion_to_bins
-
         doc, tensors = self.load_raw(episode_id, verify=verify)
         path = self.path_of(episode_id)
         meta = doc["meta"]

@@ -106,7 +106,9 @@ def test_comparison_at_the_smoke_preset_gives_one_run_per_method_with_matching_m
     import envs
     from dnact_rl import keys
 
-    env = envs.make_env(tasks[0], config=cfg.env)
+    from dnact_rl.features.language import make_language_encoder
+
+    env = envs.make_env(tasks[0], config=cfg.env, language_encoder=make_language_encoder(cfg.features))
     obs = env.reset()
     arrays = {k: obs.get(k).unsqueeze(0).numpy() for k in (keys.POINT_MAP, keys.POINT_MASK, keys.RGB, keys.PROPRIO, keys.LANG_EMB)}
     env.close()

@@ -23,30 +23,26 @@ the 95% Wilson interval over all episodes.
 """
 from __future__ import annotations
 
-from dnact_rl.evaluation.policies import REFERENCE_POLICIES, OraclePolicy, RandomKeyframePolicy, SeededPolicy, load_actor
-from dnact_rl.evaluation.protocol import (
-    SPLITS,
-    assign_seeds,
-    check_seed_separation,
-    default_tasks,
-    episode_schedule,
-    generalization_tasks,
-    keyframe_budget,
-    seed_config,
-    train_seeds,
-)
-from dnact_rl.evaluation.report import format_results_markdown, success_bar_chart, write_report, write_results
-from dnact_rl.evaluation.results import EpisodeOutcome, EpisodeSpec, EvalResult, EvaluationError
-from dnact_rl.evaluation.rollout import evaluate_policy, make_env_factory, run_episodes
-from dnact_rl.evaluation.runner import Evaluation, PolicyRun, eval_unit, eval_workers, run
-from dnact_rl.evaluation.selection import best_checkpoint, checkpoint_step
-from dnact_rl.evaluation.stats import SuccessStats, success_stats, t_interval, wilson_interval
+import importlib
+from typing import Any
 
-__all__ = [
-    "REFERENCE_POLICIES", "SPLITS", "EpisodeOutcome", "EpisodeSpec", "EvalResult", "Evaluation", "EvaluationError",
-    "OraclePolicy", "PolicyRun", "RandomKeyframePolicy", "SeededPolicy", "SuccessStats", "assign_seeds",
-    "best_checkpoint", "check_seed_separation", "checkpoint_step", "default_tasks", "episode_schedule", "eval_unit",
-    "eval_workers", "evaluate_policy", "format_results_markdown", "generalization_tasks", "keyframe_budget",
-    "load_actor", "make_env_factory", "run", "run_episodes", "seed_config", "success_bar_chart", "success_stats",
-    "t_interval", "train_seeds", "wilson_interval", "write_report", "write_results",
-]
+#: Every public name, by the module that defines it; loaded on first use, so that importing one
+#: module of the package (``evaluation.report`` from ``train``) does not load the others.
+_EXPORTS = {
+    **dict.fromkeys(["OraclePolicy", "REFERENCE_POLICIES", "RandomKeyframePolicy", "SeededPolicy", "load_actor"], "policies"),
+    **dict.fromkeys(["SPLITS", "assign_seeds", "check_seed_separation", "default_tasks", "episode_schedule", "generalization_tasks", "keyframe_budget", "seed_config", "train_seeds"], "protocol"),
+    **dict.fromkeys(["format_results_markdown", "success_bar_chart", "write_report", "write_results"], "report"),
+    **dict.fromkeys(["EpisodeOutcome", "EpisodeSpec", "EvalResult", "EvaluationError"], "results"),
+    **dict.fromkeys(["evaluate_policy", "make_env_factory", "run_episodes"], "rollout"),
+    **dict.fromkeys(["Evaluation", "PolicyRun", "eval_unit", "eval_workers", "run"], "runner"),
+    **dict.fromkeys(["best_checkpoint", "checkpoint_step"], "selection"),
+    **dict.fromkeys(["SuccessStats", "success_stats", "t_interval", "wilson_interval"], "stats"),
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -106,6 +106,15 @@ def test_multi_task_env_samples_and_selects_tasks():
         env.close()
 
 
+def test_the_language_encoder_is_required():
+    from envs import make_env
+
+    with pytest.raises(TypeError, match="language_encoder"):
+        make_env(SLIDE_BLOCK, config=CONFIG)
+    with pytest.raises(TypeError, match="language_encoder"):
+        make_env(SLIDE_BLOCK, config=CONFIG, language_encoder=None)
+
+
 def test_unknown_task_and_variation_errors_list_what_exists():
     from envs import make_env
 
@@ -132,10 +141,12 @@ def test_tasks_cli_lists_every_task_with_its_template(capsys):
 
 
 @pytest.mark.slow
-def test_default_language_encoder_embeds_the_instruction():
+def test_minilm_language_encoder_embeds_the_instruction():
+    from dnact_rl.config import FeatureConfig
+    from dnact_rl.features.language import make_language_encoder
     from envs import make_env
 
-    env = make_env(SLIDE_BLOCK, seed=0, variation=0, config=CONFIG)
+    env = make_env(SLIDE_BLOCK, seed=0, variation=0, config=CONFIG, language_encoder=make_language_encoder(FeatureConfig()))
     try:
         td = env.reset()
         emb = td[keys.LANG_EMB]
