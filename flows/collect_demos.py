@@ -4,6 +4,7 @@ from __future__ import annotations
 from prefect import flow, task
 
 from dnact_rl import pipeline
+from dnact_rl.config import DNActConfig
 from dnact_rl.pipeline import cache_key_from_params
 from flows._runner import call_stage, mapped, resolve_config, task_runner_for
 
@@ -16,7 +17,7 @@ def collect_task_demos(unit: dict) -> dict:
 
 @task(name="collect-demos", cache_key_fn=cache_key_from_params, persist_result=True)
 def collect_stage_task(config_json: str, workdir: str, stage: str, key: str) -> str:
-    cfg = resolve_config(config_json, "tiny")
+    cfg = DNActConfig.from_json(config_json)
     return str(pipeline.run_stage("collect", cfg, workdir, run_units=mapped(collect_task_demos)).folder)
 
 

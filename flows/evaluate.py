@@ -8,6 +8,7 @@ from prefect import flow, task
 from prefect.artifacts import create_markdown_artifact
 
 from dnact_rl import pipeline
+from dnact_rl.config import DNActConfig
 from dnact_rl.evaluation import eval_unit, eval_workers
 from dnact_rl.pipeline import cache_key_from_params, read_manifest
 from dnact_rl.runtime import run_units_in_processes
@@ -23,7 +24,7 @@ def evaluate_unit(unit: dict) -> str:
 @task(name="evaluate-policy", cache_key_fn=cache_key_from_params, persist_result=True)
 def evaluate_stage_task(config_json: str, workdir: str, stage: str, key: str, train_dirs: dict[int, str], name: str = "dnact",
                         tracking: dict | None = None) -> str:
-    cfg = resolve_config(config_json, "tiny")
+    cfg = DNActConfig.from_json(config_json)
 
     def register(out: Path, logger) -> None:
         if logger is not None:

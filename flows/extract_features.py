@@ -4,13 +4,14 @@ from __future__ import annotations
 from prefect import flow, task
 
 from dnact_rl import pipeline
+from dnact_rl.config import DNActConfig
 from dnact_rl.pipeline import cache_key_from_params
 from flows._runner import call_stage, resolve_config
 
 
 @task(name="extract-features", cache_key_fn=cache_key_from_params, persist_result=True, retries=1)
 def features_stage_task(config_json: str, workdir: str, stage: str, key: str, demos_dir: str) -> str:
-    return str(pipeline.run_stage("features", resolve_config(config_json, "tiny"), workdir, demos_dir=demos_dir).folder)
+    return str(pipeline.run_stage("features", DNActConfig.from_json(config_json), workdir, demos_dir=demos_dir).folder)
 
 
 def extract(cfg, workdir, demos_dir: str) -> str:

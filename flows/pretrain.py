@@ -4,6 +4,7 @@ from __future__ import annotations
 from prefect import flow, task
 
 from dnact_rl import pipeline
+from dnact_rl.config import DNActConfig
 from dnact_rl.pipeline import cache_key_from_params
 from flows._runner import call_stage, resolve_config, stage_tracking, tracking_ids
 
@@ -11,7 +12,7 @@ from flows._runner import call_stage, resolve_config, stage_tracking, tracking_i
 @task(name="pretrain-encoder", cache_key_fn=cache_key_from_params, persist_result=True)
 def pretrain_stage_task(config_json: str, workdir: str, stage: str, key: str, demos_dir: str, features_dir: str,
                         tracking: dict | None = None) -> str:
-    cfg = resolve_config(config_json, "tiny")
+    cfg = DNActConfig.from_json(config_json)
     return str(pipeline.run_stage("pretrain", cfg, workdir, tracking=stage_tracking(tracking, "pretrain", cfg),
                                   after=pipeline.log_pretrain_pictures, demos_dir=demos_dir, features_dir=features_dir).folder)
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 from prefect import flow, task
 
 from dnact_rl import pipeline
+from dnact_rl.config import DNActConfig
 from dnact_rl.evaluation.protocol import seed_config, train_seeds
 from dnact_rl.pipeline import cache_key_from_params
 from flows._runner import call_stage, resolve_config, stage_tracking, tracking_ids
@@ -12,7 +13,7 @@ from flows._runner import call_stage, resolve_config, stage_tracking, tracking_i
 @task(name="train-policy", cache_key_fn=cache_key_from_params, persist_result=True)
 def train_stage_task(config_json: str, workdir: str, stage: str, key: str, demos_dir: str, pretrain_dir: str | None,
                      name: str = "dnact", tracking: dict | None = None) -> str:
-    cfg = resolve_config(config_json, "tiny")
+    cfg = DNActConfig.from_json(config_json)
     logger = stage_tracking(tracking, f"train/seed{cfg.train.seed}", cfg)
     return str(pipeline.run_stage("train", cfg, workdir, name=name, tracking=logger, demos_dir=demos_dir,
                                   pretrain_dir=pretrain_dir).folder)

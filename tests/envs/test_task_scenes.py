@@ -1,23 +1,48 @@
-"""Properties of the second half of the task suite that the suite-wide tests do not check.
+"""Scene and success properties of each task, parametrised over the registry (TASKS + GENERALIZATION).
 
-The instruction must name something that exists in the scene (with that colour / size / place),
-the target must not be given away by its position, the success check must accept the solved
-scene and reject near misses, and every generalization variant must really differ from its
-training task. Scenes are solved by placing objects directly (no motion planning), so these
-tests are fast; the experts are exercised by tests/envs/test_experts.py.
+What the suite-wide tests (tests/envs/test_tasks.py) cannot check generically: the instruction
+must name something that exists in the scene (with that colour / size / place), the target must
+not be given away by its position, and the success check must accept the solved scene and reject
+near misses. Each training task registers its checks in :data:`SCENE_CHECKS`; every
+generalization variant runs the checks of the task it generalises (it keeps that task's language
+and success), and a registered task with neither checks here nor an entry in
+:data:`EXPERT_CHECKED` fails :func:`test_every_task_has_scene_checks`. Scenes are solved by
+placing objects directly (no motion planning), so these tests are fast; the experts are exercised
+by tests/envs/test_experts.py. The variants' own differences are checked at the end.
 """
 from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pytest
 
 import envs.tasks as suite  # (registers the envs)
-from dnact_rl.geometry import yaw_quat
+from dnact_rl.geometry import local_to_world, world_to_local, yaw_quat
 from envs.spec import COLOR_NAMES, SIZES, color_rgba
-from dnact_rl.geometry import local_to_world, world_to_local
 from envs.tasks._builders import place_discs
 
 SEEDS = (0, 1, 2, 3, 4, 5)
+ALL_TASKS = {**suite.TASKS, **suite.GENERALIZATION}
+
+#: training env id -> {check name: check(env)}; filled by :func:`scene_check`.
+SCENE_CHECKS: dict[str, dict[str, Callable[[Any], None]]] = {}
+#: Training tasks whose success check is exercised by their experts only (tests/envs/test_experts.py).
+EXPERT_CHECKED = ("DNAct-PutInDrawer-v0", "DNAct-OpenDoor-v0", "DNAct-TurnTap-v0", "DNAct-StackBlocks-v0")
+
+
+def scene_check(env_id: str):
+    """Register ``check(env)`` as a scene property of the training task ``env_id`` (and of its variants)."""
+    def register(check: Callable[[Any], None]) -> Callable[[Any], None]:
+        SCENE_CHECKS.setdefault(env_id, {})[check.__name__] = check
+        return check
+    return register
+
+
+def trained_task(env_id: str) -> str:
+    """The training task whose language and success check ``env_id`` has (itself, or what it generalises)."""
+    return ALL_TASKS[env_id].SPEC.generalization_of or env_id
 
 
 @pytest.fixture(scope="module")
@@ -57,27 +82,28 @@ def _success(env) -> bool:
 # ----------------------------------------------------------------------------- colour tasks
 
 
-@pytest.mark.parametrize("variation", [0, 7, 19])
-def test_put_in_bowl_instruction_names_the_colour_of_exactly_one_bowl(make, variation):
-    env = make("DNAct-PutInBowl-v0")
-    for seed in SEEDS[:3]:
-        _reset(env, seed, variation)
-        named = COLOR_NAMES[variation]
-        assert named in env.instruction
-        rendered = [_render_rgba(b) for b in env.bowls]
-        matches = [i for i, c in enumerate(rendered) if np.allclose(c, color_rgba(named))]
-        assert matches == [env.target_bowl], (named, rendered)
-        assert len({tuple(c) for c in rendered}) == len(rendered), "bowl colours must differ"
+@scene_check("DNAct-PutInBowl-v0")
+def instruction_names_the_colour_of_exactly_one_bowl(env):
+    for variation in (0, 7, 19):
+        for seed in SEEDS[:3]:
+            _reset(env, seed, variation)
+            named = COLOR_NAMES[variation]
+            assert named in env.instruction
+            rendered = [_render_rgba(b) for b in env.bowls]
+            matches = [i for i, c in enumerate(rendered) if np.allclose(c, color_rgba(named))]
+            assert matches == [env.target_bowl], (named, rendered)
+            assert len({tuple(c) for c in rendered}) == len(rendered), "bowl colours must differ"
 
 
-def test_put_in_bowl_target_is_not_given_away_by_its_place(make):
-    env = make("DNAct-PutInBowl-v0")
+@scene_check("DNAct-PutInBowl-v0")
+def target_is_not_given_away_by_its_place(env):
     targets = {_reset(env, seed, 3).target_bowl for seed in range(12)}
     assert len(targets) > 1  # which bowl has the named colour changes between episodes
 
 
-def test_put_in_bowl_success_only_in_the_named_bowl(make):
-    env = _reset(make("DNAct-PutInBowl-v0"), 2, 5)
+@scene_check("DNAct-PutInBowl-v0")
+def success_only_in_the_named_bowl(env):
+    env = _reset(env, 2, 5)
     other = (env.target_bowl + 1) % env.num_bowls
     for index, expected in ((env.target_bowl, True), (other, False)):
         p, q = env.actor_pose(env.bowls[index])
@@ -88,8 +114,8 @@ def test_put_in_bowl_success_only_in_the_named_bowl(make):
     assert not _success(env)  # beside the named bowl is not in it
 
 
-def test_drag_stick_instruction_names_one_target_and_success_needs_that_target(make):
-    env = make("DNAct-DragStick-v0")
+@scene_check("DNAct-DragStick-v0")
+def instruction_names_one_target_and_success_needs_that_target(env):
     for seed in SEEDS[:3]:
         _reset(env, seed, 11)
         rendered = [_render_rgba(t) for t in env.targets]
@@ -109,8 +135,8 @@ def test_drag_stick_instruction_names_one_target_and_success_needs_that_target(m
 # ----------------------------------------------------------------------------- placement tasks
 
 
-def test_place_wine_slot_words_follow_the_robots_left_and_right(make):
-    env = make("DNAct-PlaceWine-v0")
+@scene_check("DNAct-PlaceWine-v0")
+def slot_words_follow_the_robots_left_and_right(env):
     for seed in SEEDS:
         _reset(env, seed, 0)
         rp, rq = env.actor_pose(env.wine_rack)
@@ -119,8 +145,9 @@ def test_place_wine_slot_words_follow_the_robots_left_and_right(make):
     assert [env.instruction_for(v).split()[-4] for v in range(3)] == ["left", "middle", "right"]
 
 
-def test_place_wine_success_needs_the_named_slot_and_an_upright_bottle(make):
-    env = _reset(make("DNAct-PlaceWine-v0"), 1, 1)  # middle
+@scene_check("DNAct-PlaceWine-v0")
+def success_needs_the_named_slot_and_an_upright_bottle(env):
+    env = _reset(env, 1, 1)  # middle
     rp, rq = env.actor_pose(env.wine_rack)
     for slot, expected in ((1, True), (0, False), (2, False)):
         centre = local_to_world(rp, rq, env.rack.slot_center(slot))
@@ -132,8 +159,8 @@ def test_place_wine_success_needs_the_named_slot_and_an_upright_bottle(make):
     assert not _success(env)
 
 
-def test_put_in_safe_shelf_words_are_ordered_by_height_and_success_needs_the_named_shelf(make):
-    env = make("DNAct-PutInSafe-v0")
+@scene_check("DNAct-PutInSafe-v0")
+def shelf_words_are_ordered_by_height_and_success_needs_the_named_shelf(env):
     heights = []
     for v in range(3):
         _reset(env, 3, v)
@@ -153,8 +180,8 @@ def test_put_in_safe_shelf_words_are_ordered_by_height_and_success_needs_the_nam
     assert not _success(env)  # in front of the opening is not inside
 
 
-def test_put_in_safe_note_starts_reachable_on_its_stand_overhanging_towards_the_robot(make):
-    env = make("DNAct-PutInSafe-v0")
+@scene_check("DNAct-PutInSafe-v0")
+def note_starts_reachable_on_its_stand_overhanging_towards_the_robot(env):
     for seed in SEEDS:
         _reset(env, seed, 0)
         mp, mq = env.actor_pose(env.money)
@@ -166,8 +193,9 @@ def test_put_in_safe_note_starts_reachable_on_its_stand_overhanging_towards_the_
         assert sp[0] - mp[0] > env.safe.outer_half[0] + 0.1  # in front of the safe
 
 
-def test_phone_on_base_success_needs_a_seated_aligned_phone(make):
-    env = _reset(make("DNAct-PhoneOnBase-v0"), 0, 0)
+@scene_check("DNAct-PhoneOnBase-v0")
+def success_needs_a_seated_aligned_phone(env):
+    env = _reset(env, 0, 0)
     assert not _success(env)
     bp, bq = env.actor_pose(env.phone_base)
     seat = local_to_world(bp, bq, env.base.slot_center(0) + np.array([0.0, 0.0, env.phone_half[2]]))
@@ -185,8 +213,8 @@ def test_phone_on_base_success_needs_a_seated_aligned_phone(make):
 # ----------------------------------------------------------------------------- size / category tasks
 
 
-def test_lift_cylinder_size_words_match_the_cylinders_and_success_needs_the_named_one(make):
-    env = make("DNAct-LiftCylinder-v0")
+@scene_check("DNAct-LiftCylinder-v0")
+def size_words_match_the_cylinders_and_success_needs_the_named_one(env):
     assert env.half_heights[SIZES.index("short")] < env.half_heights[SIZES.index("tall")]
     for v in range(2):
         _reset(env, 5, v)
@@ -199,8 +227,8 @@ def test_lift_cylinder_size_words_match_the_cylinders_and_success_needs_the_name
             env.set_actor_pose(cyl, [p[0], p[1], h])
 
 
-def test_meat_off_grill_starts_with_both_pieces_on_the_grill_and_success_needs_the_named_piece(make):
-    env = make("DNAct-MeatOffGrill-v0")
+@scene_check("DNAct-MeatOffGrill-v0")
+def starts_with_both_pieces_on_the_grill_and_success_needs_the_named_piece(env):
     for v, word in enumerate(("steak", "chicken")):
         _reset(env, 2, v)
         assert word in env.instruction
@@ -215,7 +243,28 @@ def test_meat_off_grill_starts_with_both_pieces_on_the_grill_and_success_needs_t
             env.set_actor_pose(meat, p, q)
 
 
-# ----------------------------------------------------------------------------- generalization
+@scene_check("DNAct-SlideBlock-v0")
+def success_when_the_block_rests_on_the_named_target(env):
+    _reset(env, 0, 2)
+    assert not _success(env)
+    tp, _ = env.actor_pose(env._target())
+    env.set_actor_pose(env.block, [tp[0], tp[1], env.block_half])
+    assert _success(env)  # resting on the target counts, whatever the block's size
+
+
+# ----------------------------------------------------------------------------- over the registry
+def test_every_task_has_scene_checks():
+    missing = [e for e in sorted(ALL_TASKS) if trained_task(e) not in SCENE_CHECKS and trained_task(e) not in EXPERT_CHECKED]
+    assert not missing, f"tasks with no scene checks here and not listed in EXPERT_CHECKED: {missing}"
+    assert not set(SCENE_CHECKS) & set(EXPERT_CHECKED)
+    assert set(SCENE_CHECKS) | set(EXPERT_CHECKED) <= set(suite.TASKS)
+
+
+@pytest.mark.parametrize("env_id,check", [(e, c) for e in sorted(ALL_TASKS) for c in SCENE_CHECKS.get(trained_task(e), {})])
+def test_scene_property(make, env_id, check):
+    SCENE_CHECKS[trained_task(env_id)][check](make(env_id))
+
+# ----------------------------------------------------------------------------- what the variants change
 
 
 def test_generalization_variants_keep_their_tasks_language_and_variations():
@@ -289,10 +338,6 @@ def test_large_slide_block_is_larger_than_the_training_block(make):
 
     large, base = make("DNAct-SlideBlockLarge-v0"), make("DNAct-SlideBlock-v0")
     assert half_size(large) >= 1.4 * half_size(base)
-    _reset(large, 0, 2)
-    tp, _ = large.actor_pose(large._target())
-    large.set_actor_pose(large.block, [tp[0], tp[1], large.block_half])
-    assert _success(large)  # resting on the target counts, whatever the block's size
 
 
 def test_place_discs_keeps_footprints_apart_and_reports_impossible_layouts():
