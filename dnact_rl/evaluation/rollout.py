@@ -148,6 +148,7 @@ def run_episodes(policy: TensorDictModuleBase, env: Any, specs: Sequence[Episode
     Yields ``(outcome, frames)`` per episode in schedule order (frames: first camera's RGB per
     keyframe, when ``keep_frames(spec)``). The global RNG is restored and the env closed after.
     """
+    from torchrl import set_auto_unwrap_transformed_env
     from torchrl.collectors import Collector
     from torchrl.envs import TransformedEnv
     from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -161,9 +162,12 @@ def run_episodes(policy: TensorDictModuleBase, env: Any, specs: Sequence[Episode
     collector = None
     with torch.random.fork_rng(devices=[]), set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         try:
-            collector = Collector(wrapped_env, seeded, frames_per_batch=1, total_frames=-1, trajs_per_batch=1,
-                                  traj_format="cat", max_frames_per_traj=max_keyframes,
-                                  exploration_type=ExplorationType.DETERMINISTIC, auto_register_policy_transforms=False)
+            # the collector adds its step counter as a TransformedEnv around ours: say explicitly that it flattens
+            # the two (torchrl's current default, which it warns about when left implicit)
+            with set_auto_unwrap_transformed_env(True):
+                collector = Collector(wrapped_env, seeded, frames_per_batch=1, total_frames=-1, trajs_per_batch=1,
+                                      traj_format="cat", max_frames_per_traj=max_keyframes,
+                                      exploration_type=ExplorationType.DETERMINISTIC, auto_register_policy_transforms=False)
             t0 = time.perf_counter()
             done: set[int] = set()
             for traj in collector:
