@@ -7,7 +7,9 @@ one notion of a stage being done (:func:`stage_status`).
 Each stage's cache key is a hash of the config sections it reads plus the key of the
 stage before it, so a changed config re-runs exactly the stages it affects (a new
 ``train.lr`` re-runs train and evaluate, a new ``features.extractor`` re-runs features,
-pretrain, train and evaluate). Each stage writes into ``<workdir>/<stage>/<name>-<key>/``
+pretrain, train and evaluate). The collect key also hashes the source of the code that makes the
+demos (:data:`DEMO_CODE` and each collected task's module, :func:`demo_code_hash`): demos recorded by
+an older expert are never reused after its code changes. Each stage writes into ``<workdir>/<stage>/<name>-<key>/``
 and finishes by writing ``stage.json`` (atomically) listing its outputs with sizes and
 checksums. A stage counts as done only when that manifest exists, names the same key
 and every listed output is present and unchanged; otherwise it runs again. The Prefect
@@ -36,6 +38,10 @@ MANIFEST = "stage.json"
 HOLDOUT = "holdout"
 #: the train stage's sub-folder of the offline diagnostic's CSV / PNG (:mod:`dnact_rl.diagnose`)
 DIAGNOSE = "diagnose"
+
+#: Modules whose code makes the stored demos, besides each collected task's own module (:func:`demo_code_hash`).
+DEMO_CODE = ("envs.base", "envs.simulator", "envs.planner", "envs.observation", "envs.cameras", "envs.tasks._builders",
+             "dnact_rl.data.collect", "dnact_rl.data.keyframes", "dnact_rl.data.actions")
 
 #: Config sections each stage reads (beyond what its upstream stage already hashed).
 STAGE_SECTIONS: dict[str, tuple[str, ...]] = {
@@ -67,7 +73,30 @@ def stage_key(cfg: DNActConfig, stage: str) -> str:
     parts = {"stage": stage, "sections": cfg.section_hash(*STAGE_SECTIONS[stage]), "upstream": stage_key(cfg, up) if up else None}
     if stage in ("collect", "pretrain"):  # the store also holds the pretraining tasks' demos
         parts["pretrain_tasks"] = list(cfg.pretrain.tasks)
+    if stage == "collect":
+        parts["demo_code"] = demo_code_hash(collect_tasks(cfg))
     return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def _module_source(module: str) -> bytes:
+    """The source bytes of ``module`` (found, not imported)."""
+    import importlib.util
+
+    spec = importlib.util.find_spec(module)
+    if spec is None or spec.origin is None:
+        raise StageError(f"cannot find the source of module {module!r} to key the collect stage")
+    return Path(spec.origin).read_bytes()
+
+
+def demo_code_hash(tasks: Sequence[str]) -> str:
+    """Hash of the source of :data:`DEMO_CODE` and of the modules defining ``tasks`` (the experts and scenes)."""
+    from envs.tasks import get_task_class
+
+    modules = sorted(set(DEMO_CODE) | {get_task_class(t).__module__ for t in tasks})
+    h = hashlib.sha256()
+    for m in modules:
+        h.update(m.encode() + b"\0" + _module_source(m) + b"\0")
+    return h.hexdigest()[:12]
 
 
 def method_name(cfg: DNActConfig) -> str:

@@ -29,6 +29,24 @@ def test_changed_config_changes_exactly_the_downstream_stage_keys(override, firs
     assert all(a[s] != b[s] for s in STAGES[i:]), (a, b)
 
 
+def test_a_change_to_the_code_that_makes_the_demos_changes_every_stage_key(monkeypatch):
+    """Demos recorded by an older expert are not reused: the collect key hashes the collected tasks' modules and the
+    demo-making code; a task module outside the collected tasks does not matter."""
+    import dnact_rl.pipeline as P
+
+    cfg = make_config("tiny")  # TurnTap, LiftCylinder, SlideBlock
+    before = _keys(cfg)
+    assert _keys(cfg) == before  # stable
+    real = P._module_source
+    for module, changes in (("envs.tasks.turn_tap", True), ("envs.planner", True), ("envs.tasks.open_door", False)):
+        monkeypatch.setattr(P, "_module_source", lambda m, module=module: real(m) + (b"# edited" if m == module else b""))
+        after = _keys(cfg)
+        assert all((after[s] != before[s]) == changes for s in STAGES), (module, before, after)
+    monkeypatch.setattr(P, "_module_source", real)
+    with pytest.raises(StageError, match="cannot find the source of module 'envs.no_such_module'"):
+        P._module_source("envs.no_such_module")
+
+
 def test_unknown_stage_is_rejected():
     with pytest.raises(StageError, match="unknown stage 'deploy'"):
         stage_key(make_config("tiny"), "deploy")
