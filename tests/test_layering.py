@@ -34,7 +34,9 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("agent, objectives", ("dnact_rl.agent", "dnact_rl.objectives")),
     # results, statistics, tables and every plot: what training writes its curves with
     ("reports", ("dnact_rl.evaluation.stats", "dnact_rl.evaluation.results", "dnact_rl.evaluation.report")),
+    # packages: train (dataset, distributed, checkpoints, loop), pretrain (scenes, synthetic, rendering, checkpoints, loop)
     ("train, pretrain", ("dnact_rl.train", "dnact_rl.pretrain")),
+    # diagnose is a package too (metrics, data, report, runner); it loads policies with train
     ("evaluation, diagnose", ("dnact_rl.evaluation", "dnact_rl.diagnose")),
     ("pipeline, compare", ("dnact_rl.pipeline", "dnact_rl.compare")),
     ("flows", ("flows",)),

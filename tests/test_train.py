@@ -437,7 +437,7 @@ def test_training_fits_the_instruction_whitening_and_the_checkpoint_keeps_it(tmp
 
 
 def test_loss_history_skips_a_torn_line_and_a_resume_drops_the_steps_it_retrains(tmp_path):
-    from dnact_rl.train import _truncate_history, read_history
+    from dnact_rl.train.checkpoints import _truncate_history, read_history
 
     path = tmp_path / "losses.jsonl"
     path.write_text('{"step": 2, "loss": 1.0}\n{"step": 4, "loss": 0.5}\n{"step": 6, "lo')

@@ -1,0 +1,172 @@
+"""What the training loop feeds on: the keyframe dataset with its point pool, the v_s cache and
+SE(3) augmentation (per batch, and as augmented copies whose v_s is computed on the moved scene)."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+
+from dnact_rl import keys as K
+from dnact_rl.agent import SemanticFeatures
+from dnact_rl.config import DNActConfig
+
+
+# ----------------------------------------------------------------------------- v_s cache
+def compute_semantic_features(dataset: TensorDictBase, encoder: nn.Module, cfg: DNActConfig, batch_size: int = 4,
+                              progress: bool = False) -> TensorDict:
+    """The v_s cache: frozen-encoder features at every keyframe sample's ``POINTS``.
+
+    Args:
+        dataset: TensorDict[K] with ``POINT_MAP, POINT_MASK, RGB`` (the full point cloud) and ``POINTS``.
+        encoder: the frozen 3D encoder (``dnact_rl.pretrain.load_encoder``).
+        cfg: configuration (``env.bounds``, ``voxel.resolution``).
+        batch_size: observations voxelised and encoded at once.
+
+    Returns:
+        TensorDict[K] with ``SEMANTIC_FEATURES`` (K, N, D_s) float32.
+    """
+    missing = [k for k in (K.POINT_MAP, K.POINT_MASK, K.RGB, K.POINTS) if k not in dataset.keys()]
+    if missing:
+        raise KeyError(f"compute_semantic_features: the dataset lacks {missing}")
+    module = encoder if isinstance(encoder, SemanticFeatures) else SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution)
+    module.eval()
+    device = next(module.encoder.parameters()).device
+    n = dataset.shape[0]
+    out = []
+    rows = range(0, n, batch_size)
+    if progress:
+        from tqdm.auto import tqdm
+
+        rows = tqdm(rows, desc="v_s cache", unit="batch")
+    for s in rows:
+        b = dataset[s:s + batch_size].select(K.POINT_MAP, K.POINT_MASK, K.RGB, K.POINTS).to(device)
+        out.append(module(b[K.POINT_MAP], b[K.POINT_MASK], b[K.RGB], b[K.POINTS]).float().cpu())
+    return TensorDict({K.SEMANTIC_FEATURES: torch.cat(out)}, batch_size=[n])
+
+
+# ----------------------------------------------------------------------------- point pool
+def training_dataset(store_dir: str | Path, cfg: DNActConfig, language_encoder: Any, **kwargs: Any) -> TensorDict:
+    """The keyframe dataset ``train_policy`` expects: ``train.point_pool × pointnext.num_points`` points
+    per keyframe (see :func:`subsample_points`) and the store's intermediate samples; ``kwargs`` go to
+    ``build_keyframe_dataset``."""
+    from dnact_rl.data.replay import build_keyframe_dataset
+
+    pooled = cfg.replace(**{"pointnext.num_points": cfg.pointnext.num_points * cfg.train.point_pool})
+    kwargs.setdefault("intermediate", True)  # PerAct's demo augmentation, where the store has it (demos.intermediate_every)
+    return build_keyframe_dataset(store_dir, pooled, language_encoder, **kwargs)
+
+
+def subsample_points(batch: TensorDictBase, num_points: int) -> TensorDictBase:
+    """Draw ``num_points`` of each sample's stored point pool (``train.point_pool``), the same indices for
+    ``POINTS``, ``POINT_RGB`` and the cached ``SEMANTIC_FEATURES``; uses the (checkpointed) global torch RNG."""
+    pool = batch[K.POINTS].shape[-2]
+    if pool == num_points:
+        return batch
+    if pool < num_points:
+        raise ValueError(f"batch has {pool} points per sample, fewer than pointnext.num_points={num_points}")
+    lead = batch[K.POINTS].shape[:-2]
+    idx = torch.rand(*lead, pool).argsort(dim=-1)[..., :num_points]
+    out = batch.clone(False)
+    for key in (K.POINTS, K.POINT_RGB, K.SEMANTIC_FEATURES):
+        if key in batch.keys():
+            v = batch[key]
+            out.set(key, torch.gather(v, -2, idx.unsqueeze(-1).expand(*idx.shape, v.shape[-1])))
+    return out
+
+
+# ----------------------------------------------------------------------------- augmentation
+def augment_batch(batch: TensorDictBase, cfg: DNActConfig, max_tries: int = 10,
+                  keep_semantic_features: bool = False) -> TensorDictBase:
+    """SE(3) augmentation: a random translation (±``train.augment_translation`` m per axis) and yaw
+    (±``train.augment_yaw_deg``) about the vertical axis through the workspace centre.
+
+    Applied consistently to ``POINTS, POINT_MAP`` (the full cloud, for the v_s recompute),
+    the TCP pose in ``PROPRIO``, ``TARGET_TRANS``, ``TARGET_ROT`` and ``ACTION_SEQ``.
+    Perturbations that would move the target outside the workspace are redrawn (up to
+    ``max_tries``; a sample that never fits is left unchanged). Draws from the global RNG,
+    so checkpointed RNG states make resumed runs exact. ``SEMANTIC_FEATURES`` are dropped
+    (recomputed on the moved scene by the network) unless ``keep_semantic_features``, which
+    keeps each point's cached v_s attached to the moved point (``train.augment_recompute=False``).
+    """
+    from dnact_rl.data.actions import denormalize_action, normalize_action
+    from dnact_rl.data.rotation import bins_to_quaternion, quaternion_to_bins
+    from dnact_rl.geometry import matrix_to_quaternion, quaternion_to_matrix
+
+    td = batch.clone(False)
+    B = td.shape[0]
+    bounds = torch.as_tensor(cfg.env.bounds, dtype=torch.float32)
+    lo, hi = bounds[0], bounds[1]
+    centre = (lo + hi) / 2
+    centre = torch.stack([centre[0], centre[1], torch.tensor(0.0)])
+    t_max, yaw_max = cfg.train.augment_translation, math.radians(cfg.train.augment_yaw_deg)
+    target = td[K.TARGET_TRANS].float()
+    shift = torch.zeros(B, 3)
+    rot = torch.eye(3).expand(B, 3, 3).clone()
+    pending = torch.ones(B, dtype=torch.bool)
+    for _ in range(max_tries):
+        s = (torch.rand(B, 3) * 2 - 1) * t_max
+        a = (torch.rand(B) * 2 - 1) * yaw_max
+        c, sn = torch.cos(a), torch.sin(a)
+        r = torch.zeros(B, 3, 3)
+        r[:, 0, 0], r[:, 0, 1], r[:, 1, 0], r[:, 1, 1], r[:, 2, 2] = c, -sn, sn, c, 1.0
+        moved = torch.einsum("bij,bj->bi", r, target - centre) + centre + s
+        ok = pending & ((moved >= lo) & (moved <= hi)).all(-1)
+        shift[ok], rot[ok] = s[ok], r[ok]
+        pending &= ~ok
+        if not bool(pending.any()):
+            break
+
+    def move(p: torch.Tensor) -> torch.Tensor:  # (B, ..., 3) world points
+        flat = p.reshape(B, -1, 3).float()
+        out = torch.einsum("bij,bnj->bni", rot, flat - centre) + centre + shift.unsqueeze(1)
+        return out.reshape(p.shape).to(p.dtype)
+
+    def turn(q: torch.Tensor) -> torch.Tensor:  # (B, ..., 4) wxyz
+        m = quaternion_to_matrix(q.reshape(B, -1, 4).double())
+        out = matrix_to_quaternion(rot.double().unsqueeze(1) @ m)
+        return out.reshape(q.shape).to(q.dtype)
+
+    td[K.POINTS] = move(td[K.POINTS])
+    if K.POINT_MAP in td.keys():
+        td[K.POINT_MAP] = move(td[K.POINT_MAP])
+    td[K.TARGET_TRANS] = move(td[K.TARGET_TRANS].unsqueeze(1)).squeeze(1)
+    q_target = bins_to_quaternion(td[K.TARGET_ROT].reshape(B, 3), cfg.policy.rotation_bins)
+    td[K.TARGET_ROT] = quaternion_to_bins(turn(q_target.unsqueeze(1)).squeeze(1), cfg.policy.rotation_bins).reshape(td[K.TARGET_ROT].shape)
+    prop = td[K.PROPRIO].clone()
+    prop[:, :3] = move(prop[:, :3].unsqueeze(1)).squeeze(1)
+    prop[:, 3:7] = turn(prop[:, 3:7].unsqueeze(1)).squeeze(1)
+    td[K.PROPRIO] = prop
+    if K.ACTION_SEQ in td.keys():
+        seq = denormalize_action(td[K.ACTION_SEQ].float(), cfg.env.bounds)
+        seq = torch.cat([move(seq[..., :3]), turn(seq[..., 3:7]), seq[..., 7:]], dim=-1)
+        td[K.ACTION_SEQ] = normalize_action(seq, cfg.env.bounds).to(td[K.ACTION_SEQ].dtype)
+    if not keep_semantic_features:
+        td.pop(K.SEMANTIC_FEATURES, None)  # stale after moving the scene: recomputed by the network
+    return td
+
+
+def augmented_copies(dataset: TensorDictBase, cfg: DNActConfig) -> TensorDictBase:
+    """``dataset`` followed by ``train.augment_copies`` SE(3)-augmented copies of every row (:func:`augment_batch`).
+
+    The copies move the full point cloud (``POINT_MAP``) with the points and targets, so the v_s
+    computed afterwards from the moved scene matches the moved points — augmentation
+    consistent with the cached v_s. Drawn from a private RNG stream seeded by ``train.seed``
+    (the global RNG is left as it was), so the same config gives the same copies.
+    """
+    copies = int(cfg.train.augment_copies)
+    if copies == 0:
+        return dataset
+    if K.POINT_MAP not in dataset.keys():
+        raise KeyError("train.augment_copies > 0 needs the full point clouds (POINT_MAP) in the dataset "
+                       "(build it with include_images=True)")
+    if K.SEMANTIC_FEATURES in dataset.keys():
+        raise ValueError("train.augment_copies > 0: augment the dataset before its v_s cache is computed, not after")
+    base = dataset.to_tensordict() if hasattr(dataset, "to_tensordict") else dataset
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(cfg.train.seed) + 104_729)
+        moved = [augment_batch(base, cfg) for _ in range(copies)]
+    return torch.cat([base, *moved])
