@@ -8,7 +8,7 @@ import torch
 
 from mani_skill.utils.registration import register_env
 
-from dnact_rl.geometry import axes_quat
+from dnact_rl.geometry import axes_quat, quat_to_matrix
 from envs.base import DNActTaskEnv, keyframe
 from envs.spec import TaskSpec
 
@@ -140,9 +140,7 @@ class OpenDoorEnv(DNActTaskEnv):
     def handle_grasp(self, angle: float) -> tuple[np.ndarray, np.ndarray]:
         """TCP pose (position, wxyz) grasping the named door's handle at hinge ``angle``."""
         p, q = self.actor_pose(self.cabinet)
-        from transforms3d.quaternions import quat2mat
-
-        rc = quat2mat(q)
+        rc = quat_to_matrix(q)
         sign = 1.0 if self.variation == 0 else -1.0
         hinge = np.array([0.0, sign * self.width / 2, 0.0])
         door_w = self.width / 2 - 0.002
@@ -161,17 +159,10 @@ class OpenDoorEnv(DNActTaskEnv):
     def expert_keyframes(self) -> Iterator[np.ndarray]:
         """Pre-grasp in front of the handle, grasp it, pull it round the hinge, let go."""
         pos, quat = self.handle_grasp(0.0)
-        approach = np.asarray(quat_axis(quat, 2))
+        approach = quat_to_matrix(quat)[:, 2]
         yield keyframe(pos - 0.10 * approach, quat, 1, 0)
         pos, quat = self.handle_grasp(float(self.door_angles()[0, self.variation]))
         yield keyframe(pos, quat, 0, 1)
         for i, angle in enumerate(ARC_ANGLES):
             pos, quat = self.handle_grasp(angle)
             yield keyframe(pos, quat, 1 if i == len(ARC_ANGLES) - 1 else 0, 1)
-
-
-def quat_axis(q: np.ndarray, axis: int) -> np.ndarray:
-    """Column ``axis`` of the rotation matrix of the wxyz quaternion ``q``."""
-    from transforms3d.quaternions import quat2mat
-
-    return quat2mat(q)[:, axis]

@@ -8,7 +8,7 @@ import torch
 
 from mani_skill.utils.registration import register_env
 
-from dnact_rl.geometry import axes_quat, quat_yaw, top_down_quat
+from dnact_rl.geometry import axes_quat, quat_to_matrix, quat_yaw, top_down_quat
 from envs.base import DNActTaskEnv, keyframe
 from envs.spec import TaskSpec
 
@@ -159,10 +159,8 @@ class PutInDrawerEnv(DNActTaskEnv):
         k = self.drawer_index(self.variation)
         drawer = self.drawers[k]
         dp, dq = self.actor_pose(drawer)
-        from transforms3d.quaternions import quat2mat
-
         ip, _ = self.actor_pose(self.item)
-        local = quat2mat(dq).T @ (ip - dp)  # item in the drawer frame
+        local = quat_to_matrix(dq).T @ (ip - dp)  # item in the drawer frame
         floor_z = self.plinth + k * self.bay + 0.014
         inside = (0.0 < local[0] < self.tray_depth) and abs(local[1]) < self.tray_inner and floor_z < local[2] < floor_z + 0.06
         held = bool(self.agent.is_grasping(self.item)[0])
@@ -171,9 +169,7 @@ class PutInDrawerEnv(DNActTaskEnv):
 
     def _chest_frame(self) -> tuple[np.ndarray, np.ndarray, float]:
         p, q = self.actor_pose(self.chest)
-        from transforms3d.quaternions import quat2mat
-
-        return p, quat2mat(q), quat_yaw(q)
+        return p, quat_to_matrix(q), quat_yaw(q)
 
     def handle_grasp(self, opening: float) -> tuple[np.ndarray, np.ndarray]:
         """TCP pose grasping the named drawer's handle when the drawer is pulled out by ``opening``."""
@@ -189,7 +185,7 @@ class PutInDrawerEnv(DNActTaskEnv):
         k = self.drawer_index(self.variation)
         opening = float(self.drawer_openings()[0, k])
         pos, quat = self.handle_grasp(opening)
-        approach = axes_from_quat(quat)[:, 2]
+        approach = quat_to_matrix(quat)[:, 2]
         yield keyframe(pos - 0.10 * approach, quat, 1, 0)
         yield keyframe(pos, quat, 0, 1)
         pos, quat = self.handle_grasp(opening + PULL_DISTANCE)
@@ -218,10 +214,3 @@ class PutInDrawerEnv(DNActTaskEnv):
         place_z = floor_z + self.item_half + 0.005 + 0.008
         yield keyframe([target[0], target[1], place_z], place_q, 1, 1)
         yield keyframe([target[0], target[1], place_z + 0.10], place_q, 1, 1)
-
-
-def axes_from_quat(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix (columns: the frame's x, y, z axes) of a wxyz quaternion."""
-    from transforms3d.quaternions import quat2mat
-
-    return quat2mat(q)
