@@ -39,12 +39,17 @@ CHAMPION = "champion"
 
 
 def _unit_runner(cfg):
-    """Evaluation units as Prefect tasks on the flow's task runner — except with the default thread runner,
-    where rollouts run one at a time (SAPIEN is not thread-safe), so they go to ``eval.workers`` processes."""
-    import os
+    """Evaluation units as Prefect tasks on the flow's task runner — except on a thread runner (the default),
+    where rollouts run one at a time (SAPIEN is not thread-safe), so they go to ``eval.workers`` processes.
+
+    The runner the flow run actually has decides (not ``DNACT_TASK_RUNNER``): a flow given a Dask runner with
+    ``with_options(task_runner=...)`` fans its units out on the cluster."""
+    from prefect.context import FlowRunContext
+    from prefect.task_runners import ThreadPoolTaskRunner
 
     workers = eval_workers(cfg)
-    if workers > 1 and os.environ.get("DNACT_TASK_RUNNER", "threads") == "threads":
+    runner = getattr(FlowRunContext.get(), "task_runner", None)
+    if workers > 1 and (runner is None or isinstance(runner, ThreadPoolTaskRunner)):
         return run_units_in_processes(eval_unit, workers, progress=True, desc="evaluate units")
     return mapped(evaluate_unit)
 

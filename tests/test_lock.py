@@ -1,4 +1,5 @@
-"""requirements.lock (what scripts/setup.sh installs) pins every dependency pyproject declares, within its bounds."""
+"""requirements.lock (what scripts/setup.sh installs) pins every dependency pyproject declares, within its bounds;
+requirements-dask.lock pins the dask extra on top."""
 from __future__ import annotations
 
 import tomllib
@@ -11,9 +12,9 @@ from packaging.version import Version
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _lock() -> dict[str, Version]:
+def _lock(name: str = "requirements.lock") -> dict[str, Version]:
     pins: dict[str, Version] = {}
-    for raw in (ROOT / "requirements.lock").read_text().splitlines():
+    for raw in (ROOT / name).read_text().splitlines():
         line = raw.split("#", 1)[0].strip()
         if not line:
             continue
@@ -45,3 +46,14 @@ def test_the_lock_keeps_the_cpu_torch_and_not_the_project_itself():
     pins = _lock()
     assert pins["torch"].public == "2.13.0" and pins["torch"].local in (None, "cpu")  # the CPU wheel
     assert "dnact-rl" not in pins  # the project is installed editable on top, without dependencies
+
+
+def test_the_dask_lock_pins_the_dask_extra_and_only_what_the_main_lock_does_not():
+    """requirements-dask.lock (scripts/test.sh installs it on top of requirements.lock) adds the dask extra."""
+    base, dask = _lock(), _lock("requirements-dask.lock")
+    assert not set(base) & set(dask), f"pinned in both locks: {sorted(set(base) & set(dask))}"
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    for req in map(Requirement, project["optional-dependencies"]["dask"]):
+        key = canonicalize_name(req.name)
+        assert key in dask, f"{req.name} is in the dask extra but not pinned in requirements-dask.lock"
+        assert req.specifier.contains(dask[key], prereleases=True), f"requirements-dask.lock pins {req.name}=={dask[key]}, outside {req.specifier}"
