@@ -18,8 +18,15 @@ import sys
 import dnact_rl  # noqa: F401  (process environment)
 
 
-def deployments(preset: str = "tiny", workdir: str = "runs/served"):
-    """RunnerDeployments of the pipeline and each stage flow, with default parameters."""
+def deployments(preset: str = "tiny", workdir: str = "runs/served", by_module: bool = False):
+    """RunnerDeployments of the pipeline and each stage flow, with default parameters.
+
+    ``by_module``: entrypoints are module paths (``flows.dnact_pipeline.dnact_pipeline``), which a worker on any
+    machine with the project installed imports; Prefect refuses file-path entrypoints for a work pool without
+    an image or remote storage ("Either an image or remote storage location must be provided").
+    """
+    from prefect.types.entrypoint import EntrypointType
+
     from flows.collect_demos import collect_demos_flow
     from flows.dnact_pipeline import dnact_pipeline
     from flows.evaluate import evaluate_flow
@@ -28,14 +35,15 @@ def deployments(preset: str = "tiny", workdir: str = "runs/served"):
     from flows.train import train_flow
 
     base = {"preset": preset, "workdir": workdir}
+    kind = {"entrypoint_type": EntrypointType.MODULE_PATH} if by_module else {}
     return [
         dnact_pipeline.to_deployment(name="dnact-pipeline", parameters=dict(base), tags=["dnact"],
-                                     description="collect → features → pretrain → train → evaluate"),
-        collect_demos_flow.to_deployment(name="collect-demos", parameters=dict(base), tags=["dnact", "stage"]),
-        extract_features_flow.to_deployment(name="extract-features", parameters=dict(base), tags=["dnact", "stage"]),
-        pretrain_flow.to_deployment(name="pretrain", parameters=dict(base), tags=["dnact", "stage"]),
-        train_flow.to_deployment(name="train", parameters=dict(base), tags=["dnact", "stage"]),
-        evaluate_flow.to_deployment(name="evaluate", parameters=dict(base), tags=["dnact", "stage"]),
+                                     description="collect → features → pretrain → train → evaluate", **kind),
+        collect_demos_flow.to_deployment(name="collect-demos", parameters=dict(base), tags=["dnact", "stage"], **kind),
+        extract_features_flow.to_deployment(name="extract-features", parameters=dict(base), tags=["dnact", "stage"], **kind),
+        pretrain_flow.to_deployment(name="pretrain", parameters=dict(base), tags=["dnact", "stage"], **kind),
+        train_flow.to_deployment(name="train", parameters=dict(base), tags=["dnact", "stage"], **kind),
+        evaluate_flow.to_deployment(name="evaluate", parameters=dict(base), tags=["dnact", "stage"], **kind),
     ]
 
 
@@ -46,11 +54,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--work-pool", default=None, help="deploy to this work pool (workers run the flows) instead of serving here")
     p.add_argument("--limit", type=int, default=1, help="concurrent runs served by this process")
     args = p.parse_args(argv)
-    deps = deployments(args.preset, args.workdir)
+    deps = deployments(args.preset, args.workdir, by_module=bool(args.work_pool))
     if args.work_pool:
         from prefect import deploy
 
-        deploy(*deps, work_pool_name=args.work_pool, build=False, push=False)
+        deploy(*deps, work_pool_name=args.work_pool, build=False, push=False, print_next_steps_message=False,
+               ignore_warnings=True)
         sys.stdout.write(f"deployed {len(deps)} deployments to work pool {args.work_pool!r}\n")
         return 0
     from prefect import serve
