@@ -59,8 +59,13 @@ def task_runner_for(kind: str | None = None, max_workers: int | None = None):
     if kind == "processes":
         return ProcessPoolTaskRunner(max_workers=workers)
     if kind == "dask":
+        from prefect.settings import PREFECT_API_URL
         from prefect_dask import DaskTaskRunner  # optional: pip install prefect-dask
 
+        if not PREFECT_API_URL.value():
+            log.warning("DNACT_TASK_RUNNER=dask without PREFECT_API_URL: every Dask worker starts a temporary Prefect "
+                        "server of its own (measured: ~30 s each, and its task runs are lost); start `prefect server "
+                        "start` and export PREFECT_API_URL where the flow and the Dask workers run")
         return DaskTaskRunner(address=os.environ.get("DNACT_DASK_ADDRESS"))
     if kind == "ray":
         from prefect_ray import RayTaskRunner  # optional: pip install prefect-ray
