@@ -34,7 +34,7 @@ def test_a_change_to_the_code_that_makes_the_demos_changes_every_stage_key(monke
     demo-making code; a task module outside the collected tasks does not matter."""
     import dnact_rl.pipeline as P
 
-    cfg = make_config("tiny")  # TurnTap, LiftCylinder, SlideBlock
+    cfg = make_config("tiny")  # TurnTap, LiftCylinder, MeatOffGrill
     before = _keys(cfg)
     assert _keys(cfg) == before  # stable
     real = P._module_source
