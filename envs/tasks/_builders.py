@@ -1,4 +1,4 @@
-"""Primitive-built fixtures and scene placement shared by the second half of the task suite.
+"""Primitive-built fixtures (grill, rack, safe, base, bowls, stick ...) and scene placement shared by the tasks that import them.
 
 Every fixture is assembled from SAPIEN boxes / cylinders (nothing to download) and is
 described by a small frozen geometry dataclass, so that scene building, the scripted experts

@@ -13,7 +13,6 @@ from envs.tasks import GENERALIZATION, TASKS, get_task_class
 
 ALL_TASKS = {**TASKS, **GENERALIZATION}
 IMAGE_SIZE = 32
-OWN_TASKS = ("DNAct-SlideBlock-v0", "DNAct-PutInDrawer-v0", "DNAct-OpenDoor-v0", "DNAct-TurnTap-v0", "DNAct-StackBlocks-v0")
 
 
 def _state(env) -> np.ndarray:
@@ -43,9 +42,18 @@ def task_env(request):
 
 
 # ----------------------------------------------------------------------------- registry
-def test_registry_holds_own_tasks_and_splits_generalization():
-    for env_id in OWN_TASKS:
-        assert env_id in TASKS
+def test_registry_holds_every_task_module_and_splits_generalization():
+    """Every module of ``envs/tasks`` (but the shared builders and the generalization variants) registers a task."""
+    import importlib
+    import pkgutil
+
+    import envs.tasks
+
+    modules = [m.name for m in pkgutil.iter_modules(envs.tasks.__path__) if not m.name.startswith("_") and m.name != "generalization"]
+    assert len(modules) >= 10
+    for name in modules:
+        module = importlib.import_module(f"envs.tasks.{name}")
+        assert any(cls.__module__ == module.__name__ for cls in TASKS.values()), f"envs.tasks.{name} registers no task"
     assert list(TASKS) == sorted(TASKS) and list(GENERALIZATION) == sorted(GENERALIZATION)
     for env_id, cls in TASKS.items():
         assert cls.SPEC.env_id == env_id and cls.SPEC.generalization_of is None
