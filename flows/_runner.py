@@ -45,6 +45,27 @@ def mapped(task):
     return run
 
 
+def units_runner(task, fn, workers: int, desc: str = "units"):
+    """The ``run_units`` of a stage whose units are simulator work (collection, rollouts).
+
+    On the flow's task runner as Prefect tasks (``task`` mapped over the units: Dask / Ray / process pools fan
+    them out) — except on a thread runner (the default), where SAPIEN, which is not thread-safe, would run them
+    one at a time: there ``fn`` (the module-level unit function ``task`` wraps) goes to ``workers`` local
+    processes. The runner the flow run actually has decides, not ``DNACT_TASK_RUNNER``, so a flow given a Dask
+    runner with ``with_options(task_runner=...)`` fans its units out on the cluster. Units are deterministic:
+    the results do not depend on where they ran.
+    """
+    from prefect.context import FlowRunContext
+    from prefect.task_runners import ThreadPoolTaskRunner
+
+    from dnact_rl.runtime import run_units_in_processes
+
+    runner = getattr(FlowRunContext.get(), "task_runner", None)
+    if workers > 1 and (runner is None or isinstance(runner, ThreadPoolTaskRunner)):
+        return run_units_in_processes(fn, workers, progress=True, desc=desc)
+    return mapped(task)
+
+
 def task_runner_for(kind: str | None = None, max_workers: int | None = None):
     """Prefect task runner for fan-out: ``threads`` (default) or ``processes`` on one machine;
     ``dask`` / ``ray`` across machines when ``prefect-dask`` / ``prefect-ray`` are installed.

@@ -6,7 +6,8 @@ from prefect import flow, task
 from dnact_rl import pipeline
 from dnact_rl.config import DNActConfig
 from dnact_rl.pipeline import cache_key_from_params
-from flows._runner import call_stage, mapped, resolve_config, task_runner_for
+from dnact_rl.runtime import default_workers
+from flows._runner import call_stage, resolve_config, task_runner_for, units_runner
 
 
 @task(name="collect-task-demos", retries=2, retry_delay_seconds=2)
@@ -18,7 +19,8 @@ def collect_task_demos(unit: dict) -> dict:
 @task(name="collect-demos", cache_key_fn=cache_key_from_params, persist_result=True)
 def collect_stage_task(config_json: str, workdir: str, stage: str, key: str) -> str:
     cfg = DNActConfig.from_json(config_json)
-    return str(pipeline.run_stage("collect", cfg, workdir, run_units=mapped(collect_task_demos)).folder)
+    run_units = units_runner(collect_task_demos, pipeline.collect_unit, default_workers(), desc="collect units")
+    return str(pipeline.run_stage("collect", cfg, workdir, run_units=run_units).folder)
 
 
 def collect(cfg, workdir) -> str:

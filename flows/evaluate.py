@@ -11,8 +11,7 @@ from dnact_rl import pipeline
 from dnact_rl.config import DNActConfig
 from dnact_rl.evaluation import eval_unit, eval_workers
 from dnact_rl.pipeline import cache_key_from_params, read_manifest
-from dnact_rl.runtime import run_units_in_processes
-from flows._runner import call_stage, mapped, resolve_config, stage_tracking, task_runner_for, tracking_ids
+from flows._runner import call_stage, resolve_config, stage_tracking, task_runner_for, tracking_ids, units_runner
 
 
 @task(name="evaluate-unit", retries=1, retry_delay_seconds=2)
@@ -39,19 +38,8 @@ CHAMPION = "champion"
 
 
 def _unit_runner(cfg):
-    """Evaluation units as Prefect tasks on the flow's task runner — except on a thread runner (the default),
-    where rollouts run one at a time (SAPIEN is not thread-safe), so they go to ``eval.workers`` processes.
-
-    The runner the flow run actually has decides (not ``DNACT_TASK_RUNNER``): a flow given a Dask runner with
-    ``with_options(task_runner=...)`` fans its units out on the cluster."""
-    from prefect.context import FlowRunContext
-    from prefect.task_runners import ThreadPoolTaskRunner
-
-    workers = eval_workers(cfg)
-    runner = getattr(FlowRunContext.get(), "task_runner", None)
-    if workers > 1 and (runner is None or isinstance(runner, ThreadPoolTaskRunner)):
-        return run_units_in_processes(eval_unit, workers, progress=True, desc="evaluate units")
-    return mapped(evaluate_unit)
+    """Evaluation units on the flow's task runner, or ``eval.workers`` local processes on a thread runner."""
+    return units_runner(evaluate_unit, eval_unit, eval_workers(cfg), desc="evaluate units")
 
 
 def _register_champion(tracker, cfg, out: Path, train_dirs: dict[int, str]) -> None:
