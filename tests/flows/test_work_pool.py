@@ -3,14 +3,13 @@ through a Prefect worker to Completed (README "Deployments and other machines").
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
-from test_deploy import _free_port, _wait_http
+from _prefect_server import PREFECT, prefect_server, stop
 
 pytestmark = pytest.mark.slow
 
@@ -20,22 +19,19 @@ POOL = "dnact-test"
 
 
 def test_smoke_pipeline_runs_through_a_worker_of_a_process_work_pool(tmp_path):
-    port = _free_port()
-    env = {**os.environ, "PREFECT_HOME": str(tmp_path / "prefect"), "PREFECT_API_URL": f"http://127.0.0.1:{port}/api",
-           "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "PREFECT_WORKER_QUERY_SECONDS": "2"}
-    prefect = str(Path(sys.executable).with_name("prefect"))
+    with prefect_server(tmp_path / "prefect", PREFECT_WORKER_QUERY_SECONDS="2") as env:
+        _run_through_a_worker(tmp_path, env, PREFECT)
 
+
+def _run_through_a_worker(tmp_path: Path, env: dict[str, str], prefect: str) -> None:
     def cli(*args: str, timeout: float = 120) -> str:
         out = subprocess.run([*args], env=env, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
         assert out.returncode == 0, f"{args}: {out.stdout[-3000:]}{out.stderr[-3000:]}"
         return out.stdout
 
-    server = subprocess.Popen([prefect, "server", "start", "--host", "127.0.0.1", "--port", str(port)], env=env,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
     worker = None
     worker_log = tmp_path / "worker.log"
     try:
-        _wait_http(f"http://127.0.0.1:{port}/api/health", 180)
         cli(prefect, "work-pool", "create", POOL, "--type", "process")
         with open(worker_log, "w") as log:  # outside the repository: the flows are imported as modules of the project
             worker = subprocess.Popen([prefect, "worker", "start", "--pool", POOL, "--limit", "1"], env=env, cwd=tmp_path,
@@ -60,10 +56,4 @@ print([(r.name, r.state_type.value, r.work_pool_name) for r in runs if r.deploym
         results = list((workdir / "evaluate").glob("*/final/results.json"))
         assert len(results) == 1 and TASK in results[0].read_text(), results
     finally:
-        for p in (worker, server):
-            if p is not None:
-                p.terminate()
-                try:
-                    p.wait(timeout=30)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+        stop(worker)
