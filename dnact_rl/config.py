@@ -480,6 +480,9 @@ class EvalConfig(_Section):
     # processes the evaluate stage fans its units (checkpoint × task) over; 0 = one per CPU core, at most 4.
     # Units are deterministic, so the results do not depend on it.
     workers: int = 0
+    # episodes of one task in one unit (0 = all of them): smaller units share the workers evenly when tasks take
+    # unequal time (a MeatOffGrill episode takes ~3x a TurnTap one); each unit reloads the policy and the env
+    unit_episodes: int = 0
 
     def __post_init__(self) -> None:
         _positive(self, "episodes_per_task", "validation_episodes")
@@ -493,6 +496,8 @@ class EvalConfig(_Section):
         _check(0 < self.confidence < 1, "eval.confidence", "must be in (0, 1)", self.confidence)
         _check(isinstance(self.workers, int) and not isinstance(self.workers, bool) and self.workers >= 0,
                "eval.workers", "must be an int >= 0 (0 = one per CPU core)", self.workers)
+        _check(isinstance(self.unit_episodes, int) and not isinstance(self.unit_episodes, bool) and self.unit_episodes >= 0,
+               "eval.unit_episodes", "must be an int >= 0 (0 = a task's episodes in one unit)", self.unit_episodes)
         _check(len(self.seeds) > 0, "eval.seeds", "must list at least one seed", self.seeds)
         _check(self.seed_base >= 10_000, "eval.seed_base", "must be >= 10000 so evaluation never reuses demo seeds", self.seed_base)
         _check(self.validation_seed_base >= self.seed_base + 1000 * (max(self.seeds) + 1), "eval.validation_seed_base",
@@ -618,8 +623,9 @@ def tiny_config() -> DNActConfig:
         train=TrainConfig(batch_size=16, lr=1e-3, lr_schedule="cosine", iterations=3000, checkpoint_every=1000, log_every=25, augment=False,
                           point_pool=4, buffer_storage="memory"),
         # one trained policy, 25 test episodes per task (the paper's count; 10 gave ±25-point intervals);
-        # the paper preset trains one policy per seed and runs 25 episodes on each of 3 seeds
-        eval=EvalConfig(episodes_per_task=25, seeds=(0,), validation_episodes=2, train_per_seed=False),
+        # the paper preset trains one policy per seed and runs 25 episodes on each of 3 seeds; units of 5 episodes
+        # keep both workers busy to the end (whole-task units: MeatOffGrill's two took 6 of the stage's 8 minutes)
+        eval=EvalConfig(episodes_per_task=25, seeds=(0,), validation_episodes=2, train_per_seed=False, unit_episodes=5),
     )
 
 

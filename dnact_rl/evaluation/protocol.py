@@ -86,9 +86,10 @@ def check_seed_separation(cfg: DNActConfig, seeds: Sequence[int] | None = None) 
 
 
 def episode_schedule(cfg: DNActConfig, tasks: Sequence[str], split: str = "test", seeds: Sequence[int] | None = None,
-                     episodes: int | None = None, num_variations: Callable[[str], int] | Mapping[str, int] | None = None
-                     ) -> list[EpisodeSpec]:
-    """Every episode of an evaluation, in play order (task, seed, episode)."""
+                     episodes: int | None = None, num_variations: Callable[[str], int] | Mapping[str, int] | None = None,
+                     episode_range: tuple[int, int] | None = None) -> list[EpisodeSpec]:
+    """Every episode of an evaluation, in play order (task, seed, episode); with ``episode_range = (start, stop)``
+    only the episode indices ``start <= e < stop`` of it (one evaluation unit's share, same seeds and variations)."""
     if split not in SPLITS:
         raise EvaluationError(f"unknown split {split!r}; expected one of {SPLITS}")
     seeds = tuple(cfg.eval.seeds if seeds is None else seeds)
@@ -97,6 +98,9 @@ def episode_schedule(cfg: DNActConfig, tasks: Sequence[str], split: str = "test"
     if not 0 < n <= 1000:
         raise EvaluationError(f"episodes per task must be in [1, 1000] (1000 env seeds per evaluation seed), got {n}")
     base = cfg.eval.seed_base if split == "test" else cfg.eval.validation_seed_base
+    start, stop = (0, n) if episode_range is None else (int(episode_range[0]), int(episode_range[1]))
+    if not 0 <= start < stop <= n:
+        raise EvaluationError(f"episode_range {episode_range} must satisfy 0 <= start < stop <= {n} (episodes per task)")
     if num_variations is None:
         nv: Callable[[str], int] = task_num_variations
     elif isinstance(num_variations, Mapping):
@@ -109,7 +113,7 @@ def episode_schedule(cfg: DNActConfig, tasks: Sequence[str], split: str = "test"
         if v_count <= 0:
             raise EvaluationError(f"task {t!r} reports {v_count} variations")
         for s in seeds:
-            for e in range(n):
+            for e in range(start, stop):
                 out.append(EpisodeSpec(task=t, variation=e % v_count, seed=int(s), episode=e, env_seed=base + 1000 * int(s) + e))
     return out
 
@@ -118,6 +122,14 @@ def train_seeds(cfg: DNActConfig) -> list[int]:
     """Training seeds of a method: one policy per evaluation seed when ``eval.train_per_seed`` (the paper's
     3 seeds), else the single ``train.seed``."""
     return [int(s) for s in cfg.eval.seeds] if cfg.eval.train_per_seed else [int(cfg.train.seed)]
+
+
+def episode_chunks(cfg: DNActConfig, split: str) -> list[tuple[int, int]]:
+    """The episode ranges a task's evaluation is cut into: ``eval.unit_episodes`` episodes each (the last one
+    shorter), or one range of all of them when it is 0. Together they cover every episode exactly once."""
+    n = cfg.eval.episodes_per_task if split == "test" else cfg.eval.validation_episodes
+    size = cfg.eval.unit_episodes or n
+    return [(a, min(a + size, n)) for a in range(0, n, size)]
 
 
 def seed_config(cfg: DNActConfig, seed: int) -> DNActConfig:

@@ -151,7 +151,7 @@ class EvalResult:
         seeds = tuple(sorted({s for r in results for s in r.seeds}))
         ckpts = [r.checkpoint for r in results if r.checkpoint]
         return cls(split=results[0].split, tasks=tasks, seeds=seeds, episodes=episodes,
-                   checkpoint=";".join(ckpts) or None, confidence=results[0].confidence,
+                   checkpoint=";".join(dict.fromkeys(ckpts)) or None, confidence=results[0].confidence,
                    info={"merged": [r.info for r in results]})
 
     def to_dict(self) -> dict[str, Any]:

@@ -215,7 +215,8 @@ def evaluate_policy(actor: TensorDictModuleBase, cfg: DNActConfig, tasks: Sequen
                     num_variations: Callable[[str], int] | Mapping[str, int] | None = None,
                     language_encoder: Callable[[list[str]], torch.Tensor] | None = None,
                     checkpoint: str | Path | None = None, step: int | None = None, metric_prefix: str = "",
-                    frames_dir: str | Path | None = None, progress: bool = False) -> EvalResult:
+                    frames_dir: str | Path | None = None, progress: bool = False,
+                    episode_range: tuple[int, int] | None = None) -> EvalResult:
     """Roll ``actor`` out on every episode of :func:`episode_schedule` and collect the outcomes.
 
     Args:
@@ -224,6 +225,8 @@ def evaluate_policy(actor: TensorDictModuleBase, cfg: DNActConfig, tasks: Sequen
         tasks: env ids (default :func:`default_tasks`).
         split: ``"test"`` (``eval.seed_base``) or ``"validation"`` (``eval.validation_seed_base``).
         seeds / episodes: override ``cfg.eval.seeds`` / the split's episodes per task.
+        episode_range: ``(start, stop)``: play only these episode indices of each task and seed (an
+            evaluation unit's share; :meth:`EvalResult.merge` joins the shares).
         env_factory: ``task -> EnvBase`` whose reset reads ``"seed"`` and ``VARIATION`` from the
             reset TensorDict (default :func:`make_env_factory`: the suite env).
         num_variations: variations per task (default: the task's ``SPEC``).
@@ -236,7 +239,7 @@ def evaluate_policy(actor: TensorDictModuleBase, cfg: DNActConfig, tasks: Sequen
         raise EvaluationError("no tasks to evaluate")
     if len(set(tasks)) != len(tasks):
         raise EvaluationError(f"task listed twice in {tasks}")
-    schedule = episode_schedule(cfg, tasks, split, seeds, episodes, num_variations)
+    schedule = episode_schedule(cfg, tasks, split, seeds, episodes, num_variations, episode_range)
     if env_factory is None:
         env_factory = make_env_factory(cfg, language_encoder)
     was_training = bool(getattr(actor, "training", False))

@@ -12,7 +12,8 @@ seeds it plays):
 
 Results merge over policies (mean ± std over seeds, Wilson interval over episodes). The work
 is cut into units — one checkpoint × task × split with all of that policy's seeds, since
-building a simulator is the costly part — that ``run_units`` executes (default:
+building a simulator is the costly part, or ``eval.unit_episodes`` episodes of it so that long
+and short tasks share the workers evenly — that ``run_units`` executes (default:
 ``eval.workers`` spawned processes); a finished unit's JSON is reused while the config,
 policies and ``fingerprint`` stay the same. The pipeline's evaluate stage
 (``dnact_rl.pipeline.evaluate_stage``, which adds the stage manifest), ``dnact evaluate`` and
@@ -33,7 +34,7 @@ from typing import Any
 
 from dnact_rl.config import DNActConfig
 from dnact_rl.evaluation.policies import REFERENCE_POLICIES, load_actor
-from dnact_rl.evaluation.protocol import default_tasks, generalization_tasks
+from dnact_rl.evaluation.protocol import default_tasks, episode_chunks, generalization_tasks
 from dnact_rl.evaluation.report import write_report
 from dnact_rl.evaluation.results import EvalResult, EvaluationError
 from dnact_rl.evaluation.rollout import evaluate_policy
@@ -130,25 +131,31 @@ def eval_unit(unit: dict[str, Any], load_fn: Callable[[str], Any] | None = None,
     cfg = DNActConfig.from_json(unit["config_json"])
     actor = (load_fn(unit["checkpoint"]) if load_fn is not None
              else load_actor(unit["checkpoint"], cfg, unit.get("inference_overrides")))
+    rng = unit.get("episodes")
     res = evaluate_policy(actor, cfg, [unit["task"]], unit["split"], seeds=unit.get("seeds"), checkpoint=unit["checkpoint"],
-                          frames_dir=unit.get("frames_dir"), progress=unit.get("progress", False), **eval_kwargs)
+                          frames_dir=unit.get("frames_dir"), progress=unit.get("progress", False),
+                          episode_range=tuple(rng) if rng is not None else None, **eval_kwargs)
     res.save(out)
     return str(out)
 
 
 def _units(cfg: DNActConfig, checkpoint: str, tasks: Sequence[str], split: str, seeds: Sequence[int], folder: Path,
            frames_dir: Path | None = None, inference_overrides: Mapping[str, Any] | None = None) -> list[dict[str, Any]]:
-    """One unit per (checkpoint, task): all of a policy's seeds in one env."""
+    """Units of (checkpoint, task, episode range): all of a policy's seeds in one env, the task's episodes cut
+    by :func:`~dnact_rl.evaluation.protocol.episode_chunks` (one range when ``eval.unit_episodes`` is 0)."""
     ck = Path(checkpoint)
     step = checkpoint_step(ck)
     tag = f"{ck.parent.parent.parent.name}-step{step}" if step is not None else ck.name
     seeds = [int(s) for s in seeds]
     stag = "-".join(map(str, seeds))
+    chunks = episode_chunks(cfg, split)
     return [{"config_json": cfg.to_json(), "checkpoint": str(checkpoint), "task": t, "split": split, "seeds": seeds,
-             "out": str(folder / f"{split}-{tag}-{t}-seeds{stag}.json"),
+             "episodes": list(rng) if len(chunks) > 1 else None,
+             "out": str(folder / (f"{split}-{tag}-{t}-seeds{stag}" + (f"-ep{rng[0]}-{rng[1]}" if len(chunks) > 1 else "")
+                                  + ".json")),
              "frames_dir": str(frames_dir) if frames_dir else None,
              "inference_overrides": dict(inference_overrides or {})}
-            for t in tasks]
+            for t in tasks for rng in chunks]
 
 
 def _fingerprint(runs: Sequence[PolicyRun]) -> str:

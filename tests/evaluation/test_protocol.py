@@ -59,3 +59,19 @@ def test_every_evaluation_seed_is_played_by_exactly_one_policy():
     assert assign_seeds(tiny, {tiny.train.seed: "only"}) == {"only": list(tiny.eval.seeds)}
     with pytest.raises(EvaluationError, match="no trained policy for evaluation seed"):
         assign_seeds(paper, {paper.eval.seeds[0]: "run0"})
+
+
+@pytest.mark.parametrize("n, size", [(25, 0), (25, 5), (25, 7), (3, 10), (1, 1)])
+def test_episode_chunks_cover_every_episode_once(n, size):
+    from dnact_rl.evaluation.protocol import episode_chunks
+
+    cfg = make_config("smoke", **{"eval.episodes_per_task": n, "eval.unit_episodes": size, "eval.seeds": (0, 1)})
+    chunks = episode_chunks(cfg, "test")
+    assert [e for a, b in chunks for e in range(a, b)] == list(range(n))
+    assert all(b - a == (size or n) for a, b in chunks[:-1])
+    whole = episode_schedule(cfg, ["A"], "test", num_variations={"A": 3})
+    cut = [s for a, b in chunks for s in episode_schedule(cfg, ["A"], "test", num_variations={"A": 3}, episode_range=(a, b))]
+    key = lambda s: (s.seed, s.episode)  # noqa: E731
+    assert sorted(cut, key=key) == whole and len(cut) == 2 * n
+    with pytest.raises(EvaluationError, match="episode_range"):
+        episode_schedule(cfg, ["A"], "test", num_variations={"A": 3}, episode_range=(0, n + 1))

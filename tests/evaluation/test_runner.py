@@ -93,3 +93,22 @@ def test_eval_workers_must_be_a_non_negative_int():
     assert 1 <= eval_workers(make_config("tiny")) <= 4
     with pytest.raises(ConfigError, match="eval.workers"):
         make_config("tiny", **{"eval.workers": -1})
+
+
+def test_units_of_a_few_episodes_play_the_same_episodes_as_whole_tasks(tmp_path):
+    """``eval.unit_episodes`` only cuts the work: same episodes, same outcomes, one frame strip per task."""
+    policies = {"ck": RandomKeyframePolicy(make_config("smoke").env.bounds)}
+    whole_cfg = small_cfg(**{"eval.generalization": False, "eval.episodes_per_task": 5})
+    cut_cfg = small_cfg(**{"eval.generalization": False, "eval.episodes_per_task": 5, "eval.unit_episodes": 2})
+    whole = run(whole_cfg, [PolicyRun("p", ("ck",), (0, 1))], tmp_path / "whole", tasks=TOY_TASKS,
+                run_units=_toy_units(policies, RecordingFactory()))
+    cut = run(cut_cfg, [PolicyRun("p", ("ck",), (0, 1))], tmp_path / "cut", tasks=TOY_TASKS,
+              run_units=_toy_units(policies, RecordingFactory()))
+    units = sorted(p.name for p in (tmp_path / "cut" / "units").glob("*.json"))
+    assert len(units) == len(TOY_TASKS) * 3 and any(n.endswith("-ep4-5.json") for n in units)  # 2 + 2 + 1 episodes
+    assert sorted(outcomes(cut.final)) == sorted(outcomes(whole.final)) and len(cut.final.episodes) == len(TOY_TASKS) * 2 * 5
+    assert cut.final.checkpoint == "ck"
+    assert sorted(p.name for p in (tmp_path / "cut" / "frames").iterdir()) == \
+        sorted(p.name for p in (tmp_path / "whole" / "frames").iterdir())
+    with pytest.raises(ConfigError, match="eval.unit_episodes"):
+        make_config("tiny", **{"eval.unit_episodes": -1})
