@@ -349,7 +349,10 @@ def _run_method(spec: MethodSpec, cfg: DNActConfig, tasks: list[str], demo_dir: 
             if log_models and eval_cfg.tracking.register_model and not spec.inference_overrides:
                 # (a method defined by inference-only overrides shares another method's weights: not registered again)
                 model = eval_cfg.tracking.model_name if spec.name == "dnact" else f"{eval_cfg.tracking.model_name}-{spec.name}"
-                info = tracker.log_policy_model(ev.final_checkpoints[str(train_dirs[seeds[0]])], registered_model_name=model)
+                from dnact_rl.pipeline import policy_input_example
+
+                info = tracker.log_policy_model(ev.final_checkpoints[str(train_dirs[seeds[0]])], registered_model_name=model,
+                                                input_example=policy_input_example(demo_dir, train_cfg))
                 version = str(getattr(info, "registered_model_version", None) or "") or None
     return MethodResult(name=spec.name, evaluation=ev, evaluate_dir=out, train_dirs=list(train_dirs.values()),
                         pretrain_dir=pretrain_dir, mlflow_run_id=run_id if tracker is not None else None,

@@ -20,9 +20,10 @@ MLflow layout written by :class:`MLflowTracker`
 * The trained policy as an MLflow **pyfunc** model (:meth:`MLflowTracker.log_policy_model`):
   the safetensors checkpoint folder is the model's artifact and
   :class:`PolicyPythonModel` loads it with ``dnact_rl.train.load_policy`` and maps a dict
-  of observation arrays (batch first) to ``(B, 9)`` keyframe actions. No pickled torch
-  module, no ``pt2`` export (which would freeze the example's batch size). Registered
-  under ``cfg.tracking.model_name``.
+  of observation arrays (batch first) to ``(B, 9)`` keyframe actions. Logged as MLflow
+  "models from code" (``dnact_rl/mlflow_policy_model.py``): no pickled object or torch
+  module, no ``pt2`` export (which would freeze the example's batch size); signature and
+  input example from a real observation. Registered under ``cfg.tracking.model_name``.
 """
 from __future__ import annotations
 
@@ -114,12 +115,21 @@ def _policy_python_model_class() -> type:
         ``loader`` (``"module:function"``) turns the checkpoint folder into ``(actor, cfg)``.
         """
 
+        # ``predict`` takes a dict of batch-first observation arrays, which MLflow's type-hint schemas cannot express
+        # (they want ``list[...]`` of instances; every other hint warns at class creation under MLflow's own
+        # "once" filter); the signature comes from a real observation (``log_policy_model(input_example=...)``).
+        # This is the switch MLflow's own ChatModel uses to opt out of type-hint validation.
+        _skip_type_hint_validation = True
+
         def __init__(self, loader: str = "dnact_rl.train:load_policy", action_key: str = "action") -> None:
             self.loader = loader
             self.action_key = action_key
             self._actor = None
 
         def load_context(self, context) -> None:
+            config = dict(getattr(context, "model_config", None) or {})  # models from code: set by log_policy_model
+            self.loader = config.get("loader", self.loader)
+            self.action_key = config.get("action_key", self.action_key)
             self._actor = load_actor(context.artifacts["checkpoint"], self.loader)
 
         def predict(self, context, model_input, params=None):
@@ -366,7 +376,6 @@ class MLflowTracker:
         ``MLFLOW_TRACKING_URI``/``MLFLOW_REGISTRY_URI`` environment variables are put back).
         """
         import os
-        import warnings
 
         import mlflow
         from mlflow.tracking._model_registry import utils as registry_utils
@@ -379,15 +388,12 @@ class MLflowTracker:
         mlflow.set_registry_uri(self.tracking_uri)
         started = False
         try:
-            with warnings.catch_warnings():
-                warnings.filterwarnings("ignore", message=".*type hints.*")
-                warnings.filterwarnings("ignore", message=".*input example was not provided.*")
-                if self._stack:
-                    active = mlflow.active_run()
-                    if active is None or active.info.run_id != self.run_id:
-                        mlflow.start_run(run_id=self.run_id, nested=active is not None)
-                        started = True
-                yield
+            if self._stack:
+                active = mlflow.active_run()
+                if active is None or active.info.run_id != self.run_id:
+                    mlflow.start_run(run_id=self.run_id, nested=active is not None)
+                    started = True
+            yield
         finally:
             if started:
                 # end_run marks the run FINISHED; the tracker sets the final status when the run closes
@@ -411,22 +417,25 @@ class MLflowTracker:
         """
         import mlflow
         import mlflow.pyfunc
+        import numpy as np
 
         checkpoint = Path(checkpoint)
         if not checkpoint.is_dir():
             raise FileNotFoundError(f"policy checkpoint folder {checkpoint} does not exist")
-        python_model = _policy_python_model_class()(loader=loader)
-        signature = None
+        signature, example = None, None
         if input_example is not None:
             from mlflow.models import infer_signature
 
+            example = {k: np.asarray(v) for k, v in input_example.items()}
             actor = load_actor(checkpoint, loader)
-            signature = infer_signature(dict(input_example), act_on_arrays(actor, input_example))
+            signature = infer_signature(example, act_on_arrays(actor, example))
         reqs = _pip_requirements()
+        code = Path(__file__).with_name("mlflow_policy_model.py")  # models from code: no pickled object
         with self._fluent_scope():
-            info = mlflow.pyfunc.log_model(name=name, python_model=python_model, artifacts={"checkpoint": str(checkpoint)},
-                                           signature=signature, pip_requirements=reqs,
-                                           registered_model_name=registered_model_name, await_registration_for=0)
+            info = mlflow.pyfunc.log_model(name=name, python_model=str(code), artifacts={"checkpoint": str(checkpoint)},
+                                           model_config={"loader": loader}, signature=signature, input_example=example,
+                                           pip_requirements=reqs, registered_model_name=registered_model_name,
+                                           await_registration_for=0)
         return info
 
     def load_model(self, model_uri: str):

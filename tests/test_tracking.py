@@ -5,6 +5,8 @@ One module-scoped MLflow store keeps the (seconds-long) SQLite schema creation t
 """
 from __future__ import annotations
 
+import json
+
 import sys
 import textwrap
 
@@ -64,7 +66,7 @@ def test_trackers_follow_the_metric_logger_protocol(tmp_path):
         MLflowTracker(workdir=tmp_path).stage_run("train").__enter__()
 
 
-def test_runs_params_metrics_artifacts_and_registered_model(store, tmp_path):
+def test_runs_params_metrics_artifacts_and_registered_model(store, tmp_path, caplog, recwarn):
     import mlflow
 
     import tiny_policy_for_tracking as tiny
@@ -110,6 +112,10 @@ def test_runs_params_metrics_artifacts_and_registered_model(store, tmp_path):
     assert info.registered_model_version == "1" or str(info.registered_model_version) == "1"
     version = tracker.latest_model_version(cfg.tracking.model_name)
     loaded = tracker.load_model(f"models:/{cfg.tracking.model_name}/{version}")
+    # logged from code with a real input example: no pickled object, and none of MLflow's warnings about either
+    assert loaded.metadata.saved_input_example_info is not None and loaded.metadata.signature is not None
+    assert "python_model.pkl" not in json.dumps(loaded.metadata.to_dict())
+    assert "CloudPickle" not in caplog.text and not [w for w in recwarn if "type hints" in str(w.message)]
     x = np.random.default_rng(0).random((5, 18), dtype=np.float32)
     out = loaded.predict({"proprio": x})
     from tensordict import TensorDict
