@@ -275,11 +275,16 @@ class PretrainConfig(_Section):
     eval_keyframes: int = 8  # held-out keyframes measured at every evaluation (PSNR before/after)
     eval_rays: int = 1024  # fixed rays per evaluated keyframe
     feature_stats_keyframes: int = 64  # training keyframes (evenly spaced) whose features give render.normalize_features' statistics
+    # "constant" (GNFactor's / DNAct's setting) or "cosine" decay to lr_min_ratio × lr at the last step (a departure)
+    lr_schedule: str = "constant"
+    lr_min_ratio: float = 0.05
 
     def __post_init__(self) -> None:
         _positive(self, "iterations", "lr", "log_every", "eval_every", "checkpoint_every", "eval_keyframes", "eval_rays",
                   "feature_stats_keyframes")
         _check(0 <= self.holdout_fraction < 1, "pretrain.holdout_fraction", "must be in [0, 1)", self.holdout_fraction)
+        _check(self.lr_schedule in ("constant", "cosine"), "pretrain.lr_schedule", "must be 'constant' or 'cosine'", self.lr_schedule)
+        _check(0 <= self.lr_min_ratio <= 1, "pretrain.lr_min_ratio", "must be in [0, 1]", self.lr_min_ratio)
 
 
 @dataclass

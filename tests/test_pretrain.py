@@ -191,3 +191,16 @@ def test_pretraining_on_collected_demos_raises_psnr(tmp_path):
     assert m["holdout_psnr_after"] > m["holdout_psnr_before"] + 2.0, m
     assert m["train_loss_last"] < m["train_loss_first"], m
     assert load_encoder(res.checkpoint).out_channels == cfg.encoder.out_channels
+
+
+def test_pretrain_learning_rate_is_constant_or_a_cosine_from_lr_to_its_floor():
+    from dnact_rl.pretrain.loop import pretrain_learning_rate
+
+    const = make_config("tiny")
+    assert {pretrain_learning_rate(const, s) for s in (1, 300, 600)} == {const.pretrain.lr}
+    cos = make_config("tiny", **{"pretrain.lr_schedule": "cosine", "pretrain.lr_min_ratio": 0.1})
+    lrs = [pretrain_learning_rate(cos, s) for s in range(1, cos.pretrain.iterations + 1)]
+    assert lrs[0] == pytest.approx(cos.pretrain.lr) and lrs[-1] == pytest.approx(0.1 * cos.pretrain.lr)
+    assert all(a >= b for a, b in zip(lrs, lrs[1:]))
+    with pytest.raises(ConfigError, match="pretrain.lr_schedule"):
+        make_config("tiny", **{"pretrain.lr_schedule": "step"})

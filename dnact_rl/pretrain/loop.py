@@ -46,6 +46,16 @@ def _check_config(cfg: DNActConfig) -> None:
         raise ConfigError(f"render.extra_views > 0 is not supported by pretraining (would need re-simulated views), got {cfg.render.extra_views}")
 
 
+def pretrain_learning_rate(cfg: DNActConfig, step: int) -> float:
+    """The learning rate of pretraining step ``step`` (1-based): ``pretrain.lr``, or its cosine decay to
+    ``lr_min_ratio × lr`` at ``pretrain.iterations``. A function of the step alone, so resumed runs match."""
+    p = cfg.pretrain
+    if p.lr_schedule == "constant":
+        return p.lr
+    frac = min(max(step - 1, 0) / max(p.iterations - 1, 1), 1.0)
+    return p.lr * (p.lr_min_ratio + (1.0 - p.lr_min_ratio) * 0.5 * (1.0 + math.cos(math.pi * frac)))
+
+
 def build_models(cfg: DNActConfig, feature_dim: int, feature_stats: tuple[Tensor, Tensor] | None = None) -> RenderingLoss:
     """Fresh encoder + feature field wrapped in the rendering loss (``feature_stats`` for ``render.normalize_features``)."""
     encoder = VoxelUNet3D(cfg.encoder, in_channels=cfg.voxel.in_channels)
@@ -135,6 +145,8 @@ def pretrain_on_scenes(cfg: DNActConfig, train_scenes: Sequence[SceneViews], hol
     window: list[dict[str, float]] = []
     for step in range(start + 1, p.iterations + 1):
         t0 = time.perf_counter()
+        for group in optimizer.param_groups:
+            group["lr"] = pretrain_learning_rate(cfg, step)
         scene = train_scenes[int(torch.randint(len(train_scenes), (1,), generator=gen))]
         td = ray_batch(scene, cfg, cfg.render.ray_batch, gen).to(device)
         out = loss_fn(td)
