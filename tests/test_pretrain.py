@@ -194,12 +194,12 @@ def test_pretraining_on_collected_demos_raises_psnr(tmp_path):
 
 
 def test_pretrain_learning_rate_is_constant_or_a_cosine_from_lr_to_its_floor():
-    from dnact_rl.pretrain.loop import pretrain_learning_rate
+    from dnact_rl.train.loop import scheduled_lr
 
     const = make_config("tiny")
-    assert {pretrain_learning_rate(const, s) for s in (1, 300, 600)} == {const.pretrain.lr}
+    assert {scheduled_lr(const.pretrain, s) for s in (1, 300, 600)} == {const.pretrain.lr}
     cos = make_config("tiny", **{"pretrain.lr_schedule": "cosine", "pretrain.lr_min_ratio": 0.1})
-    lrs = [pretrain_learning_rate(cos, s) for s in range(1, cos.pretrain.iterations + 1)]
+    lrs = [scheduled_lr(cos.pretrain, s) for s in range(1, cos.pretrain.iterations + 1)]
     assert lrs[0] == pytest.approx(cos.pretrain.lr) and lrs[-1] == pytest.approx(0.1 * cos.pretrain.lr)
     assert all(a >= b for a, b in zip(lrs, lrs[1:]))
     with pytest.raises(ConfigError, match="pretrain.lr_schedule"):

@@ -23,6 +23,7 @@ from dnact_rl.pretrain.checkpoints import _stats_state, load_feature_stats, save
 from dnact_rl.pretrain.rendering import evaluate_rendering, save_views_png
 from dnact_rl.pretrain.scenes import SceneViews, _StoreScenes, feature_statistics, ray_batch, split_holdout
 from dnact_rl.tracking import MetricLogger
+from dnact_rl.train.loop import scheduled_lr
 from storage.atomic import atomic_write_text
 from storage.checkpoints import CheckpointError, latest_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 
@@ -44,16 +45,6 @@ class PretrainResult:
 def _check_config(cfg: DNActConfig) -> None:
     if cfg.render.extra_views > 0:
         raise ConfigError(f"render.extra_views > 0 is not supported by pretraining (would need re-simulated views), got {cfg.render.extra_views}")
-
-
-def pretrain_learning_rate(cfg: DNActConfig, step: int) -> float:
-    """The learning rate of pretraining step ``step`` (1-based): ``pretrain.lr``, or its cosine decay to
-    ``lr_min_ratio × lr`` at ``pretrain.iterations``. A function of the step alone, so resumed runs match."""
-    p = cfg.pretrain
-    if p.lr_schedule == "constant":
-        return p.lr
-    frac = min(max(step - 1, 0) / max(p.iterations - 1, 1), 1.0)
-    return p.lr * (p.lr_min_ratio + (1.0 - p.lr_min_ratio) * 0.5 * (1.0 + math.cos(math.pi * frac)))
 
 
 def build_models(cfg: DNActConfig, feature_dim: int, feature_stats: tuple[Tensor, Tensor] | None = None) -> RenderingLoss:
@@ -146,7 +137,7 @@ def pretrain_on_scenes(cfg: DNActConfig, train_scenes: Sequence[SceneViews], hol
     for step in range(start + 1, p.iterations + 1):
         t0 = time.perf_counter()
         for group in optimizer.param_groups:
-            group["lr"] = pretrain_learning_rate(cfg, step)
+            group["lr"] = scheduled_lr(p, step)
         scene = train_scenes[int(torch.randint(len(train_scenes), (1,), generator=gen))]
         td = ray_batch(scene, cfg, cfg.render.ray_batch, gen).to(device)
         out = loss_fn(td)

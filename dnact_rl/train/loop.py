@@ -91,13 +91,18 @@ def check_encoder(encoder: nn.Module, cfg: DNActConfig) -> None:
 
 
 def learning_rate(cfg: DNActConfig, step: int) -> float:
-    """The learning rate of training step ``step`` (1-based): ``train.lr``, or its cosine decay to
-    ``lr_min_ratio × lr`` at ``train.iterations``. A function of the step alone, so resumed runs match."""
-    t = cfg.train
-    if t.lr_schedule == "constant":
-        return t.lr
-    frac = min(max(step - 1, 0) / max(t.iterations - 1, 1), 1.0)
-    return t.lr * (t.lr_min_ratio + (1.0 - t.lr_min_ratio) * 0.5 * (1.0 + math.cos(math.pi * frac)))
+    """The learning rate of training step ``step`` (1-based): :func:`scheduled_lr` of ``cfg.train``."""
+    return scheduled_lr(cfg.train, step)
+
+
+def scheduled_lr(section: Any, step: int) -> float:
+    """The learning rate of step ``step`` (1-based) of a config section with ``lr, lr_schedule, lr_min_ratio,
+    iterations`` (``train``, ``pretrain``): ``lr``, or its cosine decay to ``lr_min_ratio × lr`` at the last
+    iteration. A function of the step alone, so resumed runs match."""
+    if section.lr_schedule == "constant":
+        return section.lr
+    frac = min(max(step - 1, 0) / max(section.iterations - 1, 1), 1.0)
+    return section.lr * (section.lr_min_ratio + (1.0 - section.lr_min_ratio) * 0.5 * (1.0 + math.cos(math.pi * frac)))
 
 
 # ----------------------------------------------------------------------------- training
