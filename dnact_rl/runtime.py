@@ -2,7 +2,8 @@
 
 * ``OMP_WAIT_POLICY=PASSIVE``: torch's spinning OpenMP threads made identical forward
   passes vary from 0.5 s to 6.8 s on 2 cores; passive waiting removes that.
-* Progress bars redraw at most every 10 s when stderr is not a terminal (``TQDM_MININTERVAL``).
+* Progress bars redraw at most every 10 s when stderr is not a terminal (``TQDM_MININTERVAL``), and Hugging
+  Face's bars (model loading, downloads) are off there (``HF_HUB_DISABLE_PROGRESS_BARS``).
 * Telemetry off: ``DO_NOT_TRACK``, ``MLFLOW_DISABLE_TELEMETRY``, ``PREFECT_SERVER_ANALYTICS_ENABLED``.
 * Vulkan: on a machine without an NVIDIA driver, point the Vulkan loader at Mesa's
   lavapipe ICD when it is installed (scripts/setup.sh installs it), so SAPIEN finds a
@@ -67,8 +68,10 @@ def configure_process_env(offline: bool | None = None) -> None:
     for k, v in DEFAULTS.items():
         os.environ.setdefault(k, v)
     if not _is_terminal(sys.stderr):
-        # a log file, not a terminal: progress bars redraw every 10 s (the tiny main job's log was 1 MB of redraws)
+        # a log file, not a terminal: progress bars redraw every 10 s (the tiny main job's log was 1 MB of redraws),
+        # and Hugging Face's own bars (transformers' "Loading weights" in every evaluation unit) stay out of it
         os.environ.setdefault("TQDM_MININTERVAL", "10")
+        os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
     if offline:
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
         os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")

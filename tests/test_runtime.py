@@ -61,6 +61,18 @@ def test_progress_bars_redraw_rarely_when_stderr_is_not_a_terminal(monkeypatch):
     assert os.environ["TQDM_MININTERVAL"] == "1"
 
 
+def test_hugging_face_progress_bars_are_off_when_stderr_is_a_file(tmp_path):
+    import subprocess
+    import sys
+
+    code = ("from dnact_rl.runtime import configure_process_env; configure_process_env(); "
+            "from transformers.utils import logging; print(logging.is_progress_bar_enabled())")
+    env = {k: v for k, v in os.environ.items() if k != "HF_HUB_DISABLE_PROGRESS_BARS"}
+    with open(tmp_path / "err.log", "w") as err:
+        out = subprocess.run([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=err, text=True, env=env, check=True)
+    assert out.stdout.strip() == "False"
+
+
 def test_torchrl_log_lines_go_to_stderr_not_stdout():
     import subprocess
     import sys
