@@ -131,10 +131,10 @@ def eval_unit(unit: dict[str, Any], load_fn: Callable[[str], Any] | None = None,
     cfg = DNActConfig.from_json(unit["config_json"])
     actor = (load_fn(unit["checkpoint"]) if load_fn is not None
              else load_actor(unit["checkpoint"], cfg, unit.get("inference_overrides")))
-    rng = unit.get("episodes")
+    span = unit.get("episodes")
     res = evaluate_policy(actor, cfg, [unit["task"]], unit["split"], seeds=unit.get("seeds"), checkpoint=unit["checkpoint"],
                           frames_dir=unit.get("frames_dir"), progress=unit.get("progress", False),
-                          episode_range=tuple(rng) if rng is not None else None, **eval_kwargs)
+                          episode_range=tuple(span) if span is not None else None, **eval_kwargs)
     res.save(out)
     return str(out)
 
@@ -150,12 +150,12 @@ def _units(cfg: DNActConfig, checkpoint: str, tasks: Sequence[str], split: str, 
     stag = "-".join(map(str, seeds))
     chunks = episode_chunks(cfg, split)
     return [{"config_json": cfg.to_json(), "checkpoint": str(checkpoint), "task": t, "split": split, "seeds": seeds,
-             "episodes": list(rng) if len(chunks) > 1 else None,
-             "out": str(folder / (f"{split}-{tag}-{t}-seeds{stag}" + (f"-ep{rng[0]}-{rng[1]}" if len(chunks) > 1 else "")
+             "episodes": list(span) if len(chunks) > 1 else None,
+             "out": str(folder / (f"{split}-{tag}-{t}-seeds{stag}" + (f"-ep{span[0]}-{span[1]}" if len(chunks) > 1 else "")
                                   + ".json")),
              "frames_dir": str(frames_dir) if frames_dir else None,
              "inference_overrides": dict(inference_overrides or {})}
-            for t in tasks for rng in chunks]
+            for t in tasks for span in chunks]
 
 
 def _fingerprint(runs: Sequence[PolicyRun]) -> str:
