@@ -129,7 +129,6 @@ def _policy_python_model_class() -> type:
         def load_context(self, context) -> None:
             config = dict(getattr(context, "model_config", None) or {})  # models from code: set by log_policy_model
             self.loader = config.get("loader", self.loader)
-            self.action_key = config.get("action_key", self.action_key)
             self._actor = load_actor(context.artifacts["checkpoint"], self.loader)
 
         def predict(self, context, model_input, params=None):

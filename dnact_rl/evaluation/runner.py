@@ -149,10 +149,10 @@ def _units(cfg: DNActConfig, checkpoint: str, tasks: Sequence[str], split: str, 
     seeds = [int(s) for s in seeds]
     stag = "-".join(map(str, seeds))
     chunks = episode_chunks(cfg, split)
+    cut = len(chunks) > 1  # whole-task units keep their names (and so their finished results)
     return [{"config_json": cfg.to_json(), "checkpoint": str(checkpoint), "task": t, "split": split, "seeds": seeds,
-             "episodes": list(span) if len(chunks) > 1 else None,
-             "out": str(folder / (f"{split}-{tag}-{t}-seeds{stag}" + (f"-ep{span[0]}-{span[1]}" if len(chunks) > 1 else "")
-                                  + ".json")),
+             "episodes": list(span) if cut else None,
+             "out": str(folder / (f"{split}-{tag}-{t}-seeds{stag}" + (f"-ep{span[0]}-{span[1]}" if cut else "") + ".json")),
              "frames_dir": str(frames_dir) if frames_dir else None,
              "inference_overrides": dict(inference_overrides or {})}
             for t in tasks for span in chunks]
