@@ -9,6 +9,12 @@
   lavapipe ICD when it is installed (scripts/setup.sh installs it), so SAPIEN finds a
   device with no variables exported by hand.
 
+* glibc's allocator keeps freed memory (:func:`retain_freed_memory`): a tiny-preset training step
+  allocates and frees ~20 MB of activations (4 MB tensors of 16 × 512 × 128 floats); by default glibc
+  gives them back to the kernel and the next step takes ~4,900 page faults to get them again — a
+  quarter of the point-vote head's time at ~2 µs a fault on this VM. ``DNACT_RETAIN_FREED_MEMORY=0``
+  (or any ``MALLOC_*`` variable of the user's own) leaves glibc's defaults.
+
 Values the user already set are kept.
 
 Work units (one task's demo collection, one checkpoint × task evaluation) fan out over spawned
@@ -75,10 +81,37 @@ def configure_process_env(offline: bool | None = None) -> None:
     if offline:
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
         os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+    retain_freed_memory()
     if "VK_ICD_FILENAMES" not in os.environ and "VK_DRIVER_FILES" not in os.environ:
         icds = vulkan_icd_files()
         if icds and not any("nvidia" in p for p in icds):
             os.environ["VK_ICD_FILENAMES"] = os.pathsep.join(icds)
+
+
+# glibc mallopt parameters (malloc.h) and the values set: allocations up to 32 MB (glibc's largest mmap
+# threshold) come from the heap, and up to 512 MB of freed memory at its top stays mapped
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+_RETAIN = ((_M_MMAP_THRESHOLD, 32 << 20), (_M_TRIM_THRESHOLD, 512 << 20), (_M_TOP_PAD, 64 << 20))
+
+
+def retain_freed_memory() -> bool:
+    """Have glibc keep freed memory mapped instead of returning it to the kernel (``mallopt``; see the module
+    docstring). Returns whether it was set: False off glibc (macOS, musl), with ``DNACT_RETAIN_FREED_MEMORY=0``,
+    or when the user set a ``MALLOC_*`` variable (glibc read theirs at start-up; theirs win)."""
+    if os.environ.get("DNACT_RETAIN_FREED_MEMORY", "1") == "0" or any(k.startswith("MALLOC_") for k in os.environ):
+        return False
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None)
+        mallopt = libc.mallopt
+        libc.gnu_get_libc_version  # only glibc has both  # noqa: B018
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return all(mallopt(param, value) == 1 for param, value in _RETAIN)
 
 
 _RENDER_SYSTEMS: list = []  # process-wide keep-alive, see keep_render_system_alive

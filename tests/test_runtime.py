@@ -99,3 +99,44 @@ def test_units_in_processes_keep_their_order_and_run_in_workers():
     # one worker (or one unit) runs here, in order
     local = run_units_in_processes(_pid_and_square, workers=1)(units[:2])
     assert [pid for pid, _, _ in local] == [os.getpid()] * 2
+
+
+def _page_faults_of_training_steps(env: dict[str, str]) -> float:
+    """Minor page faults per forward + backward of a small MLP on 8192 × 128 activations, in a fresh process."""
+    import subprocess
+    import sys
+
+    code = """
+import resource, torch, dnact_rl
+torch.set_num_threads(1)
+torch.manual_seed(0)
+net = torch.nn.Sequential(torch.nn.Linear(128, 128), torch.nn.ReLU(), torch.nn.Linear(128, 128), torch.nn.ReLU(), torch.nn.Linear(128, 4))
+x = torch.randn(8192, 128)
+step = lambda: net(x).square().sum().backward()
+step()
+r0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(5):
+    step()
+print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0) / 5)
+"""
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+    out = subprocess.run([sys.executable, "-c", code], env=clean | env, capture_output=True, text=True, check=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def test_freed_activations_stay_mapped_so_steps_take_fewer_page_faults(monkeypatch):
+    import sys
+
+    from dnact_rl import runtime
+
+    if not sys.platform.startswith("linux"):
+        assert runtime.retain_freed_memory() is False
+        return
+    retained = _page_faults_of_training_steps({"DNACT_RETAIN_FREED_MEMORY": "1"})
+    default = _page_faults_of_training_steps({"DNACT_RETAIN_FREED_MEMORY": "0"})
+    assert retained * 2 < default, (retained, default)  # measured: ~460 vs ~1430 a step
+    monkeypatch.setenv("DNACT_RETAIN_FREED_MEMORY", "0")
+    assert runtime.retain_freed_memory() is False
+    monkeypatch.setenv("DNACT_RETAIN_FREED_MEMORY", "1")
+    monkeypatch.setenv("MALLOC_ARENA_MAX", "2")  # the user's own glibc settings win
+    assert runtime.retain_freed_memory() is False

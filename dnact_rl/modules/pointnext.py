@@ -13,9 +13,11 @@ Building blocks shared with the fusion decoder:
   concatenated with the skip features, then an MLP.
 
 Speed (profiled on a 2-core CPU at the tiny preset, where a training step is many small ops):
-FPS and neighbour indices are computed without autograd; on CPU the sequential FPS loop runs
-in NumPy (same float32 arithmetic, same first-index argmax, so the same indices, at a fraction
-of torch's per-op overhead); :class:`PointNeXt` hands each set abstraction's centroid × point
+FPS and neighbour indices are computed without autograd; on CPU, FPS and the ``k`` smallest
+distances of every row run as compiled numba loops (:mod:`dnact_rl.modules.point_kernels`: the
+same float32 arithmetic and first-index argmax, and ``topk``'s result — rows with a tie are
+redone by ``topk``), 1.5–3.7× faster than the NumPy FPS loop and ``topk`` they replaced, which
+remain the fallback without numba; :class:`PointNeXt` hands each set abstraction's centroid × point
 distance matrix, transposed, to the feature propagation that interpolates back onto those
 points (the same values bit for bit, so the same neighbours, without recomputing them);
 :func:`group` is an ``index_select`` on the flattened points (its backward is one
@@ -38,6 +40,7 @@ import torch
 from torch import Tensor, nn
 
 from dnact_rl.config import PointNeXtConfig
+from dnact_rl.modules import point_kernels
 
 _CHUNK_ELEMENTS = 1 << 23  # max B*M*N distances computed at once (32 MB of float32)
 
@@ -63,7 +66,9 @@ def farthest_point_sample(xyz: Tensor, num_samples: int) -> Tensor:
     if not 0 < num_samples <= N:
         raise ValueError(f"expected 0 < num_samples <= N={N}, got {num_samples}")
     if xyz.device.type == "cpu":
-        return torch.from_numpy(_fps_numpy(xyz.detach().float().permute(2, 0, 1).contiguous().numpy(), num_samples))
+        coords = xyz.detach().float().permute(2, 0, 1).contiguous().numpy()
+        fps = point_kernels.fps if point_kernels.AVAILABLE else _fps_numpy
+        return torch.from_numpy(fps(coords, num_samples))
     return _fps_torch(xyz, num_samples)
 
 
@@ -154,6 +159,9 @@ def smallest_k(values: Tensor, k: int) -> tuple[Tensor, Tensor]:
     among them (``topk``'s order or choice among equal values is its sort's) are redone by ``topk``.
     """
     n = values.shape[-1]
+    if point_kernels.AVAILABLE and values.device.type == "cpu" and values.dtype == torch.float32 and 0 < k < n \
+            and values.numel() > 0:
+        return _smallest_k_compiled(values, k)
     strided = values.stride(-1) != 1
     if k > _LOOP_K or k >= n or n > _LOOP_N or (not strided and 64 * k <= n) or values.numel() == 0:
         return values.topk(k, dim=-1, largest=False, sorted=True)
@@ -171,6 +179,23 @@ def smallest_k(values: Tensor, k: int) -> tuple[Tensor, Tensor]:
     if tied.any():
         v[tied], idx[tied] = values[tied].topk(k, dim=-1, largest=False, sorted=True)
     return v, idx
+
+
+def _smallest_k_compiled(values: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """:func:`smallest_k` by the compiled kernels (CPU float32, ``0 < k < n``): rows whose ``k + 1`` smallest hold a
+    tie (or too few non-NaN values) are redone by ``topk``, so the result is ``topk``'s."""
+    lead, n = values.shape[:-1], values.shape[-1]
+    if values.dim() >= 2 and values.transpose(-1, -2).is_contiguous() and not values.is_contiguous():
+        # the transpose of a contiguous (..., m, n) matrix (FeaturePropagation's reused distances): its columns
+        base = values.transpose(-1, -2).reshape(-1, values.shape[-1], values.shape[-2])
+        v, i, flagged = point_kernels.smallest_k_columns(base.detach().numpy(), k)
+    else:
+        v, i, flagged = point_kernels.smallest_k_rows(values.detach().reshape(-1, n).contiguous().numpy(), k)
+    v, i = torch.from_numpy(v).reshape(*lead, k), torch.from_numpy(i).reshape(*lead, k)
+    flagged = torch.from_numpy(flagged).reshape(lead)
+    if flagged.any():
+        v[flagged], i[flagged] = values[flagged].topk(k, dim=-1, largest=False, sorted=True)
+    return v, i
 
 
 @torch.no_grad()

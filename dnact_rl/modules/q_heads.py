@@ -177,7 +177,7 @@ class PointVoteTranslationHead(nn.Module):
         r = torch.relu(h)  # ReLU(h_i): read by the score / offset MLP (its first layer) and by the pooled feature
         out = self.mlp[1:](r)
         weights = torch.softmax(out[..., 0], dim=-1).unsqueeze(-2)  # (..., 1, N)
-        votes = xyz + self.max_offset * torch.tanh(out[..., 1:])
+        votes = xyz + self.max_offset * torch.tanh(out[..., 1:].contiguous())  # strided tanh: 5x slower on CPU
         pooled = (weights @ r).squeeze(-2)  # Σ_i w_i ReLU(h_i) as one batched matmul, no (..., N, H) product
         return (weights @ votes).squeeze(-2), pooled, out[..., 0]
 

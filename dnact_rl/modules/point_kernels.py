@@ -1,0 +1,135 @@
+"""Compiled CPU kernels for the point encoder's index work: farthest point sampling and the ``k`` smallest
+entries of every row (kNN and ball queries), with numba.
+
+Both are loops that torch runs as many small ops (FPS: ~10 per centroid) or as a general
+``topk`` (a partial sort per row): profiled at the tiny preset on a 2-core CPU, the neighbour
+searches were ~70 % of the PointNeXt forward pass. Here each is one compiled, serial pass:
+
+* :func:`fps` — the float32 arithmetic of :func:`dnact_rl.modules.pointnext._fps_numpy`
+  (``(dx² + dy²) + dz²``, running minimum, first maximum; no fused multiply-add, numba's
+  default), so the same indices.
+* :func:`smallest_k_rows` / :func:`smallest_k_columns` — the ``k + 1`` smallest values of every
+  row (or column) by insertion into a sorted buffer, ascending, first occurrence first. Where two
+  of the ``k + 1`` are equal, or a row holds a NaN, the row is flagged, and the caller redoes it
+  with ``topk``, whose order among equal values is its sort's: the result is then exactly
+  ``topk(k, largest=False, sorted=True)`` (``test_point_kernels`` checks both).
+
+Compiled on first use and cached on disk next to this file (``cache=True``; a read-only install
+compiles once per process). :data:`AVAILABLE` is False where numba cannot be imported; callers
+then use the torch ops.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+try:
+    import numba
+except ImportError:  # pragma: no cover - numba is a declared dependency; the torch ops are the fallback
+    numba = None
+
+AVAILABLE = numba is not None
+
+
+def _njit(fn):
+    return numba.njit(cache=True, nogil=True)(fn) if AVAILABLE else fn
+
+
+@_njit
+def _fps_kernel(coords, num_samples, out):  # pragma: no cover - compiled
+    _, B, N = coords.shape
+    dist = np.empty(N, dtype=np.float32)
+    for b in range(B):
+        x, y, z = coords[0, b], coords[1, b], coords[2, b]
+        dist[:] = np.inf
+        far = 0
+        for i in range(num_samples):
+            out[b, i] = far
+            cx, cy, cz = x[far], y[far], z[far]
+            for j in range(N):  # running minimum (a select, so the loop vectorises)
+                dx = x[j] - cx
+                dy = y[j] - cy
+                dz = z[j] - cz
+                d = (dx * dx + dy * dy) + dz * dz
+                dj = dist[j]
+                dist[j] = d if d < dj else dj
+            best = dist[0]
+            best_j = 0
+            for j in range(1, N):  # first maximum, as argmax
+                if dist[j] > best:
+                    best = dist[j]
+                    best_j = j
+            far = best_j
+
+
+def fps(coords: np.ndarray, num_samples: int) -> np.ndarray:
+    """Farthest point sampling from point 0: coords (3, B, N) float32 C-contiguous → (B, M) int64."""
+    out = np.zeros((coords.shape[1], num_samples), dtype=np.int64)
+    _fps_kernel(coords, num_samples, out)
+    return out
+
+
+@_njit
+def _rows_kernel(values, k, out_v, out_i, flagged):  # pragma: no cover - compiled
+    R, n = values.shape
+    cap = k + 1
+    buf_v = np.empty(cap, dtype=values.dtype)
+    buf_i = np.empty(cap, dtype=np.int64)
+    for r in range(R):
+        row = values[r]
+        count = 0
+        j = 0
+        while count < cap and j < n:  # fill: the first cap non-NaN values, sorted (NaN: never among the smallest)
+            v = row[j]
+            if v == v:
+                pos = count
+                while pos > 0 and v < buf_v[pos - 1]:  # equal values keep their arrival order
+                    buf_v[pos] = buf_v[pos - 1]
+                    buf_i[pos] = buf_i[pos - 1]
+                    pos -= 1
+                buf_v[pos] = v
+                buf_i[pos] = j
+                count += 1
+            j += 1
+        if count == cap:
+            thr = buf_v[cap - 1]
+            for jj in range(j, n):  # the hot loop: one compare per value, an insertion only below the threshold
+                v = row[jj]
+                if v < thr:
+                    pos = cap - 1
+                    while pos > 0 and v < buf_v[pos - 1]:
+                        buf_v[pos] = buf_v[pos - 1]
+                        buf_i[pos] = buf_i[pos - 1]
+                        pos -= 1
+                    buf_v[pos] = v
+                    buf_i[pos] = jj
+                    thr = buf_v[cap - 1]
+        bad = count < cap
+        for t in range(count - 1):
+            if buf_v[t] == buf_v[t + 1]:
+                bad = True
+        flagged[r] = bad
+        for t in range(min(k, count)):
+            out_v[r, t] = buf_v[t]
+            out_i[r, t] = buf_i[t]
+
+
+def smallest_k_rows(values: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The ``k`` (< n) smallest of every row: values (R, n) C-contiguous → (values (R, k), indices (R, k) int64,
+    flagged (R,) bool: a tie among the ``k + 1`` smallest or a NaN — redo those rows)."""
+    R = values.shape[0]
+    out_v = np.empty((R, k), dtype=values.dtype)
+    out_i = np.empty((R, k), dtype=np.int64)
+    flagged = np.empty(R, dtype=np.bool_)
+    _rows_kernel(values, k, out_v, out_i, flagged)
+    return out_v, out_i, flagged
+
+
+def smallest_k_columns(values: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The ``k`` (< m) smallest of every column: values (B, m, n) → (values (B, n, k), indices (B, n, k) int64
+    into m, flagged (B, n) bool) — :func:`smallest_k_rows` of the contiguous transpose."""
+    B, m, n = values.shape
+    v, i, f = smallest_k_rows(np.ascontiguousarray(values.transpose(0, 2, 1)).reshape(B * n, m), k)
+    return v.reshape(B, n, k), i.reshape(B, n, k), f.reshape(B, n)
+
+
+__all__ = ["AVAILABLE", "fps", "smallest_k_rows", "smallest_k_columns"]

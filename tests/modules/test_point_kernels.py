@@ -1,0 +1,79 @@
+"""The compiled point kernels (numba) against the torch / NumPy ops they stand in for: the same FPS indices,
+``topk``'s values and indices (ties and NaN included), and the fallback used where numba is missing."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from dnact_rl.modules import point_kernels as pk
+from dnact_rl.modules import pointnext as pn
+
+pytestmark = pytest.mark.skipif(not pk.AVAILABLE, reason="numba is not installed")
+
+
+def _distances(B: int = 3, M: int = 40, N: int = 200, grid: bool = False, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    xyz = 0.4 * torch.rand(B, N, 3, generator=g) - 0.2
+    if grid:  # 1 cm grid: many equal distances
+        xyz = (xyz * 100).round() / 100
+    return pn._square_distances(xyz[:, :M], xyz)
+
+
+@pytest.mark.parametrize("grid", [False, True])
+@pytest.mark.parametrize("k", [1, 3, 8, 16])
+def test_rows_kernel_agrees_with_topk_where_it_does_not_flag(grid, k):
+    d = _distances(grid=grid)
+    v, i, flagged = pk.smallest_k_rows(d.reshape(-1, d.shape[-1]).numpy(), k)
+    rv, ri = d.reshape(-1, d.shape[-1]).topk(k, dim=-1, largest=False, sorted=True)
+    keep = ~flagged
+    assert np.array_equal(v[keep], rv.numpy()[keep]) and np.array_equal(i[keep], ri.numpy()[keep])
+    if grid and k >= 8:
+        assert flagged.any()  # the grid has ties among the 9 nearest, and they are flagged for topk to redo
+    # a flagged row holds a tie among its k + 1 smallest
+    for r in np.flatnonzero(flagged):
+        smallest = np.sort(d.reshape(-1, d.shape[-1])[r].numpy())[: k + 1]
+        assert (smallest[1:] == smallest[:-1]).any()
+
+
+def test_columns_kernel_is_the_rows_kernel_of_the_transpose():
+    d = _distances()
+    v, i, f = pk.smallest_k_columns(d.numpy(), 3)
+    tv, ti, tf = pk.smallest_k_rows(np.ascontiguousarray(d.transpose(1, 2).numpy()).reshape(-1, d.shape[1]), 3)
+    assert np.array_equal(v.reshape(-1, 3), tv) and np.array_equal(i.reshape(-1, 3), ti) and np.array_equal(f.reshape(-1), tf)
+
+
+def test_nan_is_never_among_the_smallest_and_too_few_values_are_flagged():
+    row = np.array([[np.nan, 3.0, 1.0, np.nan, 2.0, 5.0, 4.0], [np.nan, np.nan, 1.0, np.nan, np.nan, np.nan, 2.0]], dtype=np.float32)
+    v, i, flagged = pk.smallest_k_rows(row, 2)
+    assert v[0].tolist() == [1.0, 2.0] and i[0].tolist() == [2, 4] and not flagged[0]
+    assert flagged[1]  # two non-NaN values cannot show the third smallest: topk decides
+    sv, si = pn.smallest_k(torch.from_numpy(row), 2)
+    rv, ri = torch.from_numpy(row).topk(2, dim=-1, largest=False, sorted=True)
+    assert torch.equal(si, ri) and torch.equal(sv, rv)
+
+
+@pytest.mark.parametrize("grid", [False, True])
+def test_fps_kernel_picks_the_numpy_indices(grid):
+    g = torch.Generator().manual_seed(1)
+    xyz = 0.4 * torch.rand(3, 300, 3, generator=g) - 0.2
+    if grid:
+        xyz = (xyz * 100).round() / 100
+    coords = xyz.permute(2, 0, 1).contiguous().numpy()
+    for m in (1, 64, 300):
+        assert np.array_equal(pk.fps(coords, m), pn._fps_numpy(coords, m))
+
+
+@pytest.mark.parametrize("grid", [False, True])
+def test_point_ops_without_numba_give_the_same_indices(grid, monkeypatch):
+    g = torch.Generator().manual_seed(2)
+    xyz = 0.4 * torch.rand(2, 256, 3, generator=g) - 0.2
+    if grid:
+        xyz = (xyz * 100).round() / 100
+    d = pn._square_distances(xyz[:, :64], xyz)
+    compiled = (pn.farthest_point_sample(xyz, 64), pn.smallest_k(d, 8), pn.smallest_k(d.transpose(1, 2), 3))
+    monkeypatch.setattr(pk, "AVAILABLE", False)
+    fallback = (pn.farthest_point_sample(xyz, 64), pn.smallest_k(d, 8), pn.smallest_k(d.transpose(1, 2), 3))
+    assert torch.equal(compiled[0], fallback[0])
+    for (v, i), (fv, fi) in zip(compiled[1:], fallback[1:]):
+        assert torch.equal(v, fv) and torch.equal(i, fi)
