@@ -15,7 +15,11 @@ Prints, in one run (all numbers measured here, medians over ``--repeats``):
    preset's point pool, so the data path — replay-buffer sampling, point-pool draws,
    collation, augmentation — is in the number. Where the preset recomputes v_s per step under
    augmentation (paper), the run keeps the cached v_s instead (``train.augment_recompute=False``;
-   line [1] gives the recompute cost).
+   line [1] gives the recompute cost). Beside it, the data path alone (replay-buffer sample + point-pool
+   draw of one batch) on the clock of [1] and [2].
+
+[1] also prints the minor page faults of a cached step (``dnact_rl.runtime.retain_freed_memory``
+keeps them near zero on glibc; ``DNACT_RETAIN_FREED_MEMORY=0`` shows glibc's default).
 
 Inputs are synthetic observations of the preset's camera / image sizes (speed does not
 depend on the content). Wall-clock medians (``--cpu-time``: CPU-time medians of [1] and [2],
@@ -29,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import resource
 import statistics
 import sys
 import tempfile
@@ -47,6 +52,7 @@ from dnact_rl.config import make_config  # noqa: E402
 from dnact_rl.data.points import sample_points  # noqa: E402
 from dnact_rl.modules.voxel_unet3d import VoxelUNet3D  # noqa: E402
 from dnact_rl.objectives.dnact_loss import DNActLoss  # noqa: E402
+from dnact_rl.runtime import retain_freed_memory  # noqa: E402
 from dnact_rl.train import make_optimizer, parameter_counts, train_policy, train_step  # noqa: E402
 
 
@@ -110,6 +116,24 @@ def synthetic_dataset(cfg, tasks: int = 3, per_task: int = 8, seed: int = 0) -> 
     }, batch_size=[n])
 
 
+def page_faults(fn, repeats: int) -> float:
+    """Minor page faults of one ``fn()`` call (mean over ``repeats`` after a warm-up call)."""
+    fn()
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(repeats):
+        fn()
+    return (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / repeats
+
+
+def data_path_seconds(cfg, repeats: int) -> float:
+    """Median time of the data path of one ``train_policy`` step: replay-buffer sample + point-pool draw."""
+    from dnact_rl.data.replay import make_replay_buffer
+    from dnact_rl.train import subsample_points
+
+    buffer = make_replay_buffer(synthetic_dataset(cfg), cfg, seed=0)
+    return _median_time(lambda: subsample_points(buffer.sample(), cfg.pointnext.num_points), repeats)
+
+
 def train_policy_steps_per_second(cfg, steps: int) -> tuple[float, dict]:
     """Steps/s of ``train_policy`` over ``steps`` steps (its own mean step time: sampling to Adam) and the overrides used."""
     over = {"train.iterations": steps, "train.log_every": steps, "train.checkpoint_every": steps}
@@ -141,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     over = {"train.batch_size": args.batch_size} if args.batch_size else {}
     cfg = make_config(args.preset, **over)
     device = torch.device(args.device)
+    retained = retain_freed_memory()  # already set by `import dnact_rl`; idempotent, says whether it holds
     torch.manual_seed(0)
     encoder = VoxelUNet3D(cfg.encoder)
     semantic = SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution).to(device)
@@ -165,6 +190,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  cached v_s          {t_cached * 1e3:10.1f} ms   (goal at tiny <= 60 ms)")
     print(f"  recompute encoder   {t_recompute * 1e3:10.1f} ms   (encoder alone {t_encoder * 1e3:.1f} ms)")
     print(f"  speed-up            {t_recompute / t_cached:10.1f} x   (goal >= 10x at paper, >= 5x at tiny)")
+    print(f"  page faults, cached step {page_faults(lambda: train_step(loss_cached, opt, cached), 3):7.0f}   "
+          f"(glibc keeps freed memory: {retained})")
 
     model.eval()
     obs = batch[0].select(K.POINT_MAP, K.POINT_MASK, K.RGB, K.PROPRIO, K.LANG_EMB)
@@ -203,8 +230,11 @@ def main(argv: list[str] | None = None) -> int:
         rate, over = train_policy_steps_per_second(cfg, args.train_steps)
         print(f"\n[3] train_policy, {args.train_steps} steps on a synthetic dataset (buffer sampling, point-pool draws, "
               f"collation{', augmentation' if cfg.train.augment else ''}){' with ' + str(over) if over else ''}")
-        print(f"  steps/s                       {rate:10.2f}      ({1e3 / rate:.1f} ms a step; "
+        clock = "CPU time" if args.cpu_time else "wall-clock"
+        print(f"  steps/s                       {rate:10.2f}      ({1e3 / rate:.1f} ms a step, wall-clock; "
               f"{1e3 / rate / (t_cached * 1e3):.2f} x the cached step of [1])")
+        print(f"  data path alone               {data_path_seconds(cfg, args.repeats) * 1e3:10.1f} ms   "
+              f"(buffer sample + point-pool draw, {clock})")
     return 0
 
 
