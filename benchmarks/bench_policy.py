@@ -18,7 +18,8 @@ Prints, in one run (all numbers measured here, medians over ``--repeats``):
    line [1] gives the recompute cost). Beside it, the data path alone (replay-buffer sample + point-pool
    draw of one batch) on the clock of [1] and [2].
 
-[1] also prints the minor page faults of a cached step (``dnact_rl.runtime.retain_freed_memory``
+[1] also prints the cached step with the compiled point kernels against the torch / NumPy index ops they
+replaced (``dnact_rl.modules.point_kernels``; alternated in this process) and the minor page faults of a cached step (``dnact_rl.runtime.retain_freed_memory``
 keeps them near zero on glibc; ``DNACT_RETAIN_FREED_MEMORY=0`` shows glibc's default).
 
 Inputs are synthetic observations of the preset's camera / image sizes (speed does not
@@ -50,6 +51,7 @@ from dnact_rl.agent import (ActionDecoder, DiffusionActionSampler, DNActModel, S
                             make_network)
 from dnact_rl.config import make_config  # noqa: E402
 from dnact_rl.data.points import sample_points  # noqa: E402
+from dnact_rl.modules import point_kernels  # noqa: E402
 from dnact_rl.modules.voxel_unet3d import VoxelUNet3D  # noqa: E402
 from dnact_rl.objectives.dnact_loss import DNActLoss  # noqa: E402
 from dnact_rl.runtime import retain_freed_memory  # noqa: E402
@@ -125,6 +127,20 @@ def page_faults(fn, repeats: int) -> float:
     return (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / repeats
 
 
+def kernels_ab(fn, repeats: int, rounds: int = 4) -> tuple[float, float]:
+    """Median time of ``fn`` with the compiled point kernels and without (the torch / NumPy ops they replace),
+    alternated over ``rounds`` in this process: ``(with, without)``."""
+    times: dict[bool, list[float]] = {True: [], False: []}
+    try:
+        for _ in range(rounds):
+            for on in (True, False):
+                point_kernels.AVAILABLE = on
+                times[on].append(_median_time(fn, repeats))
+    finally:
+        point_kernels.AVAILABLE = True
+    return statistics.median(times[True]), statistics.median(times[False])
+
+
 def data_path_seconds(cfg, repeats: int) -> float:
     """Median time of the data path of one ``train_policy`` step: replay-buffer sample + point-pool draw."""
     from dnact_rl.data.replay import make_replay_buffer
@@ -192,6 +208,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  speed-up            {t_recompute / t_cached:10.1f} x   (goal >= 10x at paper, >= 5x at tiny)")
     print(f"  page faults, cached step {page_faults(lambda: train_step(loss_cached, opt, cached), 3):7.0f}   "
           f"(glibc keeps freed memory: {retained})")
+    if point_kernels.AVAILABLE and device.type == "cpu":
+        with_kernels, without = kernels_ab(lambda: train_step(loss_cached, opt, cached), max(3, args.repeats // 2))
+        print(f"  cached, torch / NumPy index ops {without * 1e3:6.1f} ms vs compiled kernels {with_kernels * 1e3:.1f} ms: "
+              f"{without / with_kernels:.2f} x (same process, alternated)")
 
     model.eval()
     obs = batch[0].select(K.POINT_MAP, K.POINT_MASK, K.RGB, K.PROPRIO, K.LANG_EMB)
