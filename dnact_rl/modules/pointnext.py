@@ -16,7 +16,7 @@ Speed (profiled on a 2-core CPU at the tiny preset, where a training step is man
 FPS and neighbour indices are computed without autograd; on CPU, FPS and the ``k`` smallest
 distances of every row run as compiled numba loops (:mod:`dnact_rl.modules.point_kernels`: the
 same float32 arithmetic and first-index argmax, and ``topk``'s result — rows with a tie are
-redone by ``topk``), 1.5–3.7× faster than the NumPy FPS loop and ``topk`` they replaced, which
+redone by ``topk``), 1.5–2× faster than ``topk`` and 3.7× than the NumPy FPS loop they replaced, which
 remain the fallback without numba; :class:`PointNeXt` hands each set abstraction's centroid × point
 distance matrix, transposed, to the feature propagation that interpolates back onto those
 points (the same values bit for bit, so the same neighbours, without recomputing them);
