@@ -113,6 +113,67 @@ def _rows_kernel(values, k, out_v, out_i, flagged):  # pragma: no cover - compil
             out_i[r, t] = buf_i[t]
 
 
+@_njit
+def _ball_rows_kernel(values, r2, k, out_i, flagged):  # pragma: no cover - compiled
+    R, n = values.shape
+    cap = k + 1
+    buf_v = np.empty(cap, dtype=values.dtype)
+    buf_i = np.empty(cap, dtype=np.int64)
+    for r in range(R):
+        row = values[r]
+        count = 0
+        for j in range(n):
+            v = row[j]
+            if count < cap:  # room: any value inside the ball (d <= r2; d > r2 is padded in the reference)
+                if not v <= r2:
+                    continue
+                pos = count
+                count += 1
+            elif v < buf_v[cap - 1]:  # full: only a value below the largest kept one
+                pos = cap - 1
+            else:
+                continue
+            while pos > 0 and v < buf_v[pos - 1]:  # equal values keep their arrival order
+                buf_v[pos] = buf_v[pos - 1]
+                buf_i[pos] = buf_i[pos - 1]
+                pos -= 1
+            buf_v[pos] = v
+            buf_i[pos] = j
+        bad = False
+        for t in range(count - 1):
+            if buf_v[t] == buf_v[t + 1]:
+                bad = True
+        if count > 0:
+            pad = buf_i[0]
+        else:  # an empty ball (rare: centres are usually points of the cloud) is padded with the nearest point
+            near_v = row[0]
+            pad = 0
+            tied = False
+            for j in range(1, n):
+                v = row[j]
+                if v < near_v:
+                    near_v, pad, tied = v, j, False
+                elif v == near_v:
+                    tied = True  # which of equal nearest points topk returns first is its sort's
+            bad = bad or tied
+        flagged[r] = bad
+        for t in range(k):
+            out_i[r, t] = buf_i[t] if t < count else pad
+
+
+def ball_rows(values: np.ndarray, r2: np.float32, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Ball query on distances: values (R, n) C-contiguous squared distances, r2 the squared radius (float32),
+    k (< n) → (indices (R, k) int64, flagged (R,) bool). A row's indices are its ``k`` nearest within ``r2``
+    ascending, the rest the nearest point — ``topk`` then ``where(d > r2, nearest, idx)`` where no row is flagged
+    (flagged: a tie among the kept values or for the nearest of an empty ball — redo those rows). ``values`` must
+    hold no NaN (the caller checks: ``topk`` would keep a NaN where a row has fewer than k other values)."""
+    R = values.shape[0]
+    out_i = np.empty((R, k), dtype=np.int64)
+    flagged = np.empty(R, dtype=np.bool_)
+    _ball_rows_kernel(values, np.float32(r2), k, out_i, flagged)
+    return out_i, flagged
+
+
 def smallest_k_rows(values: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The ``k`` (< n) smallest of every row: values (R, n) C-contiguous → (values (R, k), indices (R, k) int64,
     flagged (R,) bool: a tie among the ``k + 1`` smallest or a NaN — redo those rows)."""
@@ -132,4 +193,4 @@ def smallest_k_columns(values: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarr
     return v.reshape(B, n, k), i.reshape(B, n, k), f.reshape(B, n)
 
 
-__all__ = ["AVAILABLE", "fps", "smallest_k_rows", "smallest_k_columns"]
+__all__ = ["AVAILABLE", "fps", "smallest_k_rows", "smallest_k_columns", "ball_rows"]

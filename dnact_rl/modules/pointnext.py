@@ -252,8 +252,40 @@ def ball_query(xyz: Tensor, centres: Tensor, radius: float, k: int, sq_dist: Ten
     Returns:
         (B, M, k') int64 indices into N, ``k' = min(k, N)``.
     """
+    N = xyz.shape[1]
+    if point_kernels.AVAILABLE and xyz.device.type == "cpu" and 0 < k < N and (sq_dist is None or sq_dist.dtype == torch.float32):
+        return _ball_query_compiled(xyz, centres, radius, k, sq_dist)
     d, idx = knn(xyz, centres, k, sq_dist)
     return torch.where(d > radius * radius, idx[..., :1], idx)
+
+
+def _ball_query_compiled(xyz: Tensor, centres: Tensor, radius: float, k: int, sq_dist: Tensor | None) -> Tensor:
+    """:func:`ball_query` by the compiled kernel (CPU, ``0 < k < N``): one pass per row keeps only the points inside
+    the ball (a ``topk`` of the whole row is not needed to pad with the nearest); flagged rows (ties) and distances
+    with a NaN are done by ``topk``. ``d > r²`` compares in float32, as torch compares a float32 tensor with a Python float."""
+    _check_xyz("xyz", xyz)
+    _check_xyz("centres", centres)
+    B, N, _ = xyz.shape
+    M = centres.shape[1]
+    if sq_dist is not None and sq_dist.shape != (B, M, N):
+        raise ValueError(f"expected sq_dist of shape {(B, M, N)}, got {tuple(sq_dist.shape)}")
+    r2 = np.float32(radius * radius)
+    chunk = M if sq_dist is not None else max(1, _CHUNK_ELEMENTS // max(1, B * N))
+    out = []
+    for s in range(0, M, chunk):
+        d = sq_dist[:, s:s + chunk] if sq_dist is not None else _square_distances(centres[:, s:s + chunk].float(), xyz.float())
+        rows = d.detach().reshape(-1, N).contiguous()
+        if torch.isnan(rows).any():  # topk's handling of NaN, row by row: the reference ops
+            dd, ii = rows.topk(k, dim=-1, largest=False, sorted=True)
+            out.append(torch.where(dd > radius * radius, ii[..., :1], ii).view(B, -1, k))
+            continue
+        idx, flagged = point_kernels.ball_rows(rows.numpy(), r2, k)
+        idx, flagged = torch.from_numpy(idx), torch.from_numpy(flagged)
+        if flagged.any():
+            fd, fi = rows[flagged].topk(k, dim=-1, largest=False, sorted=True)
+            idx[flagged] = torch.where(fd > radius * radius, fi[..., :1], fi)
+        out.append(idx.view(B, -1, k))
+    return out[0] if len(out) == 1 else torch.cat(out, 1)
 
 
 def group(features: Tensor, idx: Tensor) -> Tensor:

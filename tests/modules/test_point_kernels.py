@@ -77,3 +77,48 @@ def test_point_ops_without_numba_give_the_same_indices(grid, monkeypatch):
     assert torch.equal(compiled[0], fallback[0])
     for (v, i), (fv, fi) in zip(compiled[1:], fallback[1:]):
         assert torch.equal(v, fv) and torch.equal(i, fi)
+
+
+def _reference_ball(d: torch.Tensor, radius: float, k: int) -> torch.Tensor:
+    v, i = d.topk(k, dim=-1, largest=False, sorted=True)
+    return torch.where(v > radius * radius, i[..., :1], i)
+
+
+@pytest.mark.parametrize("kind", ["uniform", "grid", "duplicates"])
+@pytest.mark.parametrize("radius", [0.02, 0.05, 0.15, 1.0])
+def test_ball_query_kernel_gives_the_reference_ball(kind, radius):
+    g = torch.Generator().manual_seed(3)
+    xyz = 0.4 * torch.rand(3, 300, 3, generator=g) - 0.2
+    if kind == "grid":
+        xyz = (xyz * 100).round() / 100
+    elif kind == "duplicates":
+        xyz[:, 150:] = xyz[:, :150]
+    centres = xyz[:, :70] + 0.01  # off the points: some balls hold no point at the smallest radius
+    d = pn._square_distances(centres, xyz)
+    for k in (1, 8, 16):
+        ref = _reference_ball(d, radius, k)
+        assert torch.equal(pn.ball_query(xyz, centres, radius, k, d), ref), (kind, radius, k)
+        assert torch.equal(pn.ball_query(xyz, centres, radius, k), ref), (kind, radius, k)  # distances in chunks
+
+
+def test_ball_query_kernel_compares_with_the_radius_in_float32_and_flags_ties():
+    r = 0.15  # float32(r * r) > r * r: torch compares the float32 distances with float32(r * r)
+    r2 = np.float32(r * r)
+    assert float(r2) > r * r
+    rows = np.array([[0.5, r2, 0.3, np.nextafter(r2, np.float32(1)), 0.01, 0.9],  # r2 itself is inside the ball
+                     [0.5, 0.4, 0.3, 0.4, 0.2, 0.9],                              # empty ball: padded with the nearest
+                     [0.5, 0.4, 0.3, 0.3, 0.9, 0.8],                              # empty ball, two nearest tie: flagged
+                     [0.5, 0.3, 0.3, 0.1, 0.9, 0.8]], dtype=np.float32)          # a tie, then a nearer point: not
+    idx, flagged = pk.ball_rows(rows, r2, 3)
+    assert idx[0].tolist() == [4, 1, 4] and idx[1].tolist() == [4, 4, 4]
+    assert flagged.tolist() == [False, False, True, False]
+    assert torch.equal(torch.from_numpy(idx[[0, 1, 3]]), _reference_ball(torch.from_numpy(rows[[0, 1, 3]]), r, 3))
+
+
+def test_ball_query_with_nan_distances_is_the_reference():
+    g = torch.Generator().manual_seed(4)
+    xyz = 0.4 * torch.rand(2, 50, 3, generator=g) - 0.2
+    d = pn._square_distances(xyz[:, :10], xyz)
+    d[0, 3, 7] = float("nan")
+    d[1, :, 2:] = float("nan")  # rows with fewer than k other values: topk keeps NaN, and `NaN > r2` is False
+    assert torch.equal(pn.ball_query(xyz, xyz[:, :10], 0.05, 8, d), _reference_ball(d, 0.05, 8))
