@@ -69,11 +69,36 @@ def fps(coords: np.ndarray, num_samples: int) -> np.ndarray:
 
 
 @_njit
+def _place(buf_v, buf_i, pos, v, j):  # pragma: no cover - compiled
+    """Put (v, j) at ``pos`` of the ascending buffer or before it, shifting larger entries up (equal values keep their
+    arrival order); the entry at ``pos`` is overwritten."""
+    while pos > 0 and v < buf_v[pos - 1]:
+        buf_v[pos] = buf_v[pos - 1]
+        buf_i[pos] = buf_i[pos - 1]
+        pos -= 1
+    buf_v[pos] = v
+    buf_i[pos] = j
+
+
+@_njit
+def _buffer(values, k):  # pragma: no cover - compiled
+    """The ascending buffer of the ``k + 1`` smallest: ``(capacity, values (k + 1,), indices (k + 1,) int64)``."""
+    return k + 1, np.empty(k + 1, dtype=values.dtype), np.empty(k + 1, dtype=np.int64)
+
+
+@_njit
+def _has_tie(buf_v, count):  # pragma: no cover - compiled
+    """Whether two of the first ``count`` (ascending) buffer values are equal."""
+    for t in range(count - 1):
+        if buf_v[t] == buf_v[t + 1]:
+            return True
+    return False
+
+
+@_njit
 def _rows_kernel(values, k, out_v, out_i, flagged):  # pragma: no cover - compiled
     R, n = values.shape
-    cap = k + 1
-    buf_v = np.empty(cap, dtype=values.dtype)
-    buf_i = np.empty(cap, dtype=np.int64)
+    cap, buf_v, buf_i = _buffer(values, k)
     for r in range(R):
         row = values[r]
         count = 0
@@ -81,13 +106,7 @@ def _rows_kernel(values, k, out_v, out_i, flagged):  # pragma: no cover - compil
         while count < cap and j < n:  # fill: the first cap non-NaN values, sorted (NaN: never among the smallest)
             v = row[j]
             if v == v:
-                pos = count
-                while pos > 0 and v < buf_v[pos - 1]:  # equal values keep their arrival order
-                    buf_v[pos] = buf_v[pos - 1]
-                    buf_i[pos] = buf_i[pos - 1]
-                    pos -= 1
-                buf_v[pos] = v
-                buf_i[pos] = j
+                _place(buf_v, buf_i, count, v, j)
                 count += 1
             j += 1
         if count == cap:
@@ -95,19 +114,9 @@ def _rows_kernel(values, k, out_v, out_i, flagged):  # pragma: no cover - compil
             for jj in range(j, n):  # the hot loop: one compare per value, an insertion only below the threshold
                 v = row[jj]
                 if v < thr:
-                    pos = cap - 1
-                    while pos > 0 and v < buf_v[pos - 1]:
-                        buf_v[pos] = buf_v[pos - 1]
-                        buf_i[pos] = buf_i[pos - 1]
-                        pos -= 1
-                    buf_v[pos] = v
-                    buf_i[pos] = jj
+                    _place(buf_v, buf_i, cap - 1, v, jj)
                     thr = buf_v[cap - 1]
-        bad = count < cap
-        for t in range(count - 1):
-            if buf_v[t] == buf_v[t + 1]:
-                bad = True
-        flagged[r] = bad
+        flagged[r] = count < cap or _has_tie(buf_v, count)
         for t in range(min(k, count)):
             out_v[r, t] = buf_v[t]
             out_i[r, t] = buf_i[t]
@@ -115,13 +124,11 @@ def _rows_kernel(values, k, out_v, out_i, flagged):  # pragma: no cover - compil
 
 @_njit
 def _ball_rows_kernel(values, r2, k, out_i, flagged):  # pragma: no cover - compiled
-    R, n = values.shape
-    cap = k + 1
-    buf_v = np.empty(cap, dtype=values.dtype)
-    buf_i = np.empty(cap, dtype=np.int64)
-    for r in range(R):
+    cap, buf_v, buf_i = _buffer(values, k)
+    n = values.shape[1]
+    for r in range(values.shape[0]):
+        count = 0  # kept values: those inside the ball, at most cap
         row = values[r]
-        count = 0
         for j in range(n):
             v = row[j]
             if count < cap:  # room: any value inside the ball (d <= r2; d > r2 is padded in the reference)
@@ -133,16 +140,8 @@ def _ball_rows_kernel(values, r2, k, out_i, flagged):  # pragma: no cover - comp
                 pos = cap - 1
             else:
                 continue
-            while pos > 0 and v < buf_v[pos - 1]:  # equal values keep their arrival order
-                buf_v[pos] = buf_v[pos - 1]
-                buf_i[pos] = buf_i[pos - 1]
-                pos -= 1
-            buf_v[pos] = v
-            buf_i[pos] = j
-        bad = False
-        for t in range(count - 1):
-            if buf_v[t] == buf_v[t + 1]:
-                bad = True
+            _place(buf_v, buf_i, pos, v, j)
+        bad = _has_tie(buf_v, count)
         if count > 0:
             pad = buf_i[0]
         else:  # an empty ball (rare: centres are usually points of the cloud) is padded with the nearest point
