@@ -1,7 +1,7 @@
-"""Compiled CPU kernels for the point encoder's index work: farthest point sampling and the ``k`` smallest
-entries of every row (kNN and ball queries), with numba.
+"""Compiled CPU kernels for the point encoder's index work: farthest point sampling, the ``k`` smallest
+entries of every row (kNN) and ball queries, with numba.
 
-Both are loops that torch runs as many small ops (FPS: ~10 per centroid) or as a general
+All are loops that torch runs as many small ops (FPS: ~10 per centroid) or as a general
 ``topk`` (a partial sort per row): profiled at the tiny preset on a 2-core CPU, the neighbour
 searches were ~70 % of the PointNeXt forward pass. Here each is one compiled, serial pass:
 
@@ -9,14 +9,16 @@ searches were ~70 % of the PointNeXt forward pass. Here each is one compiled, se
   (``(dx² + dy²) + dz²``, running minimum, first maximum; no fused multiply-add, numba's
   default), so the same indices.
 * :func:`smallest_k_rows` / :func:`smallest_k_columns` — the ``k + 1`` smallest values of every
-  row (or column) by insertion into a sorted buffer, ascending, first occurrence first. Where two
-  of the ``k + 1`` are equal, or a row holds a NaN, the row is flagged, and the caller redoes it
-  with ``topk``, whose order among equal values is its sort's: the result is then exactly
-  ``topk(k, largest=False, sorted=True)`` (``test_point_kernels`` checks both).
+  row (or column) by insertion into a sorted buffer, ascending, first occurrence first (NaN never
+  enters). Where two of the ``k + 1`` are equal, or a row has fewer than ``k + 1`` non-NaN values, the
+  row is flagged, and the caller redoes it with ``topk``, whose order among equal values is its
+  sort's: the result is then exactly ``topk(k, largest=False, sorted=True)``.
+* :func:`ball_rows` — the ball query's result (``topk``, then the points outside the radius replaced
+  by the nearest) from one pass that keeps only the points inside the ball; ties flagged likewise.
 
-Compiled on first use and cached on disk next to this file (``cache=True``; a read-only install
-compiles once per process). :data:`AVAILABLE` is False where numba cannot be imported; callers
-then use the torch ops.
+``tests/modules/test_point_kernels.py`` checks each against the ops it replaces. Compiled on first
+use and cached on disk next to this file (``cache=True``; a read-only install compiles once per
+process). :data:`AVAILABLE` is False where numba cannot be imported; callers then use the torch ops.
 """
 from __future__ import annotations
 
@@ -175,7 +177,7 @@ def ball_rows(values: np.ndarray, r2: np.float32, k: int) -> tuple[np.ndarray, n
 
 def smallest_k_rows(values: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The ``k`` (< n) smallest of every row: values (R, n) C-contiguous → (values (R, k), indices (R, k) int64,
-    flagged (R,) bool: a tie among the ``k + 1`` smallest or a NaN — redo those rows)."""
+    flagged (R,) bool: a tie among the ``k + 1`` smallest, or fewer than ``k + 1`` non-NaN values — redo those rows)."""
     R = values.shape[0]
     out_v = np.empty((R, k), dtype=values.dtype)
     out_i = np.empty((R, k), dtype=np.int64)
