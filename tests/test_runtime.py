@@ -101,19 +101,23 @@ def test_units_in_processes_keep_their_order_and_run_in_workers():
     assert [pid for pid, _, _ in local] == [os.getpid()] * 2
 
 
-def _page_faults_of_training_steps(env: dict[str, str]) -> float:
-    """Minor page faults per forward + backward of a small MLP on 8192 × 128 activations, in a fresh process."""
+def _page_faults_of_vote_head_steps(env: dict[str, str]) -> float:
+    """Minor page faults per forward + backward of the tiny preset's point-vote head (16 × 512 points, 128 hidden:
+    4 MB activations, allocated and freed every pass), in a fresh process."""
     import subprocess
     import sys
 
     code = """
 import resource, torch, dnact_rl
+from dnact_rl.modules.q_heads import PointVoteTranslationHead
 torch.set_num_threads(1)
 torch.manual_seed(0)
-net = torch.nn.Sequential(torch.nn.Linear(128, 128), torch.nn.ReLU(), torch.nn.Linear(128, 128), torch.nn.ReLU(), torch.nn.Linear(128, 4))
-x = torch.randn(8192, 128)
-step = lambda: net(x).square().sum().backward()
-step()
+head = PointVoteTranslationHead(128, 35, 128, 0.25, language_dim=32)
+fused, xyz, feats, lang = torch.randn(16, 128), torch.rand(16, 512, 3), torch.randn(16, 512, 35), torch.randn(16, 32)
+def step():
+    t, p, l = head(fused, xyz, feats, lang)
+    (t.sum() + p.sum() + l.sum()).backward()
+step(); step()
 r0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 for _ in range(5):
     step()
@@ -132,9 +136,9 @@ def test_freed_activations_stay_mapped_so_steps_take_fewer_page_faults(monkeypat
     if not sys.platform.startswith("linux"):
         assert runtime.retain_freed_memory() is False
         return
-    retained = _page_faults_of_training_steps({"DNACT_RETAIN_FREED_MEMORY": "1"})
-    default = _page_faults_of_training_steps({"DNACT_RETAIN_FREED_MEMORY": "0"})
-    assert retained * 2 < default, (retained, default)  # measured: ~460 vs ~1430 a step
+    retained = _page_faults_of_vote_head_steps({"DNACT_RETAIN_FREED_MEMORY": "1"})
+    default = _page_faults_of_vote_head_steps({"DNACT_RETAIN_FREED_MEMORY": "0"})
+    assert retained * 10 < default, (retained, default)  # measured: 0-205 vs 6,370-6,740 a pass
     monkeypatch.setenv("DNACT_RETAIN_FREED_MEMORY", "0")
     assert runtime.retain_freed_memory() is False
     monkeypatch.setenv("DNACT_RETAIN_FREED_MEMORY", "1")
