@@ -212,27 +212,35 @@ def knn(xyz: Tensor, query: Tensor, k: int, sq_dist: Tensor | None = None) -> tu
     Returns:
         ``(sq_dist (B, M, k), idx (B, M, k) int64)``, nearest first.
     """
+    k = min(k, xyz.shape[1])
+    dists, idxs = zip(*(smallest_k(d, k) for d in _distance_chunks(xyz, query, sq_dist)))
+    if len(dists) == 1:
+        return dists[0], idxs[0]
+    return torch.cat(dists, 1), torch.cat(idxs, 1)
+
+
+def _distance_chunks(xyz: Tensor, query: Tensor, sq_dist: Tensor | None):
+    """Query × point squared distances in chunks of query rows: xyz (B, N, 3), query (B, M, 3) → (B, m, N) float32
+    tensors, m·B·N within ``_CHUNK_ELEMENTS``; a given ``sq_dist`` (B, M, N) (any strides) is the one chunk."""
     _check_xyz("xyz", xyz)
     _check_xyz("query", query)
     if xyz.shape[0] != query.shape[0]:
         raise ValueError(f"xyz and query batch sizes differ: {xyz.shape[0]} vs {query.shape[0]}")
     B, N, _ = xyz.shape
     M = query.shape[1]
-    k = min(k, N)
     if sq_dist is not None:
         if sq_dist.shape != (B, M, N):
             raise ValueError(f"expected sq_dist of shape {(B, M, N)}, got {tuple(sq_dist.shape)}")
-        return smallest_k(sq_dist, k)
+        yield sq_dist
+        return
     chunk = max(1, _CHUNK_ELEMENTS // max(1, B * N))
-    dists, idxs = [], []
     for s in range(0, M, chunk):
-        d = _square_distances(query[:, s:s + chunk].float(), xyz.float())
-        v, i = smallest_k(d, k)
-        dists.append(v)
-        idxs.append(i)
-    if len(dists) == 1:
-        return dists[0], idxs[0]
-    return torch.cat(dists, 1), torch.cat(idxs, 1)
+        yield _square_distances(query[:, s:s + chunk].float(), xyz.float())
+
+
+def _pad_outside(d: Tensor, idx: Tensor, radius: float) -> Tensor:
+    """The ball of ``k`` nearest ``(d, idx)`` (..., k), nearest first: neighbours beyond ``radius`` become the nearest."""
+    return torch.where(d > radius * radius, idx[..., :1], idx)
 
 
 @torch.no_grad()
@@ -255,35 +263,25 @@ def ball_query(xyz: Tensor, centres: Tensor, radius: float, k: int, sq_dist: Ten
     N = xyz.shape[1]
     if point_kernels.AVAILABLE and xyz.device.type == "cpu" and 0 < k < N and (sq_dist is None or sq_dist.dtype == torch.float32):
         return _ball_query_compiled(xyz, centres, radius, k, sq_dist)
-    d, idx = knn(xyz, centres, k, sq_dist)
-    return torch.where(d > radius * radius, idx[..., :1], idx)
+    return _pad_outside(*knn(xyz, centres, k, sq_dist), radius)
 
 
 def _ball_query_compiled(xyz: Tensor, centres: Tensor, radius: float, k: int, sq_dist: Tensor | None) -> Tensor:
     """:func:`ball_query` by the compiled kernel (CPU, ``0 < k < N``): one pass per row keeps only the points inside
     the ball (a ``topk`` of the whole row is not needed to pad with the nearest); flagged rows (ties) and distances
     with a NaN are done by ``topk``. ``d > r²`` compares in float32, as torch compares a float32 tensor with a Python float."""
-    _check_xyz("xyz", xyz)
-    _check_xyz("centres", centres)
-    B, N, _ = xyz.shape
-    M = centres.shape[1]
-    if sq_dist is not None and sq_dist.shape != (B, M, N):
-        raise ValueError(f"expected sq_dist of shape {(B, M, N)}, got {tuple(sq_dist.shape)}")
+    B, N = xyz.shape[:2]
     r2 = np.float32(radius * radius)
-    chunk = M if sq_dist is not None else max(1, _CHUNK_ELEMENTS // max(1, B * N))
     out = []
-    for s in range(0, M, chunk):
-        d = sq_dist[:, s:s + chunk] if sq_dist is not None else _square_distances(centres[:, s:s + chunk].float(), xyz.float())
+    for d in _distance_chunks(xyz, centres, sq_dist):
         rows = d.detach().reshape(-1, N).contiguous()
         if torch.isnan(rows).any():  # topk's handling of NaN, row by row: the reference ops
-            dd, ii = rows.topk(k, dim=-1, largest=False, sorted=True)
-            out.append(torch.where(dd > radius * radius, ii[..., :1], ii).view(B, -1, k))
+            out.append(_pad_outside(*rows.topk(k, dim=-1, largest=False, sorted=True), radius).view(B, -1, k))
             continue
         idx, flagged = point_kernels.ball_rows(rows.numpy(), r2, k)
         idx, flagged = torch.from_numpy(idx), torch.from_numpy(flagged)
         if flagged.any():
-            fd, fi = rows[flagged].topk(k, dim=-1, largest=False, sorted=True)
-            idx[flagged] = torch.where(fd > radius * radius, fi[..., :1], fi)
+            idx[flagged] = _pad_outside(*rows[flagged].topk(k, dim=-1, largest=False, sorted=True), radius)
         out.append(idx.view(B, -1, k))
     return out[0] if len(out) == 1 else torch.cat(out, 1)
 
