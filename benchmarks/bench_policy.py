@@ -49,7 +49,7 @@ from tensordict import TensorDict  # noqa: E402
 from dnact_rl import keys as K  # noqa: E402
 from dnact_rl.agent import (ActionDecoder, DiffusionActionSampler, DNActModel, SemanticFeatures, head_in_keys, make_actor,  # noqa: E402
                             make_network)
-from dnact_rl.config import make_config  # noqa: E402
+from dnact_rl.config import PRESETS, make_config  # noqa: E402
 from dnact_rl.data.points import sample_points  # noqa: E402
 from dnact_rl.modules import point_kernels  # noqa: E402
 from dnact_rl.modules.voxel_unet3d import VoxelUNet3D  # noqa: E402
@@ -163,7 +163,7 @@ def train_policy_steps_per_second(cfg, steps: int) -> tuple[float, dict]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--preset", default="tiny", choices=("tiny", "paper", "smoke"))
+    ap.add_argument("--preset", default="tiny", choices=PRESETS)
     ap.add_argument("--batch-size", type=int, default=None, help="training batch (default: the preset's train.batch_size)")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's choice)")

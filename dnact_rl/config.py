@@ -5,14 +5,17 @@ value (``ConfigError: train.batch_size must be > 0, got -1``). Configs round-tri
 JSON (:meth:`DNActConfig.to_json` / :meth:`DNActConfig.from_json`) and hash stably
 (:meth:`DNActConfig.section_hash`), which is what the flows use to cache stages.
 
-Two presets (:func:`make_config`):
+Presets (:func:`make_config`):
 
-* ``paper`` — the paper's sizes: 100³ voxels × 10 channels, 3D UNet to 64 channels, 4096
+* ``paper`` — the paper's ten tasks (:data:`PAPER_TASKS`) at the paper's sizes: 100³ voxels × 10 channels, 3D UNet to 64 channels, 4096
   points, 32-d point features, 64-d language, 32-d proprio, 1024-d fused feature, 512-d
   distilled feature, 72 rotation bins, 100 DDPM steps, batch 32, Adam 5e-4 / wd 1e-6,
   50K iterations, loss weights 300/1/1/1/5, feature weight 0.01, 512 rays.
+* ``paper-tasks`` — the paper's ten tasks and its generalization variants, one policy, sized so
+  the whole pipeline runs on 2 CPU cores in about an hour (the tiny preset's departures).
 * ``tiny`` — the same architecture scaled down so the whole pipeline runs on 2 CPU cores
-  in minutes.
+  in minutes, on three tasks.
+* ``smoke`` — smaller than tiny, for tests (learns nothing).
 """
 from __future__ import annotations
 
@@ -26,7 +29,12 @@ from typing import Any, get_type_hints
 from dnact_rl.errors import DNActError
 from dnact_rl.features.registry import EXTRACTORS
 
-PRESETS = ("tiny", "paper", "smoke")
+PRESETS = ("tiny", "paper-tasks", "paper", "smoke")
+#: The paper's ten RLBench tasks (Table 1, in its column order), as this suite's env ids.
+PAPER_TASKS = (
+    "DNAct-TurnTap-v0", "DNAct-DragStick-v0", "DNAct-OpenFridge-v0", "DNAct-PutInDrawer-v0", "DNAct-SweepToDustpan-v0",
+    "DNAct-MeatOffGrill-v0", "DNAct-PhoneOnBase-v0", "DNAct-PlaceWine-v0", "DNAct-SlideBlock-v0", "DNAct-PutInSafe-v0",
+)
 #: Registered feature extractors (dnact_rl/features/registry.py), the choices of features.extractor.
 FEATURE_EXTRACTORS = tuple(EXTRACTORS)
 LANGUAGE_ENCODERS = ("minilm", "clip")
@@ -591,8 +599,8 @@ class DNActConfig(_Section):
 
 
 def paper_config() -> DNActConfig:
-    """The paper's sizes (the dataclass defaults)."""
-    return DNActConfig(preset="paper")
+    """The paper's ten tasks at the paper's sizes (the dataclass defaults)."""
+    return DNActConfig(preset="paper", demos=DemoConfig(tasks=PAPER_TASKS))
 
 
 def tiny_config() -> DNActConfig:
@@ -634,6 +642,23 @@ def tiny_config() -> DNActConfig:
     )
 
 
+def paper_tasks_config() -> DNActConfig:
+    """The paper's ten tasks, one policy, at the tiny preset's sizes and departures, sized for ~1 h on 2 CPU cores."""
+    return tiny_config().replace(**{
+        "preset": "paper-tasks",
+        "demos.tasks": PAPER_TASKS,
+        # PutInDrawer's expert takes 11 keyframes (the paper's episodes: up to 25)
+        "env.max_keyframes": 16,
+        # ~1,500 keyframe samples from 250 demos (tiny: ~300 from 75): more pretraining and policy steps
+        "pretrain.iterations": 1000,
+        "pretrain.checkpoint_every": 500,
+        "pretrain.eval_every": 250,
+        "train.iterations": 8000,
+        "train.checkpoint_every": 2000,
+        "train.log_every": 50,
+    })
+
+
 def smoke_config() -> DNActConfig:
     """Smaller than tiny: for tests of the whole pipeline (seconds per stage, learns nothing)."""
     cfg = tiny_config()
@@ -669,7 +694,7 @@ def smoke_config() -> DNActConfig:
 
 def make_config(preset: str = "tiny", **overrides: Any) -> DNActConfig:
     """Build a preset, then apply dotted overrides (``make_config("tiny", **{"train.lr": 1e-3})``)."""
-    makers = {"tiny": tiny_config, "paper": paper_config, "smoke": smoke_config}
+    makers = {"tiny": tiny_config, "paper-tasks": paper_tasks_config, "paper": paper_config, "smoke": smoke_config}
     if preset not in makers:
         raise ConfigError(f"unknown preset {preset!r}; available presets: {sorted(makers)}")
     cfg = makers[preset]()

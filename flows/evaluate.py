@@ -10,6 +10,7 @@ from prefect.artifacts import create_markdown_artifact
 from dnact_rl import pipeline
 from dnact_rl.config import DNActConfig
 from dnact_rl.evaluation import eval_unit, eval_workers
+from dnact_rl.evaluation.runner import PAPER_TABLES_MD
 from dnact_rl.pipeline import cache_key_from_params, read_manifest
 from flows._runner import call_stage, resolve_config, stage_tracking, task_runner_for, tracking_ids, units_runner
 
@@ -65,8 +66,8 @@ def evaluate(cfg, workdir, train_dirs: dict[int, str], name: str = "dnact", trac
     """Run (or reuse) the evaluate stage; returns the results folder and the Markdown table."""
     out = call_stage(evaluate_stage_task, cfg, workdir, "evaluate", name=name, train_dirs=train_dirs,
                      tracking=tracking_ids(tracking))
-    table = "\n".join((Path(out) / sub / "results.md").read_text() for sub in ("final", "best", "generalization")
-                      if (Path(out) / sub / "results.md").is_file())
+    table = "\n".join((Path(out) / sub).read_text() for sub in ("final/results.md", "best/results.md", "generalization/results.md",
+                                                                 PAPER_TABLES_MD) if (Path(out) / sub).is_file())
     create_markdown_artifact(markdown=table + _links(tracking), key=f"success-{name}".replace("_", "-").lower()[:60],
                              description=f"success rates of {name}")
     return {"results_dir": out, "table": table}

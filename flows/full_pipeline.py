@@ -19,7 +19,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from dnact_rl.config import FEATURE_EXTRACTORS, PRESETS
     from dnact_rl.overrides import add_ablation_flags, add_set_flag
 
-    p.add_argument("--preset", default="tiny", choices=PRESETS, help="config preset (default: tiny; paper = the paper's run, for a GPU)")
+    p.add_argument("--preset", default="tiny", choices=PRESETS, help="config preset (default: tiny; paper-tasks = the paper's ten tasks on a CPU in ~1 h; paper = the paper's sizes, for a GPU)")
     p.add_argument("--config", type=Path, default=None, help="a config JSON (dnact config show) instead of --preset")
     p.add_argument("--tasks", nargs="+", default=None, help="task ids (default: the preset's tasks; see `dnact tasks`)")
     p.add_argument("--workdir", default=None, help="run folder (default: runs/<preset>)")

@@ -6,10 +6,10 @@ import sys
 
 import pytest
 
-from dnact_rl.config import ConfigError, DNActConfig, make_config
+from dnact_rl.config import PAPER_TASKS, ConfigError, DNActConfig, make_config
 
 
-@pytest.mark.parametrize("preset", ["tiny", "paper", "smoke"])
+@pytest.mark.parametrize("preset", ["tiny", "paper-tasks", "paper", "smoke"])
 def test_preset_json_round_trip(preset):
     cfg = make_config(preset)
     again = DNActConfig.from_json(cfg.to_json())
@@ -28,6 +28,24 @@ def test_paper_preset_has_paper_sizes():
     assert (c.train.batch_size, c.train.lr, c.train.weight_decay, c.train.iterations) == (32, 5e-4, 1e-6, 50000)
     assert (c.loss.trans, c.loss.rot, c.loss.open, c.loss.collision, c.loss.diffusion) == (300, 1, 1, 1, 5)
     assert c.render.feature_weight == 0.01 and c.render.ray_batch == 512
+
+
+def test_paper_presets_train_the_papers_ten_tasks():
+    from envs.tasks import TASKS
+
+    assert len(PAPER_TASKS) == 10 and len(set(PAPER_TASKS)) == 10
+    assert set(PAPER_TASKS) <= set(TASKS), sorted(set(PAPER_TASKS) - set(TASKS))
+    for preset in ("paper", "paper-tasks"):
+        assert make_config(preset).demos.tasks == PAPER_TASKS
+    c = make_config("paper-tasks")
+    assert (c.eval.episodes_per_task, c.eval.generalization) == (25, True)
+    assert c.env.max_keyframes > TASKS["DNAct-PutInDrawer-v0"].SPEC.expected_keyframes
+
+
+def test_paper_tasks_has_the_tiny_sizes_and_more_steps():
+    t, p = make_config("tiny"), make_config("paper-tasks")
+    assert (p.voxel, p.encoder, p.pointnext, p.fusion, p.policy, p.loss) == (t.voxel, t.encoder, t.pointnext, t.fusion, t.policy, t.loss)
+    assert p.train.iterations > t.train.iterations and p.pretrain.iterations > t.pretrain.iterations
 
 
 def test_tiny_is_smaller_than_paper():

@@ -20,7 +20,8 @@ policies and ``fingerprint`` stay the same. The pipeline's evaluate stage
 ``dnact compare`` all evaluate through here.
 
 Output folder: ``{final,best,generalization}/results.{md,csv,json}``, ``success_<kind>.png``,
-``evaluation.json`` (both results, the chosen checkpoints, validation curves), ``units/`` and
+``evaluation.json`` (both results, the chosen checkpoints, validation curves), ``paper_tables.md`` (the paper's
+tables with this row, when paper tasks were played), ``units/`` and
 ``frames/`` (the first test episode of each task, PNG strip + GIF).
 """
 from __future__ import annotations
@@ -35,6 +36,7 @@ from typing import Any
 from dnact_rl.config import DNActConfig
 from dnact_rl.evaluation.policies import REFERENCE_POLICIES, load_actor
 from dnact_rl.evaluation.protocol import default_tasks, episode_chunks, generalization_tasks
+from dnact_rl.evaluation.paper_tables import paper_tables_markdown
 from dnact_rl.evaluation.report import write_report
 from dnact_rl.evaluation.results import EvalResult, EvaluationError
 from dnact_rl.evaluation.rollout import evaluate_policy
@@ -43,6 +45,8 @@ from dnact_rl.runtime import RunUnits, default_workers, keep_render_system_alive
 from storage.atomic import atomic_write_text
 
 REPORTS = ("final", "best", "generalization")
+#: The paper's Table 1 (final, best) and generalization table with this evaluation's row, where it played paper tasks.
+PAPER_TABLES_MD = "paper_tables.md"
 EVALUATION_JSON = "evaluation.json"
 
 
@@ -270,6 +274,12 @@ def run(cfg: DNActConfig, policies: Sequence[PolicyRun], out_dir: str | Path, *,
     if gen is not None:
         tables["generalization"] = ({f"{name} (generalization)": gen}, f"{name}: generalization (final checkpoint)")
     ev.files = write_report(tables, out, extra=ev.extra(), logger=logger)
+    paper = paper_tables_markdown(name, final, best, gen)
+    if paper is not None:
+        atomic_write_text(out / PAPER_TABLES_MD, paper)
+        ev.files["paper"] = {"md": out / PAPER_TABLES_MD}
+        if logger is not None:
+            logger.log_artifact(out / PAPER_TABLES_MD, "results")
     summary = {"final": final.to_dict(), "best": best.to_dict(), **ev.extra()}
     atomic_write_text(out / EVALUATION_JSON, json.dumps(summary, indent=1, default=str))
     if logger is not None:
