@@ -382,9 +382,14 @@ class PolicyConfig(_Section):
     language_film: bool = False  # the instruction FiLM-modulates every point's feature in the point vote
     pooled_heads: bool = False  # rotation / open / collision also read the vote-pooled point feature
     relational_vote: bool = False  # every point also reads its vector to an instruction-located anchor point
+    scene_tokens: int = 0  # > 0: every point reads the scene through this many attention latents (0 = off)
 
     def __post_init__(self) -> None:
         _positive(self, "hidden_dim", "rotation_bins", "vote_offset")
+        _check(isinstance(self.scene_tokens, int) and not isinstance(self.scene_tokens, bool) and 0 <= self.scene_tokens <= 256,
+               "policy.scene_tokens", "must be an int in [0, 256] (0 = off)", self.scene_tokens)
+        _check(self.scene_tokens == 0 or self.translation == "point_vote", "policy.scene_tokens",
+               "needs policy.translation='point_vote' (it acts on the point vote; with 'mlp' set policy.scene_tokens=0)", self.scene_tokens)
         _check(self.translation in ("mlp", "point_vote"), "policy.translation", "must be 'mlp' or 'point_vote'", self.translation)
         for f in ("instruction_whitening", "language_film", "pooled_heads", "relational_vote"):
             _check(isinstance(getattr(self, f), bool), f"policy.{f}", "must be a bool", getattr(self, f))
@@ -654,7 +659,8 @@ def paper_tasks_config() -> DNActConfig:
         "pretrain.checkpoint_every": 500,
         "pretrain.eval_every": 250,
         "train.iterations": 8000,
-        "train.checkpoint_every": 2000,
+        # two checkpoints on validation: a third of the evaluate stage's episodes, not half (the best one is tested too)
+        "train.checkpoint_every": 4000,
         "train.log_every": 50,
     })
 

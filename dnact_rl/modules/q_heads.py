@@ -30,6 +30,10 @@ Language that selects (departures from the paper, flags the tiny preset turns on
   ``a = Σ_j softmax(u · ReLU(h_j)) x_j`` (e.g. the target of the named colour), and every point's hidden
   feature gains an embedding of ``a − x_i`` before it scores and offsets itself. SlideBlock's push must start
   on the block's side *opposite* the named target, 15–18 cm away: a relation no point's neighbourhood holds.
+* ``scene_tokens`` — :class:`LatentSceneAttention`: every point reads the whole scene through M latent tokens
+  (a Perceiver's gather and broadcast, as PerAct / Act3D let every location see the others): M learned queries
+  attend over the (instruction-FiLMed) points, and every point attends over the M latents, receiving their
+  features and its attention-weighted vector to their positions — many query-dependent anchors instead of one.
 """
 from __future__ import annotations
 
@@ -115,6 +119,42 @@ class InstructionWhitening(nn.Module):
         return (lang_emb.to(self.matrix.dtype) - self.mean) @ self.matrix
 
 
+class LatentSceneAttention(nn.Module):
+    """Every point reads the scene through ``num_tokens`` latents: ``h (..., N, H), xyz (..., N, 3) → h' (..., N, H)``.
+
+    Gather: learned queries ``q_m`` attend over the points, ``a = softmax_N(q K(r)ᵀ / √H)`` (..., M, N) with
+    ``r = ReLU(h)``, giving latents ``z = a V(r)`` (..., M, H) at positions ``p = a x`` (..., M, 3). Broadcast:
+    every point attends over the latents, ``b = softmax_M(Q(r_i) K'(z)ᵀ / √H)`` (..., N, M), and
+    ``h'_i = h_i + O(b z) + E(s · (b p − x_i))`` with ``s`` = :attr:`PointVoteTranslationHead.RELATION_SCALE`.
+    ``O`` and ``E``'s last layer start at zero, so the head starts as without it; only relative vectors enter,
+    so the vote still moves exactly with the points.
+    """
+
+    def __init__(self, hidden_dim: int, num_tokens: int, relation_scale: float) -> None:
+        super().__init__()
+        if num_tokens <= 0:
+            raise ValueError(f"num_tokens must be > 0, got {num_tokens}")
+        self.hidden_dim, self.relation_scale = hidden_dim, float(relation_scale)
+        self.queries = nn.Parameter(torch.randn(num_tokens, hidden_dim) / hidden_dim ** 0.5)
+        self.gather = nn.Linear(hidden_dim, 2 * hidden_dim)  # keys and values of the points
+        self.point_query = nn.Linear(hidden_dim, hidden_dim)
+        self.latent_key = nn.Linear(hidden_dim, hidden_dim)
+        self.out = nn.Linear(hidden_dim, hidden_dim)
+        self.relation = nn.Sequential(nn.Linear(3, hidden_dim), nn.ReLU(inplace=True), nn.Linear(hidden_dim, hidden_dim))
+        for layer in (self.out, self.relation[-1]):
+            nn.init.zeros_(layer.weight)
+            nn.init.zeros_(layer.bias)
+
+    def forward(self, h: Tensor, xyz: Tensor) -> Tensor:
+        scale = self.hidden_dim ** -0.5
+        r = torch.relu(h)
+        keys, values = self.gather(r).chunk(2, dim=-1)  # (..., N, H) each
+        a = torch.softmax(self.queries @ keys.transpose(-1, -2) * scale, dim=-1)  # (..., M, N)
+        z, p = a @ values, a @ xyz  # (..., M, H), (..., M, 3)
+        b = torch.softmax(self.point_query(r) @ self.latent_key(z).transpose(-1, -2) * scale, dim=-1)  # (..., N, M)
+        return h + self.out(b @ z) + self.relation(self.relation_scale * (b @ p - xyz))
+
+
 class PointVoteTranslationHead(nn.Module):
     """Q_trans by voting over points: ``v_f (..., D_f), xyz (..., N, 3), point_features (..., N, D_p)[, lang (..., L)]
     → (translation (..., 3), pooled (..., H), logits (..., N))``.
@@ -127,13 +167,14 @@ class PointVoteTranslationHead(nn.Module):
     With ``relational``: ``h_i ← h_i + E(RELATION_SCALE · (a − x_i))`` before the MLP, where the anchor
     ``a = Σ_j softmax(u · ReLU(h_j)) x_j`` (..., 3) is located by its own score ``u`` (``E``'s last layer starts
     at zero, so the head starts as without it). Relative vectors only: the vote still moves exactly with the points.
+    With ``scene_tokens > 0``: ``h ← LatentSceneAttention(h, xyz)`` before the MLP (after the anchor, if both).
     """
 
     #: metres → decimetres for the relation embedding's input (scene relations are 0.05–0.3 m)
     RELATION_SCALE = 10.0
 
     def __init__(self, in_dim: int, point_dim: int, hidden_dim: int, max_offset: float, language_dim: int = 0,
-                 relational: bool = False) -> None:
+                 relational: bool = False, scene_tokens: int = 0) -> None:
         super().__init__()
         if point_dim <= 0:
             raise ValueError(f"point-vote translation needs per-point features (point_dim > 0), got {point_dim}")
@@ -156,6 +197,7 @@ class PointVoteTranslationHead(nn.Module):
             self.relation = nn.Sequential(nn.Linear(3, hidden_dim), nn.ReLU(inplace=True), nn.Linear(hidden_dim, hidden_dim))
             nn.init.zeros_(self.relation[-1].weight)
             nn.init.zeros_(self.relation[-1].bias)
+        self.scene = LatentSceneAttention(hidden_dim, scene_tokens, self.RELATION_SCALE) if scene_tokens else None
 
     def forward(self, fused: Tensor, xyz: Tensor, point_features: Tensor, lang: Tensor | None = None) -> tuple[Tensor, Tensor]:
         lead = fused.shape[:-1]
@@ -174,6 +216,8 @@ class PointVoteTranslationHead(nn.Module):
         xyz = xyz.to(fused.dtype)
         if self.relation is not None:
             h = h + self.relation(self.RELATION_SCALE * (self.anchor(h, xyz).unsqueeze(-2) - xyz))
+        if self.scene is not None:
+            h = self.scene(h, xyz)
         r = torch.relu(h)  # ReLU(h_i): read by the score / offset MLP (its first layer) and by the pooled feature
         out = self.mlp[1:](r)
         weights = torch.softmax(out[..., 0], dim=-1).unsqueeze(-2)  # (..., 1, N)
@@ -229,23 +273,25 @@ class PolicyMLP(nn.Module):
         pooled_heads: the rotation / open / collision MLP also reads the vote-pooled point feature.
         relational: the vote reads every point's vector to an instruction-located anchor (see
             :class:`PointVoteTranslationHead`).
+        scene_tokens: latents of the :class:`LatentSceneAttention` every point reads the scene through (0 = none).
     """
 
     def __init__(self, in_dim: int, hidden_dim: int, rotation_bins: int, bounds: Sequence[Sequence[float]],
                  translation: str = "mlp", point_dim: int = 0, semantic_dim: int = 0, vote_offset: float = 0.1,
-                 language_dim: int = 0, pooled_heads: bool = False, relational: bool = False) -> None:
+                 language_dim: int = 0, pooled_heads: bool = False, relational: bool = False, scene_tokens: int = 0) -> None:
         super().__init__()
         if translation not in ("mlp", "point_vote"):
             raise ValueError(f"translation must be 'mlp' or 'point_vote', got {translation!r}")
-        if translation == "mlp" and (language_dim or pooled_heads or relational):
-            raise ValueError("language FiLM, pooled heads and the relational vote need translation='point_vote' (they act on the vote)")
+        if translation == "mlp" and (language_dim or pooled_heads or relational or scene_tokens):
+            raise ValueError("language FiLM, pooled heads, the relational vote and scene tokens need translation='point_vote' "
+                             "(they act on the vote)")
         self.in_dim, self.mode, self.semantic_dim = in_dim, translation, semantic_dim
         self.language_dim, self.pooled_heads = int(language_dim), bool(pooled_heads)
         if translation == "mlp":
             self.translation = TranslationHead(in_dim, hidden_dim, bounds)
         else:
             self.translation = PointVoteTranslationHead(in_dim, 3 + point_dim + semantic_dim, hidden_dim, vote_offset, language_dim,
-                                                        relational=relational)
+                                                        relational=relational, scene_tokens=scene_tokens)
         self.discrete = DiscreteActionHead(in_dim + (hidden_dim if pooled_heads else 0), hidden_dim, rotation_bins)
 
     def forward(self, fused: Tensor, xyz: Tensor | None = None, point_rgb: Tensor | None = None,

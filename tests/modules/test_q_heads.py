@@ -217,6 +217,73 @@ def test_relational_vote_reads_where_the_anchor_is():
     assert head.translation.anchor_score.weight.grad.abs().sum() > 0
 
 
-def test_relational_vote_needs_the_point_vote():
-    with pytest.raises(ValueError, match="relational vote need translation='point_vote'"):
-        PolicyMLP(16, 32, 72, BOUNDS, relational=True)
+@pytest.mark.parametrize("flag", [{"relational": True}, {"scene_tokens": 4}])
+def test_relational_vote_and_scene_tokens_need_the_point_vote(flag):
+    with pytest.raises(ValueError, match="need translation='point_vote'"):
+        PolicyMLP(16, 32, 72, BOUNDS, **flag)
+
+
+# ----------------------------------------------------------------------------- scene tokens
+def _scene_head(tokens: int = 4) -> PolicyMLP:
+    return PolicyMLP(16, 32, 72, BOUNDS, translation="point_vote", point_dim=8, vote_offset=0.05, language_dim=6,
+                     pooled_heads=True, scene_tokens=tokens)
+
+
+def _wake(head: PolicyMLP) -> None:
+    """Give the zero-initialised output layers of the scene attention weights, as training would."""
+    with torch.no_grad():
+        head.translation.scene.out.weight.normal_()
+        head.translation.scene.relation[-1].weight.normal_()
+
+
+def test_scene_tokens_start_as_the_plain_vote():
+    torch.manual_seed(7)
+    head = _scene_head()
+    plain = PolicyMLP(16, 32, 72, BOUNDS, translation="point_vote", point_dim=8, vote_offset=0.05, language_dim=6, pooled_heads=True)
+    plain.load_state_dict({k: v for k, v in head.state_dict().items() if ".scene." not in k})
+    args = (torch.randn(2, 3, 16), torch.rand(2, 3, 40, 3), torch.rand(2, 3, 40, 3), torch.randn(2, 3, 40, 8))
+    lang = torch.randn(2, 3, 6)
+    for a, b in zip(head(*args, lang=lang), plain(*args, lang=lang)):
+        assert a.shape == b.shape and torch.allclose(a, b)
+
+
+def test_scene_tokens_move_exactly_with_the_points_and_ignore_their_order():
+    torch.manual_seed(8)
+    head = _scene_head()
+    _wake(head)
+    fused, xyz, rgb, feats, lang = torch.randn(3, 16), torch.rand(3, 30, 3), torch.rand(3, 30, 3), torch.randn(3, 30, 8), torch.randn(3, 6)
+    shift = torch.tensor([0.2, 0.1, -0.3])
+    a = head(fused, xyz, rgb, feats, lang=lang)[0]
+    assert torch.allclose(head(fused, xyz + shift, rgb, feats, lang=lang)[0] - a, shift.expand(3, 3), atol=1e-5)
+    perm = torch.randperm(30)
+    assert torch.allclose(head(fused, xyz[:, perm], rgb[:, perm], feats[:, perm], lang=lang)[0], a, atol=1e-5)
+
+
+def test_scene_tokens_let_every_point_read_the_others_and_train_their_queries():
+    """Changing the features of a third of the points (not their positions) changes how the other points score
+    themselves: the scene is read from afar. The queries, gather and broadcast layers all get gradients."""
+    torch.manual_seed(9)
+    head = _scene_head()
+    _wake(head)
+    fused, xyz, rgb, lang = torch.randn(1, 16), torch.rand(1, 30, 3), torch.rand(1, 30, 3), torch.randn(1, 6)
+    feats = torch.randn(1, 30, 8)
+    other = feats.clone()
+    other[:, :10] = torch.randn(1, 10, 8)
+    a, b = head(fused, xyz, rgb, feats, lang=lang), head(fused, xyz, rgb, other, lang=lang)
+    assert not torch.allclose(a[-1][:, 10:], b[-1][:, 10:])
+    a[0].sum().backward()
+    scene = head.translation.scene
+    for p in (scene.queries, scene.gather.weight, scene.point_query.weight, scene.latent_key.weight):
+        assert p.grad is not None and p.grad.abs().sum() > 0
+
+
+def test_scene_tokens_config_is_validated_and_builds_the_head():
+    from dnact_rl.agent import DNActModel
+    from dnact_rl.config import ConfigError, make_config
+
+    with pytest.raises(ConfigError, match="policy.scene_tokens"):
+        make_config("tiny", **{"policy.scene_tokens": -1})
+    with pytest.raises(ConfigError, match="policy.scene_tokens"):
+        make_config("paper", **{"policy.scene_tokens": 8})  # the paper's MLP translation head
+    model = DNActModel(make_config("tiny", **{"policy.scene_tokens": 8}))
+    assert model.heads.translation.scene.queries.shape == (8, make_config("tiny").policy.hidden_dim)
