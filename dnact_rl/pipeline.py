@@ -89,10 +89,12 @@ def _module_source(module: str) -> bytes:
 
 
 def demo_code_hash(tasks: Sequence[str]) -> str:
-    """Hash of the source of :data:`DEMO_CODE` and of the modules defining ``tasks`` (the experts and scenes)."""
+    """Hash of the source of :data:`DEMO_CODE` and of the modules defining ``tasks`` and their base classes in
+    ``envs`` (the experts and scenes: OpenFridge's live in open_door.py's ``HingedDoorEnv``, a variant's in its task's)."""
     from envs.tasks import get_task_class
 
-    modules = sorted(set(DEMO_CODE) | {get_task_class(t).__module__ for t in tasks})
+    defining = {c.__module__ for t in tasks for c in get_task_class(t).__mro__ if c.__module__.split(".")[0] == "envs"}
+    modules = sorted(set(DEMO_CODE) | defining)
     h = hashlib.sha256()
     for m in modules:
         h.update(m.encode() + b"\0" + _module_source(m) + b"\0")

@@ -47,6 +47,18 @@ def test_a_change_to_the_code_that_makes_the_demos_changes_every_stage_key(monke
         P._module_source("envs.no_such_module")
 
 
+@pytest.mark.parametrize("task, base_module", [("DNAct-OpenFridge-v0", "envs.tasks.open_door"),
+                                               ("DNAct-SlideBlockLarge-v0", "envs.tasks.slide_block")])
+def test_the_demo_key_hashes_the_modules_of_a_tasks_base_classes(monkeypatch, task, base_module):
+    """OpenFridge's scene and expert live in open_door.py's base class, a variant's in its task's module."""
+    import dnact_rl.pipeline as P
+
+    before = P.demo_code_hash([task])
+    real = P._module_source
+    monkeypatch.setattr(P, "_module_source", lambda m: real(m) + (b"# edited" if m == base_module else b""))
+    assert P.demo_code_hash([task]) != before
+
+
 def test_unknown_stage_is_rejected():
     with pytest.raises(StageError, match="unknown stage 'deploy'"):
         stage_key(make_config("tiny"), "deploy")
