@@ -122,13 +122,18 @@ class InstructionWhitening(nn.Module):
 class LatentSceneAttention(nn.Module):
     """Every point reads the scene through ``num_tokens`` latents: ``h (..., N, H), xyz (..., N, 3) → h' (..., N, H)``.
 
-    Gather: learned queries ``q_m`` attend over the points, ``a = softmax_N(q K(r)ᵀ / √H)`` (..., M, N) with
-    ``r = ReLU(h)``, giving latents ``z = a V(r)`` (..., M, H) at positions ``p = a x`` (..., M, 3). Broadcast:
-    every point attends over the latents, ``b = softmax_M(Q(r_i) K'(z)ᵀ / √H)`` (..., N, M), and
-    ``h'_i = h_i + O(b z) + E(s · (b p − x_i))`` with ``s`` = :attr:`PointVoteTranslationHead.RELATION_SCALE`.
+    Gather: learned queries ``q_m`` attend over the points, ``a = softmax_N(q rᵀ / √H)`` (..., M, N) with
+    ``r = ReLU(h)``, giving latents ``z = a r`` (..., M, H) at positions ``p = a x`` (..., M, 3). Broadcast:
+    every point attends over the latents, ``b = softmax_M(r_i K(z)ᵀ / √H)`` (..., N, M), and
+    ``h'_i = h_i + b O(z) + E(s · (b p − x_i))`` with ``s`` = :attr:`PointVoteTranslationHead.RELATION_SCALE`.
+    Every learned projection acts on the M latents, not the N points (a point-side projection folds into
+    them: ``(W_q r)·(W_k z) = r·(W_qᵀ W_k z)``), so the N-sized work is four (N × H) × (H × M) products.
     ``O`` and ``E``'s last layer start at zero, so the head starts as without it; only relative vectors enter,
     so the vote still moves exactly with the points.
     """
+
+    #: hidden width of the relation embedding E (3 → RELATION_WIDTH → H)
+    RELATION_WIDTH = 32
 
     def __init__(self, hidden_dim: int, num_tokens: int, relation_scale: float) -> None:
         super().__init__()
@@ -136,11 +141,9 @@ class LatentSceneAttention(nn.Module):
             raise ValueError(f"num_tokens must be > 0, got {num_tokens}")
         self.hidden_dim, self.relation_scale = hidden_dim, float(relation_scale)
         self.queries = nn.Parameter(torch.randn(num_tokens, hidden_dim) / hidden_dim ** 0.5)
-        self.gather = nn.Linear(hidden_dim, 2 * hidden_dim)  # keys and values of the points
-        self.point_query = nn.Linear(hidden_dim, hidden_dim)
         self.latent_key = nn.Linear(hidden_dim, hidden_dim)
         self.out = nn.Linear(hidden_dim, hidden_dim)
-        self.relation = nn.Sequential(nn.Linear(3, hidden_dim), nn.ReLU(inplace=True), nn.Linear(hidden_dim, hidden_dim))
+        self.relation = nn.Sequential(nn.Linear(3, self.RELATION_WIDTH), nn.ReLU(inplace=True), nn.Linear(self.RELATION_WIDTH, hidden_dim))
         for layer in (self.out, self.relation[-1]):
             nn.init.zeros_(layer.weight)
             nn.init.zeros_(layer.bias)
@@ -148,11 +151,11 @@ class LatentSceneAttention(nn.Module):
     def forward(self, h: Tensor, xyz: Tensor) -> Tensor:
         scale = self.hidden_dim ** -0.5
         r = torch.relu(h)
-        keys, values = self.gather(r).chunk(2, dim=-1)  # (..., N, H) each
-        a = torch.softmax(self.queries @ keys.transpose(-1, -2) * scale, dim=-1)  # (..., M, N)
-        z, p = a @ values, a @ xyz  # (..., M, H), (..., M, 3)
-        b = torch.softmax(self.point_query(r) @ self.latent_key(z).transpose(-1, -2) * scale, dim=-1)  # (..., N, M)
-        return h + self.out(b @ z) + self.relation(self.relation_scale * (b @ p - xyz))
+        rt = r.transpose(-1, -2)  # (..., H, N)
+        a = torch.softmax((self.queries * scale) @ rt, dim=-1)  # (..., M, N)
+        z, p = a @ r, a @ xyz  # (..., M, H), (..., M, 3)
+        b = torch.softmax(r @ (self.latent_key(z) * scale).transpose(-1, -2), dim=-1)  # (..., N, M)
+        return h + b @ self.out(z) + self.relation(self.relation_scale * (b @ p - xyz))
 
 
 class PointVoteTranslationHead(nn.Module):

@@ -261,7 +261,7 @@ def test_scene_tokens_move_exactly_with_the_points_and_ignore_their_order():
 
 def test_scene_tokens_let_every_point_read_the_others_and_train_their_queries():
     """Changing the features of a third of the points (not their positions) changes how the other points score
-    themselves: the scene is read from afar. The queries, gather and broadcast layers all get gradients."""
+    themselves: the scene is read from afar. The queries, the latent keys and the relation embedding get gradients."""
     torch.manual_seed(9)
     head = _scene_head()
     _wake(head)
@@ -273,7 +273,7 @@ def test_scene_tokens_let_every_point_read_the_others_and_train_their_queries():
     assert not torch.allclose(a[-1][:, 10:], b[-1][:, 10:])
     a[0].sum().backward()
     scene = head.translation.scene
-    for p in (scene.queries, scene.gather.weight, scene.point_query.weight, scene.latent_key.weight):
+    for p in (scene.queries, scene.latent_key.weight, scene.relation[0].weight):
         assert p.grad is not None and p.grad.abs().sum() > 0
 
 
