@@ -28,6 +28,8 @@ import dnact_rl  # noqa: F401  (process environment: Vulkan ICD, threads)
 
 from mani_skill.envs.sapien_env import BaseEnv
 
+from dnact_rl.geometry import carried_tcp_target, local_to_world, quat_yaw, top_down_quat
+
 from envs.cameras import CAMERA_NAMES, WRIST_MOUNT_LINK, camera_configs, check_camera_names, human_render_camera_config
 from envs.spec import TaskSpec, color_rgba
 
@@ -274,3 +276,18 @@ class DNActTaskEnv(BaseEnv):
         yield keyframe(p, quat, 0, 1)
         lift = pre_height if lift_height is None else lift_height
         yield keyframe(p + np.array([0.0, 0.0, lift]), quat, 0, 1)
+
+    def grasp_tool_keyframes(self, tool, grip_offset, carry_height: float) -> Iterator[np.ndarray]:
+        """``grasp_keyframes`` of a tool lying on the table (a stick, a broom): top-down at the tool-frame
+        point ``grip_offset``, fingers across the tool's local x, lifting the TCP to ``carry_height``."""
+        tp, tq = self.actor_pose(tool)
+        grip = local_to_world(tp, tq, grip_offset)
+        yield from self.grasp_keyframes(grip, top_down_quat(quat_yaw(tq)), lift_height=carry_height - grip[2])
+
+    def held_tool_keyframe(self, tool, origin_xy, quat, z: float | None, ignore_collisions: bool) -> np.ndarray:
+        """Keyframe (gripper closed) that moves a held tool's origin to ``(origin_xy, z)`` with orientation
+        ``quat``, from the current tool and TCP poses; ``z=None`` keeps the tool's current height."""
+        tp, tq = self.actor_pose(tool)
+        target = np.array([*np.asarray(origin_xy, dtype=np.float64)[:2], tp[2] if z is None else z])
+        p, q = carried_tcp_target((tp, tq), self.tcp_pose(), (target, quat))
+        return keyframe(p, q, 0, ignore_collisions)

@@ -1,4 +1,4 @@
-"""Primitive-built fixtures (grill, rack, safe, base, bowls, stick ...) and scene placement shared by the tasks that import them.
+"""Primitive-built fixtures (grill, rack, safe, base, bowls, stick, dustpan ...) and scene placement shared by the tasks that import them.
 
 Every fixture is assembled from SAPIEN boxes / cylinders (nothing to download) and is
 described by a small frozen geometry dataclass, so that scene building, the scripted experts
@@ -61,10 +61,11 @@ def _material(rgba: Sequence[float], roughness: float = 0.6):
     return mat
 
 
-def _add_box(builder: Any, physical: Any, center: Sequence[float], half: Sequence[float], material: Any, collision: bool = True, density: float = 1000.0) -> None:
+def _add_box(builder: Any, physical: Any, center: Sequence[float], half: Sequence[float], material: Any, collision: bool = True, density: float = 1000.0,
+             quat: Sequence[float] = (1.0, 0.0, 0.0, 0.0)) -> None:
     import sapien
 
-    pose = sapien.Pose(p=[float(c) for c in center])
+    pose = sapien.Pose(p=[float(c) for c in center], q=[float(c) for c in quat])
     half = [float(h) for h in half]
     if collision:
         builder.add_box_collision(pose, half, material=physical, density=density)
@@ -152,6 +153,62 @@ def build_tray(env: Any, name: str, geometry: TrayGeometry, rgba: Sequence[float
     return _finish(env, builder, name, body_type)
 
 
+# ----------------------------------------------------------------------------- dustpan
+
+
+@dataclass(frozen=True)
+class DustpanGeometry:
+    """A flat pan open towards local -x, onto which objects can be pushed along the table.
+
+    floor_half: (hx, hy) half extents of the floor plate (the pan's footprint); floor: plate
+    thickness; ramp: length of the thin wedge that rises from the table (z = 0) to the plate's
+    front edge; back_height / side_height: heights above the table of the back wall (behind the
+    plate) and of the two side walls, which cover only the back ``side_depth`` of the plate, so
+    that what a broom pushes along their front ends does not catch on them; wall: wall thickness; handle_height: top of the
+    square post (half width ``handle_half``) that stands behind the back wall's middle.
+    """
+
+    floor_half: tuple[float, float]
+    floor: float
+    ramp: float
+    back_height: float
+    side_height: float
+    side_depth: float
+    wall: float
+    handle_height: float
+    handle_half: float = 0.01
+
+    def inside(self, local_point: Sequence[float], margin: float = 0.0) -> bool:
+        """Whether a local point lies over the floor plate (shrunk by ``margin``), below the back wall's top."""
+        p = np.asarray(local_point, dtype=np.float64)
+        hx, hy = self.floor_half
+        return bool(abs(p[0]) <= hx - margin and abs(p[1]) <= hy - margin and -0.005 <= p[2] <= self.back_height)
+
+
+def build_dustpan(env: Any, name: str, geometry: DustpanGeometry, rgba: Sequence[float], handle_rgba: Sequence[float] | None = None) -> Any:
+    """A kinematic dustpan: floor plate, front ramp, back wall, short side walls, handle post."""
+    g, mat = geometry, _material(rgba)
+    builder, phys = env.scene.create_actor_builder(), env._physical_material()
+    hx, hy = g.floor_half
+    _add_box(builder, phys, [0.0, 0.0, g.floor / 2.0], [hx, hy, g.floor / 2.0], mat)
+    # ramp: a plate of thickness ``floor`` whose top face rises from the table at x = -hx - ramp to the
+    # plate's front edge (x = -hx, z = floor); it runs on 1 cm into the table, so that objects pushed
+    # onto it meet its face, not an edge flush with the table
+    slope = float(np.arctan2(g.floor, g.ramp))
+    tangent, normal = np.array([np.cos(slope), 0.0, np.sin(slope)]), np.array([-np.sin(slope), 0.0, np.cos(slope)])
+    sunk = 0.01
+    centre = np.array([-hx - g.ramp / 2.0, 0.0, g.floor / 2.0]) - normal * g.floor / 2.0 - tangent * sunk / 2.0
+    ramp_q = [np.cos(-slope / 2.0), 0.0, np.sin(-slope / 2.0), 0.0]
+    _add_box(builder, phys, centre, [(np.hypot(g.ramp, g.floor) + sunk) / 2.0, hy, g.floor / 2.0], mat, quat=ramp_q)
+    _add_box(builder, phys, [hx + g.wall / 2.0, 0.0, g.back_height / 2.0], [g.wall / 2.0, hy + g.wall, g.back_height / 2.0], mat)
+    for sy in (-1.0, 1.0):
+        _add_box(builder, phys, [hx - g.side_depth / 2.0, sy * (hy + g.wall / 2.0), g.side_height / 2.0],
+                 [g.side_depth / 2.0, g.wall / 2.0, g.side_height / 2.0], mat)
+    handle = mat if handle_rgba is None else _material(handle_rgba)
+    _add_box(builder, phys, [hx + g.wall + g.handle_half, 0.0, g.handle_height / 2.0], [g.handle_half, g.handle_half, g.handle_height / 2.0], handle)
+    return _finish(env, builder, name, "kinematic")
+
+
 # ----------------------------------------------------------------------------- shelf unit (safe)
 
 
@@ -227,12 +284,14 @@ def build_shelf_unit(env: Any, name: str, geometry: ShelfGeometry, rgba: Sequenc
 class LToolGeometry:
     """L-shaped stick: a handle along local +x from x = 0 to ``handle_length`` and a hook at its far
     end reaching towards local +y by ``hook_reach``. ``width`` is the bar width, ``height`` its height.
+    ``hook_back`` > 0 extends the hook towards local -y by that much too (a T: a broom or a rake).
     The actor origin is the centre of the handle's near end at mid height."""
 
     handle_length: float
     hook_reach: float
     width: float
     height: float
+    hook_back: float = 0.0
 
     @property
     def hook_inner_x(self) -> float:
@@ -252,14 +311,16 @@ def build_l_tool(env: Any, name: str, geometry: LToolGeometry, rgba: Sequence[fl
     builder = env.scene.create_actor_builder()
     phys = env._physical_material()
     _add_box(builder, phys, [g.handle_length / 2.0, 0.0, 0.0], [g.handle_length / 2.0, g.width / 2.0, g.height / 2.0], mat, density=500.0)
-    _add_box(
-        builder,
-        phys,
-        [g.handle_length - g.width / 2.0, g.width / 2.0 + g.hook_reach / 2.0, 0.0],
-        [g.width / 2.0, g.hook_reach / 2.0, g.height / 2.0],
-        mat,
-        density=500.0,
-    )
+    for side, reach in ((1.0, g.hook_reach), (-1.0, g.hook_back)):
+        if reach > 0:
+            _add_box(
+                builder,
+                phys,
+                [g.handle_length - g.width / 2.0, side * (g.width / 2.0 + reach / 2.0), 0.0],
+                [g.width / 2.0, reach / 2.0, g.height / 2.0],
+                mat,
+                density=500.0,
+            )
     return _finish(env, builder, name, "dynamic")
 
 

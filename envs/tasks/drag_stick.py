@@ -8,7 +8,7 @@ import torch
 
 from mani_skill.utils.registration import register_env
 
-from dnact_rl.geometry import carried_tcp_target, local_to_world, quat_yaw, top_down_quat, yaw_quat
+from dnact_rl.geometry import quat_yaw, yaw_quat
 from envs.base import DNActTaskEnv, keyframe
 from envs.spec import COLOR_NAMES, TaskSpec, distinct_colors
 from envs.tasks._builders import LToolGeometry, build_l_tool
@@ -113,20 +113,13 @@ class DragStickEnv(DNActTaskEnv):
 
     def expert_keyframes(self) -> Iterator[np.ndarray]:
         """Grasp the handle, carry the stick over the cube, lower the hook behind it, drag."""
-        sp, sq = self.actor_pose(self.stick)
-        grip = local_to_world(sp, sq, [self.grip_x, 0.0, 0.0])
-        yield from self.grasp_keyframes(grip, top_down_quat(quat_yaw(sq)), lift_height=self.carry_height - grip[2])
+        yield from self.grasp_tool_keyframes(self.stick, [self.grip_x, 0.0, 0.0], self.carry_height)
         origin, q, d = self._hook_pose()
-        sp, sq = self.actor_pose(self.stick)
-        tcp = self.tcp_pose()
-        above = carried_tcp_target((sp, sq), tcp, (np.array([*origin, sp[2]]), q))
-        yield keyframe(above[0], above[1], 0, 0)
-        sp, sq = self.actor_pose(self.stick)
-        tcp = self.tcp_pose()
-        low = carried_tcp_target((sp, sq), tcp, (np.array([*origin, self.tool.height / 2 + self.drag_clearance]), q))
-        yield keyframe(low[0], low[1], 0, 1)
+        yield self.held_tool_keyframe(self.stick, origin, q, None, False)
+        low = self.held_tool_keyframe(self.stick, origin, q, self.tool.height / 2 + self.drag_clearance, True)
+        yield low
         cube, _ = self.actor_pose(self.cube)
         target, _ = self.actor_pose(self.targets[self.target_index])
         dist = float(np.dot(target[:2] - cube[:2], d)) + self.hook_gap
         tcp_p, tcp_q = self.tcp_pose()
-        yield keyframe([*(tcp_p[:2] + d * dist), low[0][2]], tcp_q, 0, 1)
+        yield keyframe([*(tcp_p[:2] + d * dist), low[2]], tcp_q, 0, 1)

@@ -50,6 +50,23 @@ def test_short_experts_succeed(simulators, env_id):
         assert ok, f"{env_id} variation {variation}: expert failed after {n} keyframes; planner errors: {errors}"
 
 
+def test_open_fridge_expert_opens_the_door_in_its_expected_keyframes(simulators):
+    """Seed 5005 brings the Panda's wrist (joint 6) nearest its limit of the demo and held-out seeds (0..24, 5000..5009)."""
+    sim = simulators("DNAct-OpenFridge-v0")
+    for seed in (0, 5005):
+        ok, n, errors = run_expert(sim, seed)
+        assert ok and not errors and n == sim.unwrapped.SPEC.expected_keyframes, f"seed {seed}: success {ok}, {n} keyframes, planner errors: {errors}"
+
+
+def test_sweep_to_dustpan_expert_sweeps_all_the_dirt_onto_the_named_dustpan(simulators):
+    sim = simulators("DNAct-SweepToDustpan-v0")
+    for seed, variation in ((0, 0), (1, 1)):
+        ok, n, errors = run_expert(sim, seed=seed, variation=variation)
+        info = sim.unwrapped.evaluate()
+        assert ok and not errors and n == sim.unwrapped.SPEC.expected_keyframes, (
+            f"seed {seed} variation {variation}: success {ok}, {n} keyframes, {int(info['in_named'])} particles in the named pan, planner errors: {errors}")
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("env_id", sorted(ALL_TASKS))
 def test_expert_succeeds_on_two_seeds(simulators, env_id):

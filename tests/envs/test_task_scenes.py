@@ -210,6 +210,29 @@ def success_needs_a_seated_aligned_phone(env):
     assert not _success(env)  # hovering above the pocket
 
 
+@scene_check("DNAct-OpenFridge-v0")
+def success_needs_the_door_past_one_radian_and_the_expert_grasps_the_built_handle(env):
+    import torch
+
+    from dnact_rl.geometry import quat_to_matrix
+    from envs.tasks.open_door import GRASP_SETBACK
+
+    for seed in SEEDS[:3]:
+        _reset(env, seed, 0)
+        assert not _success(env)
+        _, sign, _, door_w = env._target_door()
+        xs = []
+        for angle in (0.0, 0.6, 0.95, 1.2):
+            env.cabinet.set_qpos(torch.tensor([[angle]]))
+            pos, quat = env.handle_grasp(angle)
+            bar = pos + GRASP_SETBACK * quat_to_matrix(quat)[:, 2]
+            lp, lq = env.actor_pose(env.door)
+            np.testing.assert_allclose(bar, local_to_world(lp, lq, [-env.handle_out, -sign * (door_w - env.handle_inset), env.handle_z]), atol=1e-4)
+            xs.append(bar[0])
+            assert _success(env) is (angle > 1.0)
+        assert xs == sorted(xs, reverse=True)  # the handle swings towards the robot
+
+
 # ----------------------------------------------------------------------------- size / category tasks
 
 
@@ -250,6 +273,57 @@ def success_when_the_block_rests_on_the_named_target(env):
     tp, _ = env.actor_pose(env._target())
     env.set_actor_pose(env.block, [tp[0], tp[1], env.block_half])
     assert _success(env)  # resting on the target counts, whatever the block's size
+
+
+@scene_check("DNAct-SweepToDustpan-v0")
+def size_words_match_the_dustpan_handles_and_the_named_pan_is_not_given_away_by_its_place(env):
+    heights = [g.handle_height for g in env.pans]
+    assert heights[SIZES.index("short")] + 0.05 < heights[SIZES.index("tall")]
+    named_on_left = set()
+    for v in range(2):
+        for seed in SEEDS[:4]:
+            _reset(env, seed, v)
+            assert SIZES[v] in env.instruction
+            assert np.allclose(_render_rgba(env.dustpans[0]), _render_rgba(env.dustpans[1]))  # the handle is the only cue
+            ys = [env.actor_pose(pan)[0][1] for pan in env.dustpans]
+            assert (ys[env.left_index] > ys[1 - env.left_index]) and min(abs(y) for y in ys) > 0.05
+            named_on_left.add(env.left_index == v)
+            dirt = np.mean([env.actor_pose(p)[0] for p in env.particles], axis=0)
+            for pan in env.dustpans:  # both open towards the dirt, which lies on neither
+                local = world_to_local(*env.actor_pose(pan), dirt)
+                assert local[0] < -0.15 and abs(local[1]) < 0.03
+            assert not _success(env) and not any(env.particles_in(0) + env.particles_in(1))
+    assert named_on_left == {True, False}
+
+
+@scene_check("DNAct-SweepToDustpan-v0")
+def success_needs_all_the_dirt_on_the_named_dustpans_floor(env):
+    env = _reset(env, 4, 1)
+    spots = [(-0.04, -0.05), (-0.04, 0.05), (0.0, 0.0), (0.04, -0.05), (0.04, 0.05)]
+
+    def put(pan_index: int, local_points) -> None:
+        pp, pq = env.actor_pose(env.dustpans[pan_index])
+        for particle, point in zip(env.particles, local_points):
+            env.set_actor_pose(particle, local_to_world(pp, pq, point), pq)
+
+    on_floor = [(x, y, env.pans[1].floor + env.particle_half) for x, y in spots]
+    for pan_index in (1, 0):
+        put(pan_index, on_floor)
+        assert _success(env) is (pan_index == 1)
+    g = env.pans[1]
+    near_misses = [
+        (0.0, g.floor_half[1] + 0.02, env.particle_half),  # on the table beside the pan
+        (-g.floor_half[0] - g.ramp / 2.0, 0.0, g.floor / 2.0 + env.particle_half),  # on the ramp, not the floor
+        (-g.floor_half[0] - g.ramp - 0.03, 0.0, env.particle_half),  # left in front of the pan
+    ]
+    for miss in near_misses:
+        put(1, on_floor[:4] + [miss])
+        assert env.particles_in(1) == [True] * 4 + [False]
+        assert not _success(env), miss
+    put(1, on_floor)
+    pp, pq = env.actor_pose(env.dustpans[0])
+    env.set_actor_pose(env.particles[4], local_to_world(pp, pq, on_floor[2]), pq)
+    assert not _success(env)  # one particle in the other dustpan
 
 
 # ----------------------------------------------------------------------------- over the registry
