@@ -185,11 +185,26 @@ def test_relational_vote_starts_as_the_plain_vote_and_keeps_its_shapes():
         assert a.shape == b.shape and torch.allclose(a, b)  # the relation embedding's last layer starts at zero
 
 
-def test_relational_vote_moves_exactly_with_the_points_and_ignores_their_order():
-    torch.manual_seed(5)
+def _woken_relational_head() -> PolicyMLP:
     head = _relational_head()
     with torch.no_grad():
         head.translation.relation[-1].weight.normal_()
+    return head
+
+
+def _woken_scene_head() -> PolicyMLP:
+    """Scene tokens with their zero-initialised output layers given weights, as training would."""
+    head = _scene_head()
+    with torch.no_grad():
+        head.translation.scene.out.weight.normal_()
+        head.translation.scene.relation[-1].weight.normal_()
+    return head
+
+
+@pytest.mark.parametrize("make_head", [_woken_relational_head, _woken_scene_head], ids=["relational", "scene_tokens"])
+def test_relational_vote_and_scene_tokens_move_exactly_with_the_points_and_ignore_their_order(make_head):
+    torch.manual_seed(5)
+    head = make_head()
     fused, xyz, rgb, feats, lang = torch.randn(3, 16), torch.rand(3, 30, 3), torch.rand(3, 30, 3), torch.randn(3, 30, 8), torch.randn(3, 6)
     shift = torch.tensor([0.2, 0.1, -0.3])
     a = head(fused, xyz, rgb, feats, lang=lang)[0]
@@ -229,13 +244,6 @@ def _scene_head(tokens: int = 4) -> PolicyMLP:
                      pooled_heads=True, scene_tokens=tokens)
 
 
-def _wake(head: PolicyMLP) -> None:
-    """Give the zero-initialised output layers of the scene attention weights, as training would."""
-    with torch.no_grad():
-        head.translation.scene.out.weight.normal_()
-        head.translation.scene.relation[-1].weight.normal_()
-
-
 def test_scene_tokens_start_as_the_plain_vote():
     torch.manual_seed(7)
     head = _scene_head()
@@ -247,24 +255,11 @@ def test_scene_tokens_start_as_the_plain_vote():
         assert a.shape == b.shape and torch.allclose(a, b)
 
 
-def test_scene_tokens_move_exactly_with_the_points_and_ignore_their_order():
-    torch.manual_seed(8)
-    head = _scene_head()
-    _wake(head)
-    fused, xyz, rgb, feats, lang = torch.randn(3, 16), torch.rand(3, 30, 3), torch.rand(3, 30, 3), torch.randn(3, 30, 8), torch.randn(3, 6)
-    shift = torch.tensor([0.2, 0.1, -0.3])
-    a = head(fused, xyz, rgb, feats, lang=lang)[0]
-    assert torch.allclose(head(fused, xyz + shift, rgb, feats, lang=lang)[0] - a, shift.expand(3, 3), atol=1e-5)
-    perm = torch.randperm(30)
-    assert torch.allclose(head(fused, xyz[:, perm], rgb[:, perm], feats[:, perm], lang=lang)[0], a, atol=1e-5)
-
-
 def test_scene_tokens_let_every_point_read_the_others_and_train_their_queries():
     """Changing the features of a third of the points (not their positions) changes how the other points score
     themselves: the scene is read from afar. The queries, the latent keys and the relation embedding get gradients."""
     torch.manual_seed(9)
-    head = _scene_head()
-    _wake(head)
+    head = _woken_scene_head()
     fused, xyz, rgb, lang = torch.randn(1, 16), torch.rand(1, 30, 3), torch.rand(1, 30, 3), torch.randn(1, 6)
     feats = torch.randn(1, 30, 8)
     other = feats.clone()
