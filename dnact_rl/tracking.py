@@ -42,6 +42,12 @@ from typing import Any, Protocol, runtime_checkable
 log = logging.getLogger(__name__)
 
 
+#: MLflow 3's experiment-kind tag: a model-training experiment opens on its runs in the UI, not on the GenAI
+#: onboarding page ("Send your first trace") it shows for an experiment of unknown kind.
+EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
+EXPERIMENT_KIND = "custom_model_development"
+
+
 @runtime_checkable
 class MetricLogger(Protocol):
     """What a stage may report while it runs."""
@@ -250,12 +256,15 @@ class MLflowTracker:
             exp = self.client.get_experiment_by_name(self.experiment)
             if exp is None:
                 kwargs = {"artifact_location": self.artifact_location} if self.artifact_location else {}
-                self._experiment_id = self.client.create_experiment(self.experiment, **kwargs)
+                self._experiment_id = self.client.create_experiment(self.experiment, tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND},
+                                                                    **kwargs)
             else:
                 if exp.lifecycle_stage == "deleted":
                     raise RuntimeError(f"MLflow experiment {self.experiment!r} is deleted in {self.tracking_uri}; "
                                        "restore it or choose another tracking.experiment")
                 self._experiment_id = exp.experiment_id
+                if EXPERIMENT_KIND_TAG not in exp.tags:  # an experiment made before the tag; a user's own kind is kept
+                    self.client.set_experiment_tag(self._experiment_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND)
         return self._experiment_id
 
     @property

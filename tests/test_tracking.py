@@ -135,6 +135,20 @@ def test_runs_params_metrics_artifacts_and_registered_model(store, tmp_path, cap
         loaded.predict({"proprio": np.zeros((2, 17), np.float32)})
 
 
+def test_experiments_are_model_training_experiments(store):
+    """MLflow 3's UI opens an experiment of unknown kind on its GenAI onboarding page, not on its runs."""
+    from dnact_rl.tracking import EXPERIMENT_KIND, EXPERIMENT_KIND_TAG
+
+    tracker = MLflowTracker(workdir=store, experiment="kind")
+    assert tracker.client.get_experiment(tracker.experiment_id).tags[EXPERIMENT_KIND_TAG] == EXPERIMENT_KIND
+    old = tracker.client.create_experiment("made-before-the-tag")  # an older run folder's experiment gets the tag
+    assert MLflowTracker(workdir=store, experiment="made-before-the-tag").experiment_id == old
+    assert tracker.client.get_experiment(old).tags[EXPERIMENT_KIND_TAG] == EXPERIMENT_KIND
+    mine = tracker.client.create_experiment("users-own-kind", tags={EXPERIMENT_KIND_TAG: "genai_development"})
+    MLflowTracker(workdir=store, experiment="users-own-kind").experiment_id
+    assert tracker.client.get_experiment(mine).tags[EXPERIMENT_KIND_TAG] == "genai_development"
+
+
 def test_failed_stage_marks_the_run_failed(store):
     tracker = MLflowTracker(workdir=store, experiment="failures")
     with pytest.raises(ZeroDivisionError):
