@@ -613,14 +613,14 @@ def tiny_config() -> DNActConfig:
     return DNActConfig(
         preset="tiny",
         env=EnvConfig(image_size=64, max_keyframes=12),
-        # three language-conditioned tasks, two of the paper's: SlideBlock was replaced by MeatOffGrill (README
+        # three language-conditioned tasks, two of the paper's: SlideBlock was replaced by MeatOffGrill (docs/tiny-preset.md
         # "Measured": SlideBlock's push start, a relation between the block and a target 15-18 cm away, stayed at
         # 0-4 % through seven levers; `--set demos.tasks=...` trains it)
         demos=DemoConfig(demos_per_task=25, action_seq_len=4,
                          tasks=("DNAct-TurnTap-v0", "DNAct-LiftCylinder-v0", "DNAct-MeatOffGrill-v0")),
         features=FeatureConfig(feature_dim=64, batch_size=8, input_size=128),
         voxel=VoxelConfig(resolution=32),
-        # pretraining that reconstructs the scene (README "Pretraining at the tiny preset"): full-resolution width 16
+        # pretraining that reconstructs the scene (docs/tiny-preset.md "Pretraining at the tiny preset"): full-resolution width 16
         # (4 lost the voxel colours), transparent start, standardised EfficientNet targets, depth term (a departure),
         # 8 position frequencies (the table is the same in every scene), 600 steps (held-out PSNR still rising at 400)
         encoder=EncoderConfig(widths=(16, 16, 16, 32, 32, 64), out_channels=16),
