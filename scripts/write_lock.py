@@ -18,7 +18,7 @@ HEADER = """\
 
 EXTRA_HEADER = """\
 # What the "{extra}" extra adds to requirements.lock: exact versions measured to work with it (CPU, Python 3.11,
-# Debian 12); scripts/test.sh installs them (README "Deployments and other machines").
+# Debian 12); scripts/test.sh installs them (docs/deployments.md).
 # Refresh: resolve the extra constrained to a working venv's versions; the packages requirements.lock
 # pins are left out:
 #   .venv/bin/python -m pip freeze --exclude-editable > /tmp/constraints.txt

@@ -1,5 +1,5 @@
 """The smoke pipeline, deployed to a process work pool with ``python -m flows.deploy --work-pool``, runs
-through a Prefect worker to Completed (README "Deployments and other machines")."""
+through a Prefect worker to Completed (docs/deployments.md)."""
 from __future__ import annotations
 
 import json
