@@ -466,9 +466,14 @@ class TrainConfig(_Section):
     # every step draws a fresh pointnext.num_points of them, so the policy never sees one fixed sample.
     point_pool: int = 1
     buffer_storage: str = "memmap"  # "memmap" (LazyMemmapStorage) or "memory" (LazyTensorStorage)
+    # torch intra-op threads while training (0 = torch's default, one per core). Small models on few cores are
+    # faster on one: the ops are too small to split, and the second thread's hand-offs cost more than they save
+    threads: int = 0
 
     def __post_init__(self) -> None:
         _positive(self, "batch_size", "lr", "iterations", "checkpoint_every", "log_every")
+        _check(isinstance(self.threads, int) and not isinstance(self.threads, bool) and self.threads >= 0,
+               "train.threads", "must be an int >= 0 (0 = torch's default)", self.threads)
         _non_negative(self, "weight_decay", "augment_translation", "augment_yaw_deg", "lr_min_ratio")
         _check(self.lr_schedule in ("constant", "cosine"), "train.lr_schedule", "must be 'constant' or 'cosine'", self.lr_schedule)
         _check(self.lr_min_ratio <= 1.0, "train.lr_min_ratio", "must be <= 1", self.lr_min_ratio)
@@ -662,6 +667,8 @@ def paper_tasks_config() -> DNActConfig:
         # two checkpoints on validation: a third of the evaluate stage's episodes, not half (the best one is tested too)
         "train.checkpoint_every": 4000,
         "train.log_every": 50,
+        # one torch thread: 8.5 steps/s on one, 6.7 on two, same data on this 2-core VM (docs/paper-tasks.md)
+        "train.threads": 1,
     })
 
 

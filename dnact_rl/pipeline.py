@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import os
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -135,6 +136,22 @@ class Manifest:
         return Path(self.outputs[name]["path"])
 
 
+def portable_path(path: str | Path, stage_folder: str | Path) -> str:
+    """How a manifest records ``path``: relative to the stage folder when it lies in the same workdir (the
+    folder's grandparent), so a workdir moved or copied elsewhere is still recognised; absolute otherwise."""
+    path, folder = Path(path).absolute(), Path(stage_folder).absolute()
+    workdir = folder.parent.parent
+    if path == workdir or workdir in path.parents:
+        return os.path.relpath(path, folder)
+    return str(path)
+
+
+def resolve_path(recorded: str, stage_folder: str | Path) -> Path:
+    """The path a manifest's ``recorded`` entry names (:func:`portable_path`'s inverse)."""
+    p = Path(recorded)
+    return p if p.is_absolute() else Path(os.path.normpath(Path(stage_folder).absolute() / p))
+
+
 def _describe(path: Path) -> dict[str, Any]:
     if path.is_dir():
         files = sorted(p for p in path.rglob("*") if p.is_file())
@@ -161,8 +178,8 @@ def write_manifest(out_dir: str | Path, stage: str, key: str, outputs: dict[str,
         p = Path(p)
         if not p.exists():
             raise StageError(f"stage {stage}: output {name!r} does not exist at {p}")
-        described[name] = _describe(p)
-    ups = {str(Path(u)): sha256_file(Path(u) / MANIFEST) for u in upstream if u is not None}
+        described[name] = _describe(p) | {"path": portable_path(p, out_dir)}
+    ups = {portable_path(u, out_dir): sha256_file(Path(u) / MANIFEST) for u in upstream if u is not None}
     doc = {"stage": stage, "key": key, "outputs": described, "upstream": ups, "info": info or {}, "created": time.time()}
     path = out_dir / MANIFEST
     atomic_write_text(path, json.dumps(doc, indent=1, default=str))
@@ -173,7 +190,9 @@ def read_manifest(out_dir: str | Path) -> Manifest:
     path = Path(out_dir) / MANIFEST
     try:
         doc = json.loads(path.read_text())
-        return Manifest(doc["stage"], doc["key"], doc["outputs"], doc.get("info", {}), doc["created"], doc.get("upstream", {}))
+        outputs = {k: dict(v) | {"path": str(resolve_path(v["path"], out_dir))} for k, v in doc["outputs"].items()}
+        upstream = {str(resolve_path(u, out_dir)): sha for u, sha in doc.get("upstream", {}).items()}
+        return Manifest(doc["stage"], doc["key"], outputs, doc.get("info", {}), doc["created"], upstream)
     except FileNotFoundError as e:
         raise StageError(f"no stage manifest at {path}") from e
     except (json.JSONDecodeError, KeyError) as e:
@@ -207,7 +226,10 @@ def manifest_valid(out_dir: str | Path, key: str) -> bool:
 
 def cache_key_from_params(context: Any, parameters: dict[str, Any]) -> str:
     """Prefect ``cache_key_fn``: the stage key passed to every stage task."""
-    return f"dnact-{parameters['stage']}-{parameters['key']}"
+    # the workdir is in the key: a moved workdir's stages are found by their manifests (relative paths), and a
+    # cached Prefect result, which holds the old folder's absolute path, is not returned for the new one
+    where = hashlib.sha256(str(Path(parameters.get("workdir", "")).absolute()).encode()).hexdigest()[:8]
+    return f"dnact-{parameters['stage']}-{parameters['key']}-{where}"
 
 
 # ----------------------------------------------------------------------------- collect
@@ -320,7 +342,7 @@ def train_stage(cfg: DNActConfig, workdir: str | Path, demos_dir: str | Path, pr
     del dataset
     diag = diagnose_final(result.checkpoint, demos_dir, out / DIAGNOSE, language, logger=logger)
     write_manifest(out, "train", key, {"checkpoint": result.checkpoint, "diagnosis": diag.files["csv"]},
-                   info={"metrics": result.metrics, "checkpoints": [str(p) for p in result.checkpoints],
+                   info={"metrics": result.metrics, "checkpoints": [portable_path(p, out) for p in result.checkpoints],
                          "parameter_counts": result.parameter_counts,
                          "diagnosis": [r for r in diag.rows if r["keyframe"] == "all"]},
                    upstream=[demos_dir] + ([pretrain_dir] if encoder is not None else []))
@@ -343,7 +365,7 @@ def diagnose_final(checkpoint: str | Path, demos_dir: str | Path, out_dir: str |
 def train_checkpoints(train_dir: str | Path) -> list[Path]:
     """The checkpoints a finished train stage wrote, oldest first (the last is the final one)."""
     m = read_manifest(train_dir)
-    cks = [Path(p) for p in m.info.get("checkpoints", [])] or [m.path("checkpoint")]
+    cks = [resolve_path(p, train_dir) for p in m.info.get("checkpoints", [])] or [m.path("checkpoint")]
     missing = [p for p in cks if not p.exists()]
     if missing:
         raise StageError(f"train stage {train_dir}: checkpoints missing on disk: {[str(p) for p in missing]}")

@@ -286,6 +286,23 @@ def test_learning_from_scratch_trains_without_an_encoder(tmp_path):
     assert K.SEMANTIC_FEATURES not in actor.out_keys
 
 
+def test_train_threads_hold_while_training_and_are_restored_after(tmp_path):
+    cfg = smoke_cfg(**{"train.iterations": 1, "train.threads": 1, "variant.use_pretrained_encoder": False,
+                       "variant.use_diffusion": False})
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        logger = MemoryLogger()
+        train_policy(cfg, synthetic_dataset(cfg, num_tasks=1), tmp_path, logger=logger, progress=False)
+        assert logger.params["torch_threads"] == 1
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+    with pytest.raises(Exception, match="train.threads"):
+        smoke_cfg(**{"train.threads": -1})
+    assert make_config("paper-tasks").train.threads == 1 and make_config("paper").train.threads == 0
+
+
 def test_pretrained_variant_without_encoder_or_cache_is_an_error(tmp_path):
     cfg = smoke_cfg(**{"train.iterations": 1})
     with pytest.raises(ValueError, match="needs the frozen 3D encoder"):

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -101,6 +102,10 @@ class Evaluation:
             doc = json.loads((out / EVALUATION_JSON).read_text())
         except (OSError, json.JSONDecodeError) as e:
             raise EvaluationError(f"no readable {EVALUATION_JSON} in {out}: {e}") from e
+        rebase = _rebaser(doc.get("out_dir"), out)
+        doc["train_dirs"] = {s: rebase(n) for s, n in doc.get("train_dirs", {}).items()}
+        for k in ("final_checkpoints", "best_checkpoints", "validation_curves"):
+            doc[k] = {rebase(a): (rebase(b) if isinstance(b, str) else b) for a, b in doc.get(k, {}).items()}
         gen_json = out / "generalization" / "results.json"
         gen = None
         if gen_json.is_file():
@@ -115,6 +120,21 @@ class Evaluation:
                    best_checkpoints=doc.get("best_checkpoints", {}),
                    validation_curves={k: [tuple(p) for p in v] for k, v in doc.get("validation_curves", {}).items()},
                    files=files)
+
+
+def _rebaser(recorded_out: str | None, out: Path) -> Callable[[str], str]:
+    """Maps a path recorded when the evaluation was written in ``recorded_out`` to where it lies now that it is
+    read from ``out``: paths inside the old workdir (the folder's grandparent) move with it."""
+    if not recorded_out or Path(recorded_out) == out.absolute():
+        return lambda p: p
+    old_wd, new_wd = Path(recorded_out).parent.parent, out.absolute().parent.parent
+
+    def rebase(p: str) -> str:
+        q = Path(p)
+        if q.is_absolute() and (q == old_wd or old_wd in q.parents):
+            return str(new_wd / q.relative_to(old_wd))
+        return p
+    return rebase
 
 
 def eval_workers(cfg: DNActConfig) -> int:
@@ -216,7 +236,10 @@ def run(cfg: DNActConfig, policies: Sequence[PolicyRun], out_dir: str | Path, *,
     tasks = list(default_tasks(cfg) if tasks is None else tasks)
     execute = run_units or run_units_in_processes(eval_unit, eval_workers(cfg), progress=progress, desc="evaluate units")
     units_dir = out / "units"
-    stamp = hashlib.sha256(json.dumps([cfg.to_json(), [(r.name, r.checkpoints, r.seeds) for r in policies],
+    def rel(p: str) -> str:  # paths relative to the output folder: a moved workdir keeps its finished units
+        return os.path.relpath(p, out.absolute()) if os.path.isabs(p) else p
+
+    stamp = hashlib.sha256(json.dumps([cfg.to_json(), [(rel(r.name), [rel(c) for c in r.checkpoints], r.seeds) for r in policies],
                                        dict(inference_overrides or {}), fingerprint or _fingerprint(policies)],
                                       default=str).encode()).hexdigest()
     _reset_units_if_stale(units_dir, stamp)
@@ -280,7 +303,7 @@ def run(cfg: DNActConfig, policies: Sequence[PolicyRun], out_dir: str | Path, *,
         ev.files["paper"] = {"md": out / PAPER_TABLES_MD}
         if logger is not None:
             logger.log_artifact(out / PAPER_TABLES_MD, "results")
-    summary = {"final": final.to_dict(), "best": best.to_dict(), **ev.extra()}
+    summary = {"final": final.to_dict(), "best": best.to_dict(), **ev.extra(), "out_dir": str(out.absolute())}
     atomic_write_text(out / EVALUATION_JSON, json.dumps(summary, indent=1, default=str))
     if logger is not None:
         logger.log_metrics(ev.metrics())

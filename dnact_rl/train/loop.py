@@ -144,6 +144,17 @@ def train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path,
         replay_buffer: anything with ``.sample() -> TensorDict`` giving task-balanced batches
             of ``cfg.train.batch_size``; default ``make_replay_buffer(dataset, cfg)``.
     """
+    threads = torch.get_num_threads()
+    if cfg.train.threads:
+        torch.set_num_threads(cfg.train.threads)
+    try:
+        return _train_policy(cfg, dataset, out_dir, encoder, logger, resume, progress, replay_buffer)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path, encoder: nn.Module | None,
+                  logger: MetricLogger | None, resume: bool, progress: bool, replay_buffer: Any | None) -> TrainResult:
     out_dir = Path(out_dir)
     info = setup_distributed()
     device = torch.device(f"cuda:{info.local_rank}" if torch.cuda.is_available() else "cpu")
@@ -211,7 +222,8 @@ def train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path,
     loss.train()
 
     if logger is not None and info.rank == 0:
-        logger.log_params({f"params/{k}": v for k, v in counts.items()} | {"world_size": info.world_size})
+        logger.log_params({f"params/{k}": v for k, v in counts.items()} | {"world_size": info.world_size,
+                                                                          "torch_threads": torch.get_num_threads()})
     log.info("parameters: %s", ", ".join(f"{k}={v:,}" for k, v in counts.items()))
 
     iterations = cfg.train.iterations

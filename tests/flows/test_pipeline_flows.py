@@ -97,6 +97,26 @@ def test_second_run_skips_every_cached_stage(first_run):
     assert _created(cfg, workdir) == before
 
 
+def test_a_moved_workdir_is_reused_without_rerunning_a_stage(first_run, tmp_path):
+    """Manifests record paths relative to their stage folder: a copy of the workdir elsewhere (file times not
+    kept) is recognised by a rerun there, and its evaluation record points into the copy."""
+    import shutil
+
+    from dnact_rl.evaluation import Evaluation
+    from flows.dnact_pipeline import run_pipeline
+
+    cfg, workdir, _ = first_run
+    moved = tmp_path / "elsewhere" / "run"
+    shutil.copytree(workdir, moved, copy_function=shutil.copy, ignore=shutil.ignore_patterns("mlflow.db*", "mlartifacts"))
+    before = _created(cfg, moved)
+    out = run_pipeline(cfg, moved)
+    assert _created(cfg, moved) == before
+    assert str(moved) in str(read_manifest(_train_dir(out)).path("checkpoint"))
+    ev = Evaluation.load(out["results_dir"])
+    assert all(str(moved) in p for p in [*ev.final_checkpoints.values(), *ev.best_checkpoints.values()])
+    assert not any(str(workdir) in p for p in ev.final_checkpoints)
+
+
 def test_changed_training_config_reruns_train_and_evaluate_only(first_run):
     from flows.dnact_pipeline import run_pipeline
 
