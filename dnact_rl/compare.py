@@ -15,13 +15,16 @@ done is not run again (nor tracked again): a rerun only rewrites the comparison 
 Output: each method's evaluate stage folder ``<workdir>/evaluate/<method>-<key>/`` (tables, charts,
 rollout frames), the comparison ``<workdir>/eval/compare/{final,best,generalization}/results.{md,csv,json}``
 with ``success_<kind>.png``, ``validation_curves.png`` and ``summary.md``, and an MLflow parent run
-with one nested run per method.
+with one nested run per method; each carries its headline (``MLflowTracker.log_headline``: the short metrics
+``success_final`` ... — ``success_final/<method>`` on the parent —, the table as the run's description, the charts
+as top-level artifacts).
 """
 from __future__ import annotations
 
 import contextlib
 import json
 import logging
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -232,16 +235,17 @@ def compare_methods(cfg: DNActConfig, methods: Sequence[str] | str | None, workd
         cfg: the base config (a preset); each method applies its :data:`METHODS` overrides to it.
         methods: names from :data:`METHODS` (list or comma-separated; None = all).
         workdir: run folder (the pipeline's stage folders, ``eval/compare``, ``mlflow.db``).
-        logger_factory: ``(cfg, workdir) -> tracker`` with ``parent_run``/``stage_run`` and the
+        logger_factory: ``(cfg, workdir) -> tracker`` with ``parent_run``/``stage_run``, ``log_headline`` and the
             ``MetricLogger`` methods (default :meth:`MLflowTracker.from_config`); a factory
             returning None disables tracking.
         tasks: training/evaluation tasks (default ``cfg.demos.tasks`` or the suite).
         keep_going: record a failing method's error and continue with the others.
     """
-    from dnact_rl.evaluation.report import validation_curve_chart, write_report
+    from dnact_rl.evaluation.report import headline_line, headline_metrics, validation_curve_chart, write_report
     from dnact_rl.evaluation.selection import checkpoint_step
     from dnact_rl.tracking import MLflowTracker
 
+    start = time.monotonic()
     specs = resolve_methods(methods)
     root = Path(workdir).expanduser().resolve()
     root.mkdir(parents=True, exist_ok=True)
@@ -298,6 +302,14 @@ def compare_methods(cfg: DNActConfig, methods: Sequence[str] | str | None, workd
             md += "\nFailed methods: " + "; ".join(f"{k}: {v}" for k, v in failures.items()) + "\n"
         (out / "summary.md").write_text(md)
         if tracker is not None:
+            # the headline first (the run page lists metrics in logging order): each method's short metrics
+            # (success_final/<method> ...), the tables as the description, the charts at the top of the artifacts
+            headline = {f"{k}/{n}": v for n, r in results.items()
+                        for k, v in headline_metrics(r.final, r.best, r.generalization).items()}
+            wall = time.monotonic() - start
+            note = "\n".join([*(headline_line(METHODS[n].label, r.final, r.best, r.generalization) for n, r in results.items()),
+                              f"{len(results)} method(s) on {len(tasks)} task(s); {wall / 60:.1f} min", "", md])
+            tracker.log_headline({**headline, "wall_minutes": wall / 60}, note, list(figures.values()))
             if "validation" in figures:
                 tracker.log_artifact(figures["validation"], "plots")
             for n, r in results.items():
@@ -324,6 +336,7 @@ def _run_method(spec: MethodSpec, cfg: DNActConfig, tasks: list[str], demo_dir: 
                             pretrain_dir=stage_dir(stages.workdir, pre_cfg, "pretrain") if pre_cfg is not None else None,
                             reused=True)
     tracker = stages.tracker
+    start = time.monotonic()
     run_cm = tracker.parent_run(spec.name, {"dnact.kind": "method", "dnact.method": spec.name}) if tracker else contextlib.nullcontext()
     with run_cm as run_id:
         if tracker is not None:
@@ -345,6 +358,11 @@ def _run_method(spec: MethodSpec, cfg: DNActConfig, tasks: list[str], demo_dir: 
         ev = Evaluation.load(out)
         version = None
         if tracker is not None:
+            from dnact_rl.evaluation.report import log_evaluation_headline
+            from dnact_rl.pipeline import headline_pictures
+
+            log_evaluation_headline(tracker, spec.label, ev.final, ev.best, ev.generalization,  # first: listed first
+                                    wall_seconds=time.monotonic() - start, pictures=headline_pictures(out, pretrain_dir))
             tracker.log_metrics(ev.metrics())
             if log_models and eval_cfg.tracking.register_model and not spec.inference_overrides:
                 # (a method defined by inference-only overrides shares another method's weights: not registered again)

@@ -663,9 +663,11 @@ def paper_tasks_config() -> DNActConfig:
         "pretrain.iterations": 1000,
         "pretrain.checkpoint_every": 500,
         "pretrain.eval_every": 250,
-        "train.iterations": 8000,
+        # 16000 steps (one thread makes them affordable): held-out selection 81 % at step 16000 of a longer run
+        # vs 76 % after 8000, fit 96 vs 90 % (docs/paper-tasks.md "Levers")
+        "train.iterations": 16000,
         # two checkpoints on validation: a third of the evaluate stage's episodes, not half (the best one is tested too)
-        "train.checkpoint_every": 4000,
+        "train.checkpoint_every": 8000,
         "train.log_every": 50,
         # one torch thread: 8.5 steps/s on one, 6.7 on two, same data on this 2-core VM (docs/paper-tasks.md)
         "train.threads": 1,

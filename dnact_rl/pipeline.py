@@ -319,6 +319,17 @@ def log_pretrain_pictures(pretrain_dir: str | Path, logger: Any) -> None:
             logger.log_artifact(png, "pretrain")
 
 
+def headline_pictures(evaluate_dir: str | Path, pretrain_dir: str | Path | None = None) -> list[Path]:
+    """What a run page should open first: an evaluate stage's success charts (``success_<kind>.png``) and the
+    pretrain stage's rendered views (``run/views.png``), those that exist."""
+    from dnact_rl.evaluation.runner import REPORTS
+
+    found = [Path(evaluate_dir) / f"success_{kind}.png" for kind in REPORTS]
+    if pretrain_dir is not None:
+        found.append(Path(pretrain_dir) / "run" / "views.png")
+    return [p for p in found if p.is_file()]
+
+
 # ----------------------------------------------------------------------------- train
 def train_stage(cfg: DNActConfig, workdir: str | Path, demos_dir: str | Path, pretrain_dir: str | Path | None,
                 name: str = "dnact", logger: Any = None, progress: bool = True) -> Path:

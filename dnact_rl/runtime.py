@@ -19,15 +19,25 @@ Values the user already set are kept.
 
 Work units (one task's demo collection, one checkpoint × task evaluation) fan out over spawned
 processes with :func:`run_units_in_processes` (:func:`default_workers` of them), or run in turn
-with :func:`run_units_locally`; a ``RunUnits`` is either, or a Prefect mapping of a task.
+with :func:`run_units_locally`; a ``RunUnits`` is either, or a Prefect mapping of a task. A unit
+whose worker process dies is run again on a fresh worker (:data:`UNIT_RETRIES` times); only one that
+keeps killing its worker stops the stage (:class:`UnitWorkerDied`).
 """
 from __future__ import annotations
 
 import glob
+import json
+import logging
 import os
+import signal
 import sys
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
+
+from dnact_rl.errors import DNActError
+
+log = logging.getLogger(__name__)
 
 DEFAULTS = {
     "OMP_WAIT_POLICY": "PASSIVE",
@@ -139,42 +149,182 @@ def keep_render_system_alive() -> None:
 # ----------------------------------------------------------------------------- work units
 RunUnits = Callable[[list[dict[str, Any]]], list[Any]]
 
+#: How many times a unit whose worker process died is run again on a fresh worker before the stage stops.
+UNIT_RETRIES = 2
+
+
+class UnitWorkerDied(DNActError, RuntimeError):
+    """A work unit killed its worker process on every attempt; the message names the unit, how it died and how
+    to resume."""
+
 
 def run_units_locally(fn: Callable[[dict[str, Any]], Any]) -> RunUnits:
     """A ``run_units`` that calls ``fn`` on each unit in turn."""
     return lambda units: [fn(u) for u in units]
 
 
-def _init_unit_worker() -> None:
-    import torch
+def unit_label(unit: dict[str, Any]) -> str:
+    """A unit in a few words for log lines and errors: its task, split, seeds, episodes, checkpoint (evaluation),
+    first seed and store (collection): ``DNAct-TurnTap-v0 test seeds 0,1 checkpoint step_008000``."""
+    parts = [str(unit["task"])] if "task" in unit else []
+    if unit.get("split"):
+        parts.append(str(unit["split"]))
+    if unit.get("seeds") is not None:
+        parts.append("seeds " + ",".join(map(str, unit["seeds"])))
+    if unit.get("episodes") is not None:
+        parts.append("episodes {}-{}".format(*unit["episodes"]))
+    if unit.get("checkpoint"):
+        parts.append(f"checkpoint {os.path.basename(str(unit['checkpoint']).rstrip('/'))}")
+    if unit.get("seed_offset") is not None:
+        parts.append(f"seeds from {unit['seed_offset']}")
+    if unit.get("store"):
+        parts.append(f"into {os.path.basename(str(unit['store']).rstrip('/'))}")
+    return " ".join(parts) or json.dumps(unit, default=str)[:120]
 
-    torch.set_num_threads(1)  # one process per core: its own threads would only contend
+
+def exit_description(exitcode: int | None) -> str:
+    """How a process ended, in words: ``SIGKILL (signal 9: killed, e.g. by the out-of-memory killer)``, ``exit code 1``."""
+    if exitcode is None:
+        return "an unknown cause"
+    if exitcode < 0:
+        try:
+            name = signal.Signals(-exitcode).name
+        except ValueError:
+            name = "an unknown signal"
+        why = {"SIGKILL": ": killed, e.g. by the out-of-memory killer", "SIGSEGV": ": a segmentation fault",
+               "SIGABRT": ": aborted", "SIGBUS": ": a bus error, e.g. a memory-mapped file on a full disk"}.get(name, "")
+        return f"{name} (signal {-exitcode}{why})"
+    return f"exit code {exitcode}"
+
+
+def _init_unit_worker() -> None:
+    # one process per core: its own threads would only contend; torch reads these when a unit imports it
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = "1"
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+
+
+def _run_unit(fn: Callable[[dict[str, Any]], Any], unit: dict[str, Any], marker: str) -> Any:
+    """Run one unit in a worker, first recording there which process runs it (read when a worker dies)."""
+    with open(marker, "w") as f:
+        f.write(str(os.getpid()))
+    return fn(unit)
+
+
+def _dead_units(in_flight: list[int], markers: Path, processes: dict[int, Any] | None) -> dict[int, int | None] | None:
+    """Of the units ``in_flight`` when the pool broke, those whose own worker died: ``{unit index: exit code}``.
+
+    A worker that died by itself has an exit code other than the ``-SIGTERM`` the pool ends the others with.
+    ``{}``: the worker that died ran none of them (it died between units); None: the workers' exit codes are
+    not known (every unit in flight is suspect)."""
+    if processes is None:
+        return None
+    pid_of: dict[int, int] = {}
+    for i in in_flight:
+        try:
+            pid_of[i] = int((markers / str(i)).read_text())
+        except (OSError, ValueError):
+            continue
+    codes = {pid: p.exitcode for pid, p in processes.items()}
+    return {i: codes[pid] for i, pid in pid_of.items() if codes.get(pid, -signal.SIGTERM) not in (None, -signal.SIGTERM)}
 
 
 def run_units_in_processes(fn: Callable[[dict[str, Any]], Any], workers: int, progress: bool = False,
-                           desc: str = "units") -> RunUnits:
+                           desc: str = "units", retries: int = UNIT_RETRIES) -> RunUnits:
     """A ``run_units`` that fans ``fn`` (a module-level function) over ``workers`` spawned processes.
 
     Rollouts hold the GIL and SAPIEN is not thread-safe (evaluation serialises them under a lock),
     so on one machine processes are what runs units side by side; results keep the units' order.
     ``workers <= 1`` or a single unit runs in this process.
+
+    A worker that dies (a simulator segfault, the out-of-memory killer) breaks the pool: it is rebuilt and the
+    units that had not finished are submitted again (finished ones never are); the unit whose worker died is
+    logged as retried, up to ``retries`` times. A unit that kills its worker every time is given up while the
+    others finish, then :class:`UnitWorkerDied` names it. An exception a unit raises stops the run at once
+    (the units not yet started are cancelled) and propagates.
     """
     def run(units: list[dict[str, Any]]) -> list[Any]:
         if workers <= 1 or len(units) <= 1:
             return [fn(u) for u in units]
         import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor, as_completed
+        import tempfile
+        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+        from concurrent.futures.process import BrokenProcessPool
 
         from tqdm.auto import tqdm
 
         results: list[Any] = [None] * len(units)
+        pending = list(range(len(units)))
+        deaths = [0] * len(units)
+        given_up: dict[int, int | None] = {}  # unit index -> exit code of its last worker
+        outside = 0  # pool breaks by a worker that ran no unit
         ctx = multiprocessing.get_context("spawn")  # fork after torch / SAPIEN initialisation is unsafe
-        with ProcessPoolExecutor(max_workers=min(workers, len(units)), mp_context=ctx, initializer=_init_unit_worker) as pool:
-            futures = {pool.submit(fn, u): i for i, u in enumerate(units)}
-            with tqdm(total=len(units), desc=desc, unit="unit", disable=not progress) as bar:
-                for f in as_completed(futures):
-                    results[futures[f]] = f.result()
-                    bar.update(1)
+        with tempfile.TemporaryDirectory(prefix="dnact-units-") as tmp, \
+                tqdm(total=len(units), desc=desc, unit="unit", disable=not progress) as bar:
+            markers = Path(tmp)
+            while pending:
+                for i in pending:
+                    (markers / str(i)).unlink(missing_ok=True)
+                pool = ProcessPoolExecutor(max_workers=min(workers, len(pending)), mp_context=ctx,
+                                           initializer=_init_unit_worker)
+                processes = getattr(pool, "_processes", None)  # pid -> Process: the exit codes of dead workers
+                broken = False
+                try:
+                    futures = {pool.submit(_run_unit, fn, units[i], str(markers / str(i))): i for i in pending}
+                    waiting = set(futures)
+                    while waiting and not broken:
+                        done, waiting = wait(waiting, return_when=FIRST_COMPLETED)
+                        for f in done:
+                            try:
+                                results[futures[f]] = f.result()
+                            except BrokenProcessPool:
+                                broken = True
+                                continue
+                            pending.remove(futures[f])
+                            bar.update(1)
+                finally:
+                    pool.shutdown(wait=True, cancel_futures=True)
+                if not broken:
+                    continue
+                # harvest what finished before the break, then find the unit whose worker died
+                for f, i in futures.items():
+                    if i in pending and f.done() and not f.cancelled() and f.exception() is None:
+                        results[i] = f.result()
+                        pending.remove(i)
+                        bar.update(1)
+                in_flight = [i for i in pending if (markers / str(i)).is_file()]
+                dead = _dead_units(in_flight, markers, processes)
+                if dead is None:
+                    dead = {i: None for i in (in_flight or pending)}
+                if not dead:
+                    outside += 1
+                    codes = [p.exitcode for p in (processes or {}).values() if p.exitcode not in (None, -signal.SIGTERM)]
+                    how = exit_description(codes[0] if codes else None)
+                    if outside > retries:
+                        raise UnitWorkerDied(f"{desc}: worker processes keep dying outside any unit, last: {how}; "
+                                             f"finished units are kept: rerun the same command to resume")
+                    log.warning("%s: a worker died between units: %s; rebuilding the pool for the %d unfinished unit(s)",
+                                desc, how, len(pending))
+                for i, code in dead.items():
+                    deaths[i] += 1
+                    if deaths[i] > retries:
+                        log.warning("%s: the worker running unit %s died again: %s; giving the unit up after %d "
+                                    "attempts, the other units go on", desc, unit_label(units[i]), exit_description(code),
+                                    deaths[i])
+                        given_up[i] = code
+                        pending.remove(i)
+                    else:
+                        log.warning("%s: the worker running unit %s died: %s; retrying the unit on a fresh worker "
+                                    "(attempt %d of %d)", desc, unit_label(units[i]), exit_description(code),
+                                    deaths[i] + 1, retries + 1)
+        if given_up:
+            first, code = next(iter(given_up.items()))
+            others = f" (and {len(given_up) - 1} more unit(s))" if len(given_up) > 1 else ""
+            raise UnitWorkerDied(
+                f"{desc}: unit {unit_label(units[first])}{others} killed its worker process on each of "
+                f"{deaths[first]} attempts, last: {exit_description(code)}; the other {len(units) - len(given_up)} "
+                f"unit(s) finished and are kept: rerun the same command to resume")
         return results
     return run
 

@@ -17,6 +17,13 @@ MLflow layout written by :class:`MLflowTracker`
 * Metrics with steps; evaluation metric names are the same for every method
   (``success/mean``, ``success/<task>``, ``success/<task>/v<k>``, see
   :meth:`dnact_rl.evaluation.EvalResult.metrics`).
+* The **headline** of a pipeline's parent run and of each compared method's run (:meth:`MLflowTracker.log_headline`,
+  logged first): a few short-named metrics (``success_final``, ``success_best``, ``generalization``,
+  ``wall_minutes``; :func:`dnact_rl.evaluation.report.headline_metrics`; per method, ``success_final/<method>``, on
+  a comparison's parent run) that head the run page's metrics, sit side by side in the compare view and become the
+  runs table's column with one "Sort" pick; a Markdown description (MLflow's ``mlflow.note.content`` tag, the run
+  page's "Description"); the success-rate charts and rendered views as top-level artifacts. Links into the UI:
+  :func:`ui_url`.
 * The trained policy as an MLflow **pyfunc** model (:meth:`MLflowTracker.log_policy_model`):
   the safetensors checkpoint folder is the model's artifact and
   :class:`PolicyPythonModel` loads it with ``dnact_rl.train.load_policy`` and maps a dict
@@ -34,7 +41,7 @@ import json
 import logging
 import math
 import tempfile
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -46,6 +53,13 @@ log = logging.getLogger(__name__)
 #: onboarding page ("Send your first trace") it shows for an experiment of unknown kind.
 EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
 EXPERIMENT_KIND = "custom_model_development"
+#: The tag is not enough for MLflow 3.18's UI, which shows an experiment in its GenAI workflow (the trace onboarding
+#: page, "Evaluation runs") unless the URL or the user's toggle asks for model training: :func:`ui_url` asks for it.
+UI_WORKFLOW = "machine_learning"
+#: The run's description in MLflow's UI (Markdown, on the run's overview page).
+NOTE_TAG = "mlflow.note.content"
+#: MLflow refuses longer tag values.
+MAX_TAG_LENGTH = 8000
 
 
 @runtime_checkable
@@ -66,6 +80,7 @@ class MemoryLogger:
         self.metrics: list[tuple[int | None, dict[str, float]]] = []
         self.params: dict[str, Any] = {}
         self.artifacts: list[tuple[Path, str | None]] = []
+        self.note: str | None = None
 
     def log_metrics(self, metrics: dict[str, float], step: int | None = None) -> None:
         self.metrics.append((step, {k: float(v) for k, v in metrics.items()}))
@@ -75,6 +90,14 @@ class MemoryLogger:
 
     def log_artifact(self, path: str | Path, artifact_path: str | None = None) -> None:
         self.artifacts.append((Path(path), artifact_path))
+
+    def log_headline(self, metrics: Mapping[str, float], note: str | None = None,
+                     pictures: Sequence[str | Path] = ()) -> None:
+        """As :meth:`MLflowTracker.log_headline`: metrics, the description in :attr:`note`, top-level pictures."""
+        self.log_metrics(dict(metrics))
+        self.note = note if note else self.note
+        for p in pictures:
+            self.log_artifact(p)
 
     def series(self, name: str) -> list[tuple[int | None, float]]:
         return [(s, m[name]) for s, m in self.metrics if name in m]
@@ -96,6 +119,20 @@ def flatten_params(params: Mapping[str, Any], prefix: str = "") -> dict[str, str
         else:
             out[key] = str(v)
     return out
+
+
+def ui_url(base_url: str, experiment_id: str, run_id: str | None = None, compare: Sequence[str] = ()) -> str:
+    """The MLflow UI page (at ``base_url``, e.g. ``http://127.0.0.1:5000``) of an experiment's runs list, of one run
+    (``run_id``), or of the compare view of several runs (``compare``), in the model-training workflow."""
+    from urllib.parse import quote
+
+    base, query = base_url.rstrip("/"), f"workflowType={UI_WORKFLOW}"
+    if compare:
+        runs, exps = (quote(json.dumps(list(v)), safe="") for v in (compare, [experiment_id]))
+        return f"{base}/#/compare-runs?runs={runs}&experiments={exps}&{query}"
+    if run_id is not None:
+        return f"{base}/#/experiments/{experiment_id}/runs/{run_id}?{query}"
+    return f"{base}/#/experiments/{experiment_id}/runs?{query}"
 
 
 def _metric_value(name: str, value: Any) -> float | None:
@@ -367,6 +404,23 @@ class MLflowTracker:
             self.client.log_artifact(self.run_id, str(path), artifact_path=artifact_path)
 
     # -- conveniences
+    def set_note(self, text: str) -> None:
+        """The current run's description (``mlflow.note.content``, Markdown), cut to what MLflow stores."""
+        if len(text) > MAX_TAG_LENGTH:
+            text = text[:MAX_TAG_LENGTH - 2] + "\n…"
+        self.client.set_tag(self.run_id, NOTE_TAG, text)
+
+    def log_headline(self, metrics: Mapping[str, float], note: str | None = None,
+                     pictures: Sequence[str | Path] = ()) -> None:
+        """What a run's page and the runs table should show first, on the current run: ``metrics`` under their
+        short names (step 0), ``note`` as the run's description, and each picture (PNG) as a top-level artifact,
+        where the run's artifact view opens it."""
+        self.log_metrics(dict(metrics))
+        if note:
+            self.set_note(note)
+        for p in pictures:
+            self.log_artifact(p)
+
     def log_config(self, cfg: Any) -> None:
         """The whole config as flattened params plus ``config.json`` as an artifact."""
         data = cfg.to_dict() if hasattr(cfg, "to_dict") else dict(cfg)

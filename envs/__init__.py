@@ -43,15 +43,16 @@ def task_spec(task_id: str) -> "TaskSpec":
 
 
 def make_env(task: str | list[str] | tuple[str, ...], variation: int | None = None, seed: int | None = None,
-             config: "EnvConfig | None" = None, *, language_encoder: Callable[[list[str]], Any],
+             config: "EnvConfig | None" = None, *, language_encoder: Callable[[list[str]], Any] | None = None,
              **kw: Any) -> "DNActEnv":
     """A TorchRL env over one task, or over several (``task`` a list: one task sampled per reset).
 
     ``variation`` / ``seed`` fix the episodes' variation and first seed (None: sampled / drawn);
-    ``config`` the ``EnvConfig``; ``language_encoder`` maps instructions to ``LANG_EMB``
-    (required; e.g. ``dnact_rl.features.language.make_language_encoder(cfg.features)``, which
-    :func:`dnact_rl.evaluation.make_env_factory` passes). Further
-    keyword arguments go to :class:`envs.torchrl_env.DNActEnv`.
+    ``config`` the ``EnvConfig``; ``language_encoder`` maps instructions to ``LANG_EMB``: a policy's
+    encoder, ``dnact_rl.features.language.make_language_encoder(cfg.features)`` (what
+    :func:`dnact_rl.evaluation.make_env_factory` passes), or by default (None) the model-free stand-in
+    :class:`envs.language.HashedBagOfWords` (64-d), so ``make_env("DNAct-TurnTap-v0", seed=0)`` runs on its
+    own. Further keyword arguments go to :class:`envs.torchrl_env.DNActEnv`.
     """
     from envs.torchrl_env import DNActEnv
 

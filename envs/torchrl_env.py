@@ -32,6 +32,7 @@ from torchrl.envs import EnvBase
 
 from dnact_rl import keys
 from dnact_rl.config import EnvConfig
+from envs.language import HashedBagOfWords
 
 log = logging.getLogger(__name__)
 
@@ -46,14 +47,16 @@ class DNActEnv(EnvBase):
     tasks: env ids (``envs.list_tasks()`` / ``envs.list_generalization_tasks()``); variation:
     fixed variation of every episode (None: decided by the seed); seed: seed of the first
     episode (then +1 per episode; None: drawn); config: ``EnvConfig``; language_encoder:
-    ``Callable[[list[str]], Tensor (B, L)]``, required (the env sits below the feature extractors and
-    has no default: pass e.g. ``dnact_rl.features.language.make_language_encoder(cfg.features)``);
+    ``Callable[[list[str]], Tensor (B, L)]`` for ``LANG_EMB`` — a policy's, e.g.
+    ``dnact_rl.features.language.make_language_encoder(cfg.features)`` (the env sits below the feature
+    extractors, so the caller injects it); None: :class:`envs.language.HashedBagOfWords`, a model-free
+    stand-in no trained policy reads;
     terminate_on_planner_failure: end the episode when a
     keyframe cannot be planned (default True).
     """
 
     def __init__(self, tasks: Sequence[str], variation: int | None = None, seed: int | None = None,
-                 config: EnvConfig | None = None, *, language_encoder: Callable[[list[str]], torch.Tensor],
+                 config: EnvConfig | None = None, *, language_encoder: Callable[[list[str]], torch.Tensor] | None = None,
                  terminate_on_planner_failure: bool = True, env_kwargs: dict[str, Any] | None = None) -> None:
         from envs import check_tasks, list_tasks
         from envs.tasks import get_task_class
@@ -77,6 +80,10 @@ class DNActEnv(EnvBase):
         self.base_seed = seed
         self.terminate_on_planner_failure = bool(terminate_on_planner_failure)
         self.env_kwargs = dict(env_kwargs or {})
+        if language_encoder is None:
+            language_encoder = HashedBagOfWords()
+            log.info("LANG_EMB from %r, a model-free stand-in: pass language_encoder= the policy's encoder "
+                     "(dnact_rl.features.language.make_language_encoder) to run a trained policy", language_encoder)
         if not callable(language_encoder):
             raise TypeError(f"language_encoder must map a list of instructions to (B, L) embeddings, got {language_encoder!r}")
         self._language_encoder = language_encoder

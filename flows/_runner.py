@@ -1,4 +1,10 @@
-"""Shared wiring for the stage flows: configs, task runners, MLflow runs, Prefect-mapped units."""
+"""Shared wiring for the stage flows: configs, task runners, MLflow runs, Prefect-mapped units, and faults.
+
+Faults: simulator units run where a dead worker is replaced (:func:`units_runner`); a unit task is retried by
+Prefect unless its error is one a retry cannot fix (:func:`retry_unless_known_fault`); and a project error or a
+disk fault is logged by Prefect's run loggers without a traceback (:func:`one_line_known_faults`), since the
+main job ends on its one line.
+"""
 from __future__ import annotations
 
 import contextlib
@@ -8,6 +14,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from dnact_rl.config import DNActConfig, make_config
+from dnact_rl.errors import DNActError, is_disk_error
 from dnact_rl.pipeline import stage_status
 from dnact_rl.runtime import default_workers
 
@@ -48,22 +55,59 @@ def mapped(task):
 def units_runner(task, fn, workers: int, desc: str = "units"):
     """The ``run_units`` of a stage whose units are simulator work (collection, rollouts).
 
-    On the flow's task runner as Prefect tasks (``task`` mapped over the units: Dask / Ray / process pools fan
-    them out) — except on a thread runner (the default), where SAPIEN, which is not thread-safe, would run them
-    one at a time: there ``fn`` (the module-level unit function ``task`` wraps) goes to ``workers`` local
-    processes. The runner the flow run actually has decides, not ``DNACT_TASK_RUNNER``, so a flow given a Dask
-    runner with ``with_options(task_runner=...)`` fans its units out on the cluster. Units are deterministic:
-    the results do not depend on where they ran.
+    On one machine — the flow's task runner is a thread or a process pool — ``fn`` (the module-level unit
+    function ``task`` wraps) goes to ``workers`` local processes (:func:`dnact_rl.runtime.run_units_in_processes`):
+    SAPIEN is not thread-safe, so threads would run units one at a time, and Prefect's process pool cannot replace
+    a worker that died (a simulator segfault breaks the pool for every task after it), where these processes are
+    replaced and the unit retried. On a cluster runner (Dask, Ray) ``task`` is mapped over the units: the
+    cluster's scheduler reruns a task whose worker died and Prefect retries a failed one
+    (:func:`retry_unless_known_fault`). The runner the flow run actually has decides, not ``DNACT_TASK_RUNNER``,
+    so a flow given a Dask runner with ``with_options(task_runner=...)`` fans its units out on the cluster. Units
+    are deterministic: the results do not depend on where they ran.
     """
     from prefect.context import FlowRunContext
-    from prefect.task_runners import ThreadPoolTaskRunner
+    from prefect.task_runners import ProcessPoolTaskRunner, ThreadPoolTaskRunner
 
     from dnact_rl.runtime import run_units_in_processes
 
     runner = getattr(FlowRunContext.get(), "task_runner", None)
-    if workers > 1 and (runner is None or isinstance(runner, ThreadPoolTaskRunner)):
+    if workers > 1 and (runner is None or isinstance(runner, (ThreadPoolTaskRunner, ProcessPoolTaskRunner))):
         return run_units_in_processes(fn, workers, progress=True, desc=desc)
     return mapped(task)
+
+
+def is_known_fault(error: BaseException | None) -> bool:
+    """A project error or a disk fault: what the command line reports in one line, and what a retry cannot fix."""
+    return isinstance(error, DNActError) or (error is not None and is_disk_error(error))
+
+
+def retry_unless_known_fault(task, task_run, state) -> bool:
+    """Prefect ``retry_condition_fn`` of the unit tasks: retry a failed unit (a crash, a lost worker, a flaky
+    resource) unless it failed on a project error or a disk fault, which fails again the same way."""
+    try:
+        error = state.result(raise_on_failure=False)
+    except Exception:  # noqa: BLE001 - the result cannot be read: retry, as Prefect would without this check
+        return True
+    return not (isinstance(error, BaseException) and is_known_fault(error))
+
+
+class _KnownFaultsOnOneLine(logging.Filter):
+    """Drops the traceback from a run log record of a known fault (:func:`is_known_fault`); the message stays."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.exc_info and is_known_fault(record.exc_info[1]):
+            record.exc_info = None
+            record.exc_text = None
+        return True
+
+
+def one_line_known_faults() -> None:
+    """Log project errors and disk faults in Prefect's flow- and task-run logs without tracebacks (idempotent):
+    the main job reports them on one line, and Prefect's own lines (which task failed, the final state) remain."""
+    for name in ("prefect.flow_runs", "prefect.task_runs"):
+        logger = logging.getLogger(name)
+        if not any(isinstance(f, _KnownFaultsOnOneLine) for f in logger.filters):
+            logger.addFilter(_KnownFaultsOnOneLine())
 
 
 def task_runner_for(kind: str | None = None, max_workers: int | None = None):

@@ -7,10 +7,10 @@ from dnact_rl import pipeline
 from dnact_rl.config import DNActConfig
 from dnact_rl.pipeline import cache_key_from_params
 from dnact_rl.runtime import default_workers
-from flows._runner import call_stage, resolve_config, task_runner_for, units_runner
+from flows._runner import call_stage, resolve_config, retry_unless_known_fault, task_runner_for, units_runner
 
 
-@task(name="collect-task-demos", retries=2, retry_delay_seconds=2)
+@task(name="collect-task-demos", retry_condition_fn=retry_unless_known_fault, retries=2, retry_delay_seconds=2)
 def collect_task_demos(unit: dict) -> dict:
     """One task's demos (resumes what the store already has, so a retry continues, never duplicates)."""
     return pipeline.collect_unit(unit)

@@ -1,12 +1,13 @@
 """The whole pipeline as one Prefect flow (``dnact_pipeline``), deployable with ``flows.deploy``."""
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
 from prefect import flow
 
-from flows._runner import parent_tracking, task_runner_for
+from flows._runner import one_line_known_faults, parent_tracking, task_runner_for
 from flows.collect_demos import collect
 from flows.evaluate import evaluate
 from flows.extract_features import extract
@@ -45,22 +46,28 @@ def dnact_pipeline(preset: str = "tiny", tasks: list[str] | None = None, workdir
                    config_json: str | None = None) -> dict:
     """collect → features → pretrain → train → evaluate; returns stage folders and the results table.
 
-    ``config_json`` (a full config) takes precedence over ``preset`` and the option flags.
+    ``config_json`` (a full config) takes precedence over ``preset`` and the option flags. The run holds the
+    workdir's writer lock (:func:`dnact_rl.locks.writer_lock`; ``python -m flows.full_pipeline`` takes it before
+    Prefect starts): a second pipeline on the same workdir stops at once.
     """
     from dnact_rl.config import DNActConfig
+    from dnact_rl.locks import writer_lock
     from dnact_rl.pipeline import method_name
 
+    one_line_known_faults()
     cfg = DNActConfig.from_json(config_json) if config_json else pipeline_config(
         preset, tasks, features, lfs, no_diffusion, actions_from_diffusion, pretrain_tasks, overrides)
     workdir = str(Path(workdir or DEFAULT_WORKDIR.format(preset=cfg.preset)).resolve())
     name = method_name(cfg)
-    with parent_tracking(cfg, workdir, tracking_uri, run_name=f"pipeline-{name}") as tracking:
+    start, run_name = time.monotonic(), f"pipeline-{name}"
+    with writer_lock(workdir, command=f"pipeline flow {run_name} ({cfg.preset})"), \
+            parent_tracking(cfg, workdir, tracking_uri, run_name=run_name) as tracking:
         demos = collect(cfg, workdir)
         feats = extract(cfg, workdir, demos)
         pre = pretrain(cfg, workdir, demos, feats, tracking=tracking) if cfg.variant.use_pretrained_encoder else None
         trained = train(cfg, workdir, demos, pre, name=name, tracking=tracking)
         ev = evaluate(cfg, workdir, trained, name=name, tracking=tracking)
-        _log_summary(tracking, ev["results_dir"])
+        _log_summary(tracking, run_name, ev["results_dir"], pre, time.monotonic() - start)
     return {"demos": demos, "features": feats, "pretrain": pre, "train": trained, "results_dir": str(ev["results_dir"]),
             "table": ev["table"], "diagnosis": _diagnosis_table(trained),
             "tracking_uri": tracking["tracking_uri"], "parent_run_id": tracking["parent_run_id"]}
@@ -79,17 +86,21 @@ def _diagnosis_table(trained: dict) -> str:
     return "\n\n".join(parts)
 
 
-def _log_summary(tracking: dict, results_dir) -> None:
-    """The headline numbers on the parent run too, so runs compare at a glance in MLflow."""
-    import json
+def _log_summary(tracking: dict, run_name: str, results_dir, pretrain_dir, wall_seconds: float) -> None:
+    """The headline on the parent run, so runs compare at a glance in MLflow: the evaluation's metrics, the short
+    headline metrics (``success_final`` ...), a description, and the success charts and the encoder's rendered
+    views (``views.png``) as top-level artifacts, which the run page opens."""
+    from dnact_rl.evaluation import Evaluation, log_evaluation_headline
+    from dnact_rl.pipeline import headline_pictures
 
-    from dnact_rl.evaluation import EvalResult
-
-    final = Path(results_dir) / "final" / "results.json"
-    doc = json.loads(final.read_text())
-    for res in doc["results"].values():
-        tracking["tracker"].log_metrics(EvalResult.from_dict(res).metrics())
-    tracking["tracker"].log_artifact(final.parent / "results.md", "results")
+    tracker = tracking["tracker"]
+    ev = Evaluation.load(results_dir)
+    final_md = Path(results_dir) / "final" / "results.md"
+    # the headline first: the run page lists metrics in the order they were logged
+    log_evaluation_headline(tracker, run_name, ev.final, ev.best, ev.generalization, wall_seconds=wall_seconds,
+                            pictures=headline_pictures(results_dir, pretrain_dir), table=final_md.read_text())
+    tracker.log_metrics(ev.metrics())
+    tracker.log_artifact(final_md, "results")
 
 
 def run_pipeline(cfg, workdir: str | Path, tracking_uri: str | None = None) -> dict:

@@ -12,10 +12,11 @@ from dnact_rl.config import DNActConfig
 from dnact_rl.evaluation import eval_unit, eval_workers
 from dnact_rl.evaluation.runner import PAPER_TABLES_MD
 from dnact_rl.pipeline import cache_key_from_params, read_manifest
-from flows._runner import call_stage, resolve_config, stage_tracking, task_runner_for, tracking_ids, units_runner
+from flows._runner import (call_stage, resolve_config, retry_unless_known_fault, stage_tracking, task_runner_for, tracking_ids,
+                           units_runner)
 
 
-@task(name="evaluate-unit", retries=1, retry_delay_seconds=2)
+@task(name="evaluate-unit", retry_condition_fn=retry_unless_known_fault, retries=1, retry_delay_seconds=2)
 def evaluate_unit(unit: dict) -> str:
     """One checkpoint × task × seed; returns the EvalResult JSON path."""
     return eval_unit(unit)

@@ -4,6 +4,10 @@
 with embedded defaults that need no setup: Prefect's temporary local server, MLflow on SQLite in
 the run folder, all data under one run folder (``runs/<preset>`` unless ``--workdir``). Stages
 whose outputs exist and are valid are skipped (see :mod:`dnact_rl.pipeline`).
+
+Faults end it on one line and a non-zero exit, never a traceback: a project error, a full disk or a read-only
+folder, a second job on the same run folder (its writer lock, taken before Prefect starts, names the other
+process), a unit that keeps killing its worker; a worker that dies once is replaced and its unit retried.
 """
 from __future__ import annotations
 
@@ -37,24 +41,26 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Build the config from ``args``, run the pipeline flow, print the tables; project errors propagate."""
+    """Build the config from ``args``, run the pipeline flow holding the workdir's writer lock, print the tables;
+    project errors propagate."""
     from dnact_rl.config import DNActConfig
+    from dnact_rl.locks import writer_lock
     from dnact_rl.overrides import ablation_overrides, parse_set
 
     base = DNActConfig.from_json(args.config) if args.config is not None else None
     preset = base.preset if base is not None else args.preset
     workdir = Path(args.workdir or f"runs/{preset}").resolve()
-    workdir.mkdir(parents=True, exist_ok=True)
-    # Prefect's temporary server and its results live in the run folder too (set before Prefect is imported).
-    os.environ.setdefault("PREFECT_HOME", str(workdir / ".prefect"))
-    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-    os.environ.setdefault("PREFECT_LOGGING_LEVEL", "INFO")
-    from flows.dnact_pipeline import pipeline_config, run_pipeline
+    with writer_lock(workdir):  # before Prefect starts: a second job on this workdir stops at once
+        # Prefect's temporary server and its results live in the run folder too (set before Prefect is imported).
+        os.environ.setdefault("PREFECT_HOME", str(workdir / ".prefect"))
+        os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+        os.environ.setdefault("PREFECT_LOGGING_LEVEL", "INFO")
+        from flows.dnact_pipeline import pipeline_config, run_pipeline
 
-    cfg = pipeline_config(preset, args.tasks, args.features, pretrain_tasks=args.pretrain_tasks,
-                          overrides={**ablation_overrides(args), **parse_set(args.set)}, base=base)
-    start = time.time()
-    out = run_pipeline(cfg, workdir, args.tracking_uri)
+        cfg = pipeline_config(preset, args.tasks, args.features, pretrain_tasks=args.pretrain_tasks,
+                              overrides={**ablation_overrides(args), **parse_set(args.set)}, base=base)
+        start = time.time()
+        out = run_pipeline(cfg, workdir, args.tracking_uri)
     minutes = (time.time() - start) / 60
     sys.stdout.write("\n" + out["table"] + "\n\n")
     if out.get("diagnosis"):
@@ -62,7 +68,11 @@ def run(args: argparse.Namespace) -> int:
     sys.stdout.write(f"pipeline finished in {minutes:.1f} min; results in {out['results_dir']}\n")
     uri = out.get("tracking_uri")
     if uri:
+        from dnact_rl.tracking import MLflowTracker, ui_url
+
         sys.stdout.write(f"open the MLflow UI:  .venv/bin/mlflow ui --backend-store-uri {uri} --host 127.0.0.1 --port 5000\n")
+        exp = MLflowTracker(tracking_uri=uri, experiment=cfg.tracking.experiment).experiment_id
+        sys.stdout.write(f"  this run: {ui_url('http://127.0.0.1:5000', exp, out['parent_run_id'])}\n")
     return 0
 
 

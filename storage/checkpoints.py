@@ -2,7 +2,8 @@
 
 A checkpoint is one folder ``<name>/`` holding ``tensors.safetensors`` and ``meta.json``; it
 is written to a temporary folder and renamed into place, so a killed process never leaves
-a half-written checkpoint. Nested state (``model.state_dict()``, ``optimizer.state_dict()``,
+a half-written checkpoint, and a failed write (full disk, read-only folder) leaves the previous
+checkpoint of that name as it was and raises the ``OSError`` naming the checkpoint. Nested state (``model.state_dict()``, ``optimizer.state_dict()``,
 RNG states) is flattened with ``/``-joined keys; tensors go to safetensors, other leaves to
 JSON. Loading uses safetensors only (no pickle).
 """
@@ -20,6 +21,7 @@ import numpy as np
 import torch
 
 from dnact_rl.errors import DNActError
+from storage.atomic import name_target, save_safetensors
 
 FORMAT_VERSION = 1
 _TENSORS = "tensors.safetensors"
@@ -74,31 +76,38 @@ def _unflatten(obj: Any, tensors: dict[str, torch.Tensor]) -> Any:
 
 def save_checkpoint(path: str | Path, state: dict[str, Any], meta: dict[str, Any] | None = None) -> Path:
     """Write ``state`` (nested dicts/lists of tensors and python values) atomically to folder ``path``."""
-    from safetensors.torch import save_file
-
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     tensors: dict[str, torch.Tensor] = {}
     structure = _flatten(state, "", tensors)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
     try:
-        save_file(tensors, str(tmp / _TENSORS))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    except OSError as e:
+        raise name_target(e, path, None)
+    old = path.with_name(f".{path.name}.old")
+    moved = False  # the previous checkpoint is at ``old`` until the new one is in place
+    try:
+        save_safetensors(tensors, tmp / _TENSORS)
         doc = {"format_version": FORMAT_VERSION, "meta": meta or {}, "state": structure}
         (tmp / _META).write_text(json.dumps(doc, indent=1))
         for f in (tmp / _TENSORS, tmp / _META):
             with open(f, "rb+") as fh:
                 os.fsync(fh.fileno())
-        old = None
         if path.exists():
-            old = path.with_name(f".{path.name}.old")
             if old.exists():
                 shutil.rmtree(old)
             os.replace(path, old)
+            moved = True
         os.replace(tmp, path)
-        if old is not None:
+        if moved:
+            moved = False
             shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
+    except BaseException as e:
         shutil.rmtree(tmp, ignore_errors=True)
+        if moved and not path.exists():
+            os.replace(old, path)
+        if isinstance(e, OSError):
+            raise name_target(e, path, tmp)
         raise
     return path
 

@@ -78,7 +78,7 @@ from dnact_rl import keys
 from dnact_rl.data.actions import action_sequences, as_bounds
 from dnact_rl.data.rotation import quaternion_to_bins
 from dnact_rl.errors import DNActError
-from storage.atomic import atomic_path, atomic_write_text
+from storage.atomic import atomic_path, atomic_write_text, save_safetensors
 
 FORMAT_VERSION = 1
 STORE_FORMAT = "dnact-demo-store"
@@ -271,9 +271,8 @@ class DemoStore:
     ) -> Path:
         """Write one episode atomically; an existing id is an error unless ``overwrite``.
 
-        ``intermediate``: optional rows with the keyframe keys (see the module docstring)."""
-        from safetensors.torch import save_file
-
+        ``intermediate``: optional rows with the keyframe keys (see the module docstring). A write that fails
+        (full disk, read-only folder) raises the ``OSError`` naming the episode's file and leaves the store as it was."""
         path = self.path_of(episode_id)
         if path.exists() and not overwrite:
             raise DemoStoreError(f"episode {episode_id} already exists at {path}")
@@ -314,7 +313,7 @@ class DemoStore:
         }
         self._ensure_marker()
         with atomic_path(path) as tmp:
-            save_file(tensors, str(tmp), metadata={_META_KEY: json.dumps(doc)})
+            save_safetensors(tensors, tmp, metadata={_META_KEY: json.dumps(doc)})
         return path
 
     # ------------------------------------------------------------------ reading

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from storage.atomic import atomic_path, atomic_write_text, sha256_file
+from storage.atomic import atomic_path, atomic_write_text, save_safetensors, sha256_file
 from dnact_rl.errors import DNActError
 
 log = logging.getLogger(__name__)
@@ -182,8 +182,6 @@ class FeatureCache:
     def write_episode(self, episode_id: str, features: torch.Tensor, *, checksum: str, image_size: Sequence[int],
                       camera_names: Sequence[str] | None = None, instruction: str = "") -> Path:
         """Store ``features (K, C, D, h, w)`` of one episode (float16, atomically) and record it in the manifest."""
-        from safetensors.torch import save_file
-
         if features.dim() != 5:
             raise ValueError(f"expected episode features of shape (K, C, D, h, w), got {tuple(features.shape)}")
         feature_dim = self._manifest.get("description", {}).get("feature_dim")
@@ -195,8 +193,8 @@ class FeatureCache:
         path = self.root / rel
         path.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(path) as tmp:
-            save_file({TENSOR_KEY: features.detach().to(torch.float16).contiguous()}, str(tmp),
-                      metadata={"episode_id": episode_id, "config_hash": self.config_hash})
+            save_safetensors({TENSOR_KEY: features.detach().to(torch.float16).contiguous()}, tmp,
+                             metadata={"episode_id": episode_id, "config_hash": self.config_hash})
         self._manifest["episodes"][episode_id] = {
             "file": rel, "file_size": path.stat().st_size, "file_sha256": sha256_file(path),
             "demo_checksum": checksum, "shape": list(features.shape), "image_size": [int(s) for s in image_size],

@@ -142,22 +142,14 @@ def test_paper_preset_has_11_1M_parameters_and_runs_a_forward_pass():
 @pytest.mark.sim
 def test_actor_drives_the_torchrl_env():
     """The actor's in/out keys fit the TorchRL env: a rollout of 2 keyframes runs and its actions are valid."""
-    import hashlib
-
     from envs import make_env
+    from envs.language import HashedBagOfWords
 
     from dnact_rl.config import EnvConfig
 
-    def hashing_encoder(texts):
-        out = torch.zeros(len(texts), 16)
-        for i, t in enumerate(texts):
-            for w in t.split():
-                out[i, int(hashlib.md5(w.encode()).hexdigest(), 16) % 16] += 1.0
-        return out
-
     env_cfg = EnvConfig(camera_names=("front",), image_size=32, max_keyframes=2)
     cfg = make_config("smoke", **{"features.language_dim": 16, "env.camera_names": ("front",), "env.image_size": 32})
-    env = make_env("DNAct-SlideBlock-v0", seed=0, config=env_cfg, language_encoder=hashing_encoder)
+    env = make_env("DNAct-SlideBlock-v0", seed=0, config=env_cfg, language_encoder=HashedBagOfWords(16))
     try:
         actor = make_actor(cfg, encoder=VoxelUNet3D(cfg.encoder)).eval()
         with torch.no_grad():

@@ -38,3 +38,31 @@ def test_latest_checkpoint_ignores_incomplete(tmp_path):
     save_checkpoint(tmp_path / "step_000002", {"w": torch.ones(1)})
     (tmp_path / "step_000009").mkdir()  # half-written: no files
     assert latest_checkpoint(tmp_path).name == "step_000002"
+
+
+def test_a_failed_write_keeps_the_previous_checkpoint_and_names_it(tmp_path, full_disk, monkeypatch):
+    import errno
+    import os
+
+    p = save_checkpoint(tmp_path / "step_000001", {"w": torch.ones(2)})
+    full_disk()
+    with pytest.raises(OSError) as e:
+        save_checkpoint(p, {"w": torch.zeros(2)})
+    assert e.value.errno == errno.ENOSPC and e.value.filename == str(p)
+    assert torch.equal(load_checkpoint(p)[0]["w"], torch.ones(2))
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["step_000001"]  # no temporary folder left
+    # the new checkpoint written, but its rename into place fails: the previous one is put back
+    monkeypatch.undo()
+    real = os.replace
+
+    def replace(src, dst):
+        if str(src).startswith(str(tmp_path / ".step_000001.")) and not str(src).endswith(".old"):
+            raise OSError(errno.EROFS, "Read-only file system", str(dst))
+        return real(src, dst)
+
+    monkeypatch.setattr(os, "replace", replace)
+    with pytest.raises(OSError) as e:
+        save_checkpoint(p, {"w": torch.zeros(2)})
+    assert e.value.errno == errno.EROFS and e.value.filename == str(p)
+    assert torch.equal(load_checkpoint(p)[0]["w"], torch.ones(2))
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["step_000001"]

@@ -102,3 +102,101 @@ def test_train_json_is_the_only_thing_on_stdout(inputs):
     assert out.returncode == 0, out.stderr[-3000:]
     doc = json.loads(out.stdout)  # the whole of stdout is one JSON document
     assert Path(doc["checkpoint"]).is_dir()
+
+
+#: Writing commands on a folder another process is writing: {folder} is the held folder (or one below it).
+BUSY = {
+    "collect": "collect --out {folder} --preset smoke --tasks DNAct-SlideBlock-v0 --no-progress",
+    "train": "train --demos {store} --out {folder} --lfs --preset smoke --set demos.tasks=[] --no-progress",
+    "evaluate": "evaluate --oracle --preset smoke --tasks DNAct-SlideBlock-v0 --workdir {folder} --no-progress",
+    "compare": "compare --workdir {folder} --no-track --preset smoke --methods dnact",
+    "pipeline": "pipeline --workdir {folder} --preset smoke",
+}
+
+
+@pytest.mark.parametrize("command", sorted(BUSY))
+def test_a_second_writer_of_a_folder_stops_at_once_with_one_line_naming_the_first(command, inputs, tmp_path, capsys):
+    import time
+
+    from dnact_rl.cli import main
+    from test_locks import held_by_another_process
+
+    folder = tmp_path / "busy"
+    argv = BUSY[command].format(folder=folder, store=inputs["store"]).split()
+    with held_by_another_process(folder) as pid:
+        t0 = time.perf_counter()
+        rc = main(argv)
+        seconds = time.perf_counter() - t0
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == 1 and len(lines) == 1 and "Traceback" not in err, err[-2000:]
+    assert lines[0].startswith(f"dnact {command}: {folder}") and f"another process" in lines[0], lines[0]
+    assert f"pid {pid} on " in lines[0] and f"dnact collect --out {folder}" in lines[0], lines[0]
+    assert seconds < 15, seconds  # before any simulator, model or Prefect server starts
+
+
+def _collect_synthetic(n_ok: int):
+    """A stand-in for ``collect_demos`` that writes synthetic episodes through the real demo store."""
+    def collect_demos(cfg, out_dir, tasks=None, progress=True, retry_failed=False, **kwargs):
+        sys.path.insert(0, str(TESTS / "storage"))
+        from synthetic_demos import synthetic_episode
+
+        from storage.demo_store import DemoStore
+
+        store = DemoStore(out_dir)
+        for seed in range(n_ok + 1):
+            ep = synthetic_episode(seed=seed)
+            if ep["episode_id"] not in store:
+                store.write_episode(**ep)
+        raise AssertionError("the last write should have failed")
+    return collect_demos
+
+
+def test_a_full_disk_while_collecting_is_one_line_and_exit_1_and_the_store_keeps_its_episodes(tmp_path, capsys, monkeypatch,
+                                                                                              full_disk):
+    import dnact_rl.data.collect as collect
+    from dnact_rl.cli import main
+    from storage.demo_store import DemoStore
+
+    out = tmp_path / "store"
+    monkeypatch.setattr(collect, "collect_demos", _collect_synthetic(n_ok=2))
+    full_disk(after=2)  # the third episode meets a full disk
+    rc = main(["collect", "--out", str(out), "--preset", "smoke", "--no-progress"])
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    victim = out / "episodes" / "Synthetic-A-v0" / "seed000002.safetensors"
+    assert rc == 1 and len(lines) == 1 and "Traceback" not in err, err[-2000:]
+    assert lines[0].startswith(f"dnact collect: no space left on device writing {victim} (errno 28, needs ")
+    assert lines[0].endswith("; free space and rerun the same command to resume")
+    store = DemoStore(out)
+    assert store.episode_ids() == ["Synthetic-A-v0/seed000000", "Synthetic-A-v0/seed000001"] and store.verify() == {}
+    assert not [p for p in out.rglob("*") if p.suffix == ".tmp" or p.name == ".dnact.lock"]
+
+
+def test_a_read_only_output_folder_is_one_line_and_exit_1(tmp_path, capsys, read_only):
+    from dnact_rl.cli import main
+
+    ro = tmp_path / "ro"
+    read_only(ro)
+    rc = main(["collect", "--out", str(ro), "--preset", "smoke", "--tasks", "DNAct-SlideBlock-v0", "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 1 and err == f"dnact collect: read-only file system writing {ro} (errno 30); write to another folder (or " \
+                              f"remount it writable) and rerun the same command\n"
+
+
+def test_the_main_job_reports_a_full_disk_on_one_line_and_releases_its_workdir(tmp_path, capsys, monkeypatch):
+    import errno
+
+    import flows.dnact_pipeline as pipeline_flow
+    from flows.full_pipeline import main
+
+    def full(cfg, workdir, tracking_uri=None):
+        err = OSError(errno.ENOSPC, "No space left on device", str(Path(workdir) / "train" / "x" / "tensors.safetensors"))
+        raise err
+
+    monkeypatch.setattr(pipeline_flow, "run_pipeline", full)
+    rc = main(["--workdir", str(tmp_path / "w"), "--preset", "smoke"])
+    err = capsys.readouterr().err
+    assert rc == 1 and err.startswith(f"pipeline: no space left on device writing {tmp_path / 'w' / 'train'}") \
+        and err.count("\n") == 1, err
+    assert not (tmp_path / "w" / ".dnact.lock").exists()

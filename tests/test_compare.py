@@ -99,6 +99,12 @@ def test_comparison_at_the_smoke_preset_gives_one_run_per_method_with_matching_m
     names = [{k for k in r.data.metrics if k.startswith(("success/", "best/success/"))} for r in runs]
     assert names[0] == names[1] == names[2] and "success/mean" in names[0] and "success/DNAct-SlideBlock-v0" in names[0]
     assert all(r.data.tags["mlflow.parentRunId"] == res.mlflow_run_id for r in runs)
+    # the headline: short metrics on each method's run, per method on the comparison's, charts at the top
+    assert all(r.data.metrics["success_final"] == r.data.metrics["success/mean"] for r in runs)
+    parent = tracker.client.get_run(res.mlflow_run_id)
+    assert {f"success_final/{m}" for m in res.methods} | {"wall_minutes"} <= set(parent.data.metrics)
+    assert parent.data.tags["mlflow.note.content"].startswith("**DNAct**: success ")
+    assert {"success_final.png", "success_best.png"} <= {a.path for a in tracker.client.list_artifacts(res.mlflow_run_id)}
     assert {r.data.params["variant.actions_from_diffusion"] for r in runs} == {"true", "false"}
     # registered policies load back and act on an observation of the suite env
     assert tracker.latest_model_version(f"{cfg.tracking.model_name}-lfs") == "1"

@@ -17,7 +17,7 @@ PACKAGES = ("dnact_rl", "envs", "storage", "flows")
 #: Lowest first. Names are modules or packages; the longest matching name decides.
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("foundations", ("dnact_rl", "dnact_rl.keys", "dnact_rl.config", "dnact_rl.errors", "dnact_rl.geometry",
-                     "dnact_rl.runtime", "dnact_rl.overrides",
+                     "dnact_rl.runtime", "dnact_rl.locks", "dnact_rl.overrides",
                      # stdlib-only: the extractor list config validates against
                      "dnact_rl.features.registry",
                      # the MetricLogger protocol train/pretrain log through, and its MLflow implementation,

@@ -101,6 +101,69 @@ def test_units_in_processes_keep_their_order_and_run_in_workers():
     assert [pid for pid, _, _ in local] == [os.getpid()] * 2
 
 
+def _unit_that_may_kill_its_worker(unit):
+    """A stand-in unit: records each start and finish in ``unit["dir"]``; ``kill="once"`` SIGKILLs its own worker on
+    the first attempt (as the out-of-memory killer would), ``kill="always"`` on every attempt."""
+    import signal
+    import time
+    from pathlib import Path
+
+    d = Path(unit["dir"])
+    with open(d / f"start-{unit['x']}", "a") as f:
+        f.write("start\n")
+    time.sleep(unit.get("sleep", 0.0))
+    kill = unit.get("kill")
+    if kill == "always" or (kill == "once" and not (d / f"killed-{unit['x']}").exists()):
+        (d / f"killed-{unit['x']}").touch()
+        os.kill(os.getpid(), signal.SIGKILL)
+    with open(d / f"done-{unit['x']}", "a") as f:
+        f.write("done\n")
+    return unit["x"] ** 2
+
+
+def _runs(d, what, x):
+    p = d / f"{what}-{x}"
+    return len(p.read_text().splitlines()) if p.is_file() else 0
+
+
+def test_a_unit_whose_worker_is_killed_is_retried_on_a_fresh_worker_and_finished_units_are_not_redone(tmp_path, caplog):
+    units = [{"x": i, "dir": str(tmp_path), "task": f"Task{i}-v0", "seeds": [0, 1], "sleep": 0.3 if i == 2 else 0.0,
+              "kill": "once" if i == 2 else None} for i in range(5)]
+    with caplog.at_level("WARNING", logger="dnact_rl.runtime"):
+        out = run_units_in_processes(_unit_that_may_kill_its_worker, workers=2, desc="toy units")(units)
+    assert out == [i * i for i in range(5)]  # every unit, in the units' order
+    assert [_runs(tmp_path, "done", i) for i in range(5)] == [1] * 5  # each finished exactly once
+    assert _runs(tmp_path, "start", 2) == 2
+    retried = [r.getMessage() for r in caplog.records if "retrying" in r.getMessage()]
+    assert len(retried) == 1 and "toy units: the worker running unit Task2-v0 seeds 0,1 died: SIGKILL (signal 9" in retried[0]
+    assert "attempt 2 of 3" in retried[0]
+
+
+def test_a_unit_that_keeps_killing_its_worker_stops_the_run_naming_it_after_the_others_finish(tmp_path):
+    import pytest
+
+    from dnact_rl.runtime import UnitWorkerDied
+
+    units = [{"x": i, "dir": str(tmp_path), "task": f"Task{i}-v0", "seeds": [3], "kill": "always" if i == 1 else None}
+             for i in range(4)]
+    with pytest.raises(UnitWorkerDied) as e:
+        run_units_in_processes(_unit_that_may_kill_its_worker, workers=2, desc="toy units", retries=1)(units)
+    assert str(e.value) == ("toy units: unit Task1-v0 seeds 3 killed its worker process on each of 2 attempts, last: SIGKILL "
+                            "(signal 9: killed, e.g. by the out-of-memory killer); the other 3 unit(s) finished and are "
+                            "kept: rerun the same command to resume")
+    assert _runs(tmp_path, "start", 1) == 2 and [_runs(tmp_path, "done", i) for i in (0, 2, 3)] == [1, 1, 1]
+
+
+def test_a_unit_error_propagates_and_the_units_not_started_are_cancelled(tmp_path):
+    import pytest
+
+    units = [{"x": i, "dir": str(tmp_path)} for i in range(2)] + [{"x": "bad", "dir": str(tmp_path)}]
+    units += [{"x": i, "dir": str(tmp_path), "sleep": 0.5} for i in range(3, 9)]
+    with pytest.raises(TypeError):
+        run_units_in_processes(_unit_that_may_kill_its_worker, workers=2)(units)
+    assert sum(_runs(tmp_path, "start", i) for i in range(3, 9)) < 6
+
+
 def _page_faults_of_vote_head_steps(env: dict[str, str]) -> float:
     """Minor page faults per forward + backward of the tiny preset's point-vote head (16 × 512 points, 128 hidden:
     4 MB activations, allocated and freed every pass), in a fresh process."""

@@ -172,3 +172,34 @@ def test_attach_nests_a_stage_under_a_run_opened_elsewhere(store):
     with pytest.raises(LookupError, match="no MLflow run"):
         with worker.attach("0" * 32):
             pass
+
+
+def test_headline_sits_where_the_run_page_shows_it(store, tmp_path):
+    """Short metric names, the run's description (``mlflow.note.content``), the pictures at the top of its artifacts."""
+    from dnact_rl.tracking import MAX_TAG_LENGTH, NOTE_TAG
+
+    png = tmp_path / "success_final.png"
+    png.write_bytes(b"\x89PNG\r\n\x1a\n")
+    tracker = MLflowTracker(workdir=store, experiment="headline")
+    with tracker.parent_run("pipeline-dnact") as pid:
+        tracker.log_headline({"success_final": 0.8, "wall_minutes": 16.5}, "**pipeline-dnact**: success 80.0 %", [png])
+    run = tracker.client.get_run(pid)
+    assert run.data.metrics == {"success_final": 0.8, "wall_minutes": 16.5}
+    assert run.data.tags[NOTE_TAG] == "**pipeline-dnact**: success 80.0 %"
+    assert [a.path for a in tracker.client.list_artifacts(pid)] == ["success_final.png"]
+    with tracker.parent_run("long") as pid:
+        tracker.set_note("x" * (2 * MAX_TAG_LENGTH))
+        with pytest.raises(FileNotFoundError, match="does not exist"):
+            tracker.log_headline({}, None, [tmp_path / "missing.png"])
+    note = tracker.client.get_run(pid).data.tags[NOTE_TAG]
+    assert len(note) == MAX_TAG_LENGTH and note.endswith("…")
+
+
+def test_ui_links_open_the_model_training_workflow():
+    """MLflow 3.18 shows an experiment as GenAI (trace onboarding) unless the link asks for model training."""
+    from dnact_rl.tracking import ui_url
+
+    assert ui_url("http://127.0.0.1:5000/", "3") == "http://127.0.0.1:5000/#/experiments/3/runs?workflowType=machine_learning"
+    assert ui_url("http://h", "3", "abc").endswith("/#/experiments/3/runs/abc?workflowType=machine_learning")
+    assert ui_url("http://h", "3", compare=["a", "b"]) == \
+        "http://h/#/compare-runs?runs=%5B%22a%22%2C%20%22b%22%5D&experiments=%5B%223%22%5D&workflowType=machine_learning"

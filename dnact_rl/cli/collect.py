@@ -5,7 +5,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from dnact_rl.cli.common import add_config_flags, add_progress_flag, make_command_config
+from dnact_rl.cli.common import add_config_flags, add_progress_flag, make_command_config, writing
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -33,17 +33,18 @@ def _collect(args: argparse.Namespace) -> int:
     from storage.demo_store import DemoStore
 
     cfg = make_command_config(args, {"demos.demos_per_task": args.demos_per_task, "demos.seed_offset": args.seed_offset})
-    report = collect_demos(cfg, args.out, tasks=args.tasks or None, progress=not args.no_progress,
-                           retry_failed=args.retry_failed)
-    store = DemoStore(args.out)
-    short = 0
-    for env_id, s in report.tasks.items():
-        have = s.collected + s.existing
-        short += have < cfg.demos.demos_per_task
-        sys.stdout.write(f"{env_id}: {have}/{cfg.demos.demos_per_task} demos ({s.collected} new, {s.existing} existing), "
-                         f"{s.failed} failed attempts this run, {s.failed_before} known failures skipped, "
-                         f"success rate {s.success_rate:.0%}, {s.demos_per_minute:.1f} demos/min, {s.keyframe_samples} new keyframe samples\n")
-        for eid in store.episode_ids(env_id)[: max(args.png, 0)]:
-            path = episode_png(store.load_episode(eid), args.out / "png" / f"{eid.replace('/', '__')}.png")
-            sys.stdout.write(f"  keyframes picture: {path}\n")
+    with writing(args.out):
+        report = collect_demos(cfg, args.out, tasks=args.tasks or None, progress=not args.no_progress,
+                               retry_failed=args.retry_failed)
+        store = DemoStore(args.out)
+        short = 0
+        for env_id, s in report.tasks.items():
+            have = s.collected + s.existing
+            short += have < cfg.demos.demos_per_task
+            sys.stdout.write(f"{env_id}: {have}/{cfg.demos.demos_per_task} demos ({s.collected} new, {s.existing} existing), "
+                             f"{s.failed} failed attempts this run, {s.failed_before} known failures skipped, "
+                             f"success rate {s.success_rate:.0%}, {s.demos_per_minute:.1f} demos/min, {s.keyframe_samples} new keyframe samples\n")
+            for eid in store.episode_ids(env_id)[: max(args.png, 0)]:
+                path = episode_png(store.load_episode(eid), args.out / "png" / f"{eid.replace('/', '__')}.png")
+                sys.stdout.write(f"  keyframes picture: {path}\n")
     return 1 if short else 0

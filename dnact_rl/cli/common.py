@@ -5,9 +5,12 @@
   command's own flags' overrides and the ablation flags (:mod:`dnact_rl.overrides`), ``--set`` last.
 * :func:`add_json_flag` / :func:`emit_json` — with ``--json`` stdout holds only the JSON document:
   everything else the command writes (log lines of torchrl, progress bars, C libraries) goes to stderr.
+* :func:`writing` — the writer lock a command holds on the folder it writes (:mod:`dnact_rl.locks`): a
+  second command on that folder stops at once with one line naming this one.
 * :func:`run` — calls the command; a project error (:class:`dnact_rl.errors.DNActError`) or a
   missing / unreadable file becomes one line ``dnact COMMAND: message`` on stderr and exit 1
-  (:class:`~dnact_rl.errors.UsageError`: exit 2, like argparse's own usage errors).
+  (:class:`~dnact_rl.errors.UsageError`: exit 2, like argparse's own usage errors); a full disk, a read-only
+  or unwritable folder is one line saying where and what to do (:func:`dnact_rl.errors.disk_error_line`).
 """
 from __future__ import annotations
 
@@ -18,14 +21,14 @@ import os
 import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, ContextManager
 
 from dnact_rl.config import PRESETS, DNActConfig, make_config
 from dnact_rl.errors import DNActError, UsageError, one_line
 from dnact_rl.overrides import ablation_overrides, add_ablation_flags, add_set_flag, parse_set
 
 __all__ = ["add_ablation_flags", "add_config_flags", "add_json_flag", "add_progress_flag", "emit_json", "make_command_config",
-           "require_dir", "run"]
+           "require_dir", "run", "writing"]
 
 
 def add_config_flags(p: argparse.ArgumentParser, default_preset: str = "tiny", config_json: bool = True) -> None:
@@ -68,6 +71,15 @@ def require_dir(path: Path, what: str) -> Path:
     return Path(path)
 
 
+def writing(folder: str | Path) -> ContextManager[Path]:
+    """Hold ``folder``'s writer lock while the command writes it (:func:`dnact_rl.locks.writer_lock`): another
+    process writing that folder, one above it or one below it stops this command at once with a
+    :class:`~dnact_rl.locks.FolderBusyError` naming that process."""
+    from dnact_rl.locks import writer_lock
+
+    return writer_lock(folder)
+
+
 @contextlib.contextmanager
 def _stdout_to_stderr() -> Iterator[None]:
     """Send everything written to stdout — Python's and the process's file descriptor 1 — to stderr."""
@@ -100,7 +112,7 @@ def run(args: argparse.Namespace, prog: str = "dnact") -> int:
     except DNActError as e:
         sys.stderr.write(f"{name}: {one_line(e)}\n")
         return e.exit_code
-    except OSError as e:  # a file named on the command line (or in a config) that is missing or unreadable
+    except OSError as e:  # a missing / unreadable file, a full disk, a read-only folder (one_line says where)
         sys.stderr.write(f"{name}: {one_line(e)}\n")
         return 1
     if hasattr(args, "_json_document"):

@@ -11,6 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from dnact_rl.cli.common import writing
 from dnact_rl.cli.evaluate import add_protocol_flags, protocol_config
 from dnact_rl.errors import UsageError
 
@@ -37,9 +38,10 @@ def _compare(args: argparse.Namespace) -> int:
     except CompareError as e:  # a bad --methods value is a usage error
         raise UsageError(str(e)) from e
     cfg = protocol_config(args)
-    res = compare_methods(cfg, args.methods, args.workdir, tasks=args.tasks,
-                          logger_factory=(lambda c, w: None) if args.no_track else None,
-                          keep_going=args.keep_going, progress=args.progress)
+    with writing(args.workdir):
+        res = compare_methods(cfg, args.methods, args.workdir, tasks=args.tasks,
+                              logger_factory=(lambda c, w: None) if args.no_track else None,
+                              keep_going=args.keep_going, progress=args.progress)
     sys.stdout.write(res.markdown)
     sys.stdout.write(f"tables: {res.tables['final']['md'].parent}\n")
     if res.mlflow_run_id:

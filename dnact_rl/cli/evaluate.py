@@ -14,7 +14,7 @@ import json
 import sys
 from pathlib import Path
 
-from dnact_rl.cli.common import add_config_flags, make_command_config
+from dnact_rl.cli.common import add_config_flags, make_command_config, writing
 from dnact_rl.config import DNActConfig
 from dnact_rl.errors import UsageError
 
@@ -102,7 +102,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     progress = not args.no_progress
     policy = PolicyRun(sources[-1], sources, tuple(int(s) for s in cfg.eval.seeds))
     parent = tracker.parent_run(f"evaluate-{name}") if tracker else contextlib.nullcontext()
-    with parent:
+    with writing(out), parent:
         if tracker is not None:
             tracker.log_config(cfg)
         stage = tracker.stage_run("evaluate") if tracker else contextlib.nullcontext()

@@ -5,7 +5,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from dnact_rl.cli.common import add_config_flags, add_progress_flag, make_command_config, require_dir
+from dnact_rl.cli.common import add_config_flags, add_progress_flag, make_command_config, require_dir, writing
 from dnact_rl.config import FEATURE_EXTRACTORS
 
 
@@ -35,7 +35,8 @@ def _run(args: argparse.Namespace) -> int:
     cfg = make_command_config(args, {"features.extractor": args.extractor, "features.model_path": args.model_path,
                                      "features.feature_dim": args.feature_dim, "features.batch_size": args.batch_size})
     require_dir(args.demos, "demo")
-    root = build_feature_cache(args.demos, args.out, cfg, progress=not args.no_progress, rebuild=args.rebuild)
+    with writing(args.out):
+        root = build_feature_cache(args.demos, args.out, cfg, progress=not args.no_progress, rebuild=args.rebuild)
     cache = FeatureCache.for_config(root, cfg)
     info = cache.manifest.get("last_build", {})
     pngs = []

@@ -5,7 +5,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from dnact_rl.cli.common import add_config_flags, add_progress_flag, make_command_config
+from dnact_rl.cli.common import add_config_flags, add_progress_flag, make_command_config, writing
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -27,8 +27,9 @@ def _import(args: argparse.Namespace) -> int:
     from storage.maniskill_import import import_maniskill_trajectories
 
     cfg = make_command_config(args)
-    report = import_maniskill_trajectories(args.traj, args.out, cfg, episodes=args.episodes, task_id=args.task_id,
-                                           instruction=args.instruction, progress=not args.no_progress)
+    with writing(args.out):
+        report = import_maniskill_trajectories(args.traj, args.out, cfg, episodes=args.episodes, task_id=args.task_id,
+                                               instruction=args.instruction, progress=not args.no_progress)
     sys.stdout.write(f"imported {len(report.imported)} episodes into {args.out} ({len(report.existing)} already there, "
                      f"{len(report.skipped_unsuccessful)} unsuccessful skipped) in {report.seconds:.1f}s\n")
     return 0

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from dnact_rl.cli.common import add_config_flags, add_progress_flag, emit_json, make_command_config, require_dir
+from dnact_rl.cli.common import add_config_flags, add_progress_flag, emit_json, make_command_config, require_dir, writing
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -34,6 +34,7 @@ def _run(args: argparse.Namespace) -> int:
                                      "pretrain.tasks": tuple(args.tasks) if args.tasks is not None else None})
     require_dir(args.demos, "--demos")
     require_dir(args.features, "--features")
-    result = pretrain_encoder(cfg, args.demos, args.features, args.out, progress=not args.no_progress, resume=not args.fresh)
+    with writing(args.out):
+        result = pretrain_encoder(cfg, args.demos, args.features, args.out, progress=not args.no_progress, resume=not args.fresh)
     emit_json(args, {"checkpoint": str(result.checkpoint), **result.metrics})
     return 0

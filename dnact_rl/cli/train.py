@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import sys
 from pathlib import Path
 
@@ -13,6 +15,7 @@ from dnact_rl.cli.common import (
     emit_json,
     make_command_config,
     require_dir,
+    writing,
 )
 from dnact_rl.cli.params import format_counts
 from dnact_rl.errors import UsageError
@@ -62,9 +65,11 @@ def _train(args: argparse.Namespace) -> int:
     elif args.encoder is not None:
         raise UsageError("--encoder is not used with --lfs")
     store = _store_dir(args.demos)
-    dataset = training_dataset(store, cfg, make_language_encoder(cfg.features), include_images=True,
-                               progress=not args.no_progress)
-    result = train_policy(cfg, dataset, args.out, encoder=encoder, resume=not args.no_resume, progress=not args.no_progress)
+    # under torchrun every rank runs this command on the same --out: rank 0 holds the lock for all of them
+    with writing(args.out) if int(os.environ.get("RANK", "0")) == 0 else contextlib.nullcontext():
+        dataset = training_dataset(store, cfg, make_language_encoder(cfg.features), include_images=True,
+                                   progress=not args.no_progress)
+        result = train_policy(cfg, dataset, args.out, encoder=encoder, resume=not args.no_resume, progress=not args.no_progress)
     if args.json:
         emit_json(args, {"checkpoint": str(result.checkpoint), "checkpoints": [str(p) for p in result.checkpoints],
                          "metrics": result.metrics, "parameter_counts": result.parameter_counts,

@@ -31,7 +31,8 @@ from typing import Any
 _EXPORTS = {
     **dict.fromkeys(["OraclePolicy", "REFERENCE_POLICIES", "RandomKeyframePolicy", "SeededPolicy", "load_actor"], "policies"),
     **dict.fromkeys(["SPLITS", "assign_seeds", "check_seed_separation", "default_tasks", "episode_chunks", "episode_schedule", "generalization_tasks", "keyframe_budget", "seed_config", "train_seeds"], "protocol"),
-    **dict.fromkeys(["format_results_markdown", "success_bar_chart", "write_report", "write_results"], "report"),
+    **dict.fromkeys(["HEADLINE", "format_results_markdown", "headline_line", "headline_metrics", "log_evaluation_headline",
+                     "success_bar_chart", "write_report", "write_results"], "report"),
     **dict.fromkeys(["EpisodeOutcome", "EpisodeSpec", "EvalResult", "EvaluationError"], "results"),
     **dict.fromkeys(["evaluate_policy", "make_env_factory", "run_episodes"], "rollout"),
     **dict.fromkeys(["Evaluation", "PolicyRun", "eval_unit", "eval_workers", "run"], "runner"),

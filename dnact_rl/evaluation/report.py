@@ -77,6 +77,52 @@ def format_results_markdown(results: Mapping[str, EvalResult], title: str | None
     return "\n".join(lines) + "\n"
 
 
+#: The short metric names of a run's headline (:func:`headline_metrics`): on the pipeline's parent run and each compared
+#: method's run (a comparison's own run has them per method, ``success_final/<method>``).
+HEADLINE = ("success_final", "success_best", "generalization", "wall_minutes")
+
+
+def headline_metrics(final: EvalResult, best: EvalResult | None = None, generalization: EvalResult | None = None,
+                     wall_seconds: float | None = None) -> dict[str, float]:
+    """The numbers a run is judged by, under the short names of :data:`HEADLINE`; parts not given are left out.
+
+    ``success_final``: mean success (fraction, as ``success/mean``) of the final checkpoints on the test split;
+    ``success_best``: of the checkpoints chosen on validation; ``generalization``: of the final checkpoints on
+    the generalization variants; ``wall_minutes``: the run's wall-clock time.
+    """
+    out = {"success_final": final.overall().mean}
+    if best is not None:
+        out["success_best"] = best.overall().mean
+    if generalization is not None:
+        out["generalization"] = generalization.overall().mean
+    if wall_seconds is not None:
+        out["wall_minutes"] = wall_seconds / 60
+    return out
+
+
+def headline_line(name: str, final: EvalResult, best: EvalResult | None = None,
+                  generalization: EvalResult | None = None) -> str:
+    """One Markdown line: ``**name**: success 86.7 % [77.2, 92.6] final · 86.7 % best · 24.0 % generalization (75 test episodes)``."""
+    o = final.overall()
+    parts = [f"success {_pct(o.mean)} % [{_pct(o.wilson_low)}, {_pct(o.wilson_high)}] final"]
+    if best is not None:
+        parts.append(f"{_pct(best.overall().mean)} % best")
+    if generalization is not None:
+        parts.append(f"{_pct(generalization.overall().mean)} % generalization")
+    return f"**{name}**: " + " · ".join(parts) + f" ({len(final.episodes)} test episodes)"
+
+
+def log_evaluation_headline(tracker: Any, name: str, final: EvalResult, best: EvalResult | None = None,
+                            generalization: EvalResult | None = None, *, wall_seconds: float | None = None,
+                            pictures: Sequence[str | Path] = (), table: str | None = None) -> None:
+    """One method's headline on ``tracker``'s current run (``MLflowTracker.log_headline``): :func:`headline_metrics`,
+    a description (:func:`headline_line`, the wall time, then ``table`` — default the final checkpoints' table)
+    and ``pictures`` (success charts, rendered views) as top-level artifacts."""
+    wall = f"; {wall_seconds / 60:.1f} min" if wall_seconds is not None else ""
+    note = f"{headline_line(name, final, best, generalization)}{wall}\n\n{table or format_results_markdown({name: final})}"
+    tracker.log_headline(headline_metrics(final, best, generalization, wall_seconds), note, pictures)
+
+
 def write_results(results: Mapping[str, EvalResult], out_dir: str | Path, title: str | None = None,
                   extra: Mapping[str, Any] | None = None) -> dict[str, Path]:
     """Write ``results.md``, ``results.csv`` and ``results.json`` into ``out_dir``; return their paths."""

@@ -1,28 +1,20 @@
 """The TorchRL env: specs, reset arguments, success/done/truncation, multi-task mixing, errors."""
 from __future__ import annotations
 
-import hashlib
-
 import pytest
 import torch
 from tensordict import TensorDict
 
 from dnact_rl import keys
 from dnact_rl.config import EnvConfig
+from envs.language import HASHED_LANGUAGE_DIM, HashedBagOfWords
 
 pytestmark = pytest.mark.sim
 
 SLIDE_BLOCK = "DNAct-SlideBlock-v0"
 CONFIG = EnvConfig(camera_names=("front",), image_size=32, max_keyframes=6)
-
-
-def hashing_encoder(texts: list[str]) -> torch.Tensor:
-    """Deterministic bag-of-words hashing into 16 dims (a stand-in language encoder for tests)."""
-    out = torch.zeros(len(texts), 16)
-    for i, text in enumerate(texts):
-        for word in text.split():
-            out[i, int(hashlib.md5(word.encode()).hexdigest(), 16) % 16] += 1.0
-    return out
+#: a small stand-in language encoder (16-d) the tests pass explicitly
+hashing_encoder = HashedBagOfWords(16)
 
 
 @pytest.fixture(scope="module")
@@ -106,13 +98,43 @@ def test_multi_task_env_samples_and_selects_tasks():
         env.close()
 
 
-def test_the_language_encoder_is_required():
+def test_the_default_env_runs_on_its_own():
+    """``make_env(task, seed=0)`` and nothing else: the specs hold and a random-policy rollout runs.
+
+    The README's first-rollout snippet, verbatim (default cameras and image size, the hashed-words ``LANG_EMB``).
+    """
+    import envs
+    from torchrl.envs.utils import check_env_specs
+
+    env = envs.make_env("DNAct-TurnTap-v0", seed=0)    # LANG_EMB from a hashed bag of words: no model, no download
+    check_env_specs(env)                               # TorchRL's spec check: a reset and a short random rollout
+    td = env.rollout(3)                                # 3 random keyframe actions, each executed by the motion planner
+    print(td["next", "success"].squeeze(-1), td["next", "planner_failed"].squeeze(-1))
+    env.close()
+
+    assert 1 <= td.batch_size[0] <= 3 and td["lang_emb"].shape[-1] == HASHED_LANGUAGE_DIM
+    assert td["rgb"].shape[1:] == (len(EnvConfig().camera_names), EnvConfig().image_size, EnvConfig().image_size, 3)
+
+
+def test_language_encoder_must_be_callable():
     from envs import make_env
 
     with pytest.raises(TypeError, match="language_encoder"):
-        make_env(SLIDE_BLOCK, config=CONFIG)
-    with pytest.raises(TypeError, match="language_encoder"):
-        make_env(SLIDE_BLOCK, config=CONFIG, language_encoder=None)
+        make_env(SLIDE_BLOCK, config=CONFIG, language_encoder="minilm")
+
+
+def test_hashed_bag_of_words_is_a_deterministic_unit_embedding():
+    enc = HashedBagOfWords()
+    a = enc(["turn the left tap", "turn the right tap", "Turn the LEFT tap!", ""])
+    assert a.shape == (4, HASHED_LANGUAGE_DIM) and a.dtype == torch.float32
+    torch.testing.assert_close(a[:3].norm(dim=-1), torch.ones(3))
+    torch.testing.assert_close(a[0], a[2])  # case and punctuation do not matter
+    assert not torch.allclose(a[0], a[1]) and torch.equal(a[3], torch.zeros(HASHED_LANGUAGE_DIM))
+    # the same buckets on every machine (BLAKE2b, not Python's salted hash): "turn", "tap" and the pair "turn tap"
+    v = enc(["turn tap"])[0]
+    assert v.nonzero().flatten().tolist() == [21, 40, 51] and torch.sign(v[[21, 40, 51]]).tolist() == [-1.0, 1.0, 1.0]
+    with pytest.raises(TypeError, match="list of strings"):
+        enc("turn the left tap")
 
 
 def test_unknown_task_and_variation_errors_list_what_exists():

@@ -11,7 +11,10 @@ from PIL import Image
 from dnact_rl.config import make_config
 from dnact_rl.evaluation import OraclePolicy, RandomKeyframePolicy
 from dnact_rl.evaluation.report import (
+    HEADLINE,
     format_results_markdown,
+    headline_metrics,
+    log_evaluation_headline,
     loss_curve_chart,
     pretrain_curves_chart,
     save_frame_strip,
@@ -112,3 +115,20 @@ def test_write_report_writes_charts_and_logs_every_table(tmp_path):
     logged = {(p.name, a) for p, a in logger.artifacts}
     assert logged == {(f"results.{e}", f"results/{k}") for k in files for e in ("md", "csv", "json")} | \
         {(f"success_{k}.png", "plots") for k in files}
+
+
+def test_headline_has_the_short_metrics_a_description_and_top_level_pictures(tmp_path):
+    final, best = _result({"DNAct-SlideBlock-v0": 0.8, "DNAct-PutInSafe-v0": 0.3}), _result({"DNAct-SlideBlock-v0": 0.9})
+    gen = _result({"DNAct-PutInSafeDistractor-v0": 0.2})
+    assert headline_metrics(final) == {"success_final": pytest.approx(0.55)}
+    m = headline_metrics(final, best, gen, wall_seconds=90)
+    assert tuple(m) == HEADLINE and m["success_best"] == pytest.approx(0.9) and m["wall_minutes"] == 1.5
+    assert m["success_final"] == final.metrics()["success/mean"] and m["generalization"] == pytest.approx(0.2)
+    png = success_bar_chart({"dnact": final}, tmp_path / "success_final.png")
+    logger = MemoryLogger()
+    log_evaluation_headline(logger, "pipeline-dnact", final, best, gen, wall_seconds=90, pictures=[png])
+    assert logger.metrics == [(None, m)] and logger.artifacts == [(png, None)]  # the run's top level
+    first, rest = logger.note.split("\n", 1)
+    assert first == ("**pipeline-dnact**: success 55.0 % [39.8, 69.3] final · 90.0 % best · 20.0 % generalization "
+                     "(40 test episodes); 1.5 min")
+    assert "| DNAct-PutInSafe-v0 | 30.0 ± 0.0 [" in rest  # the final checkpoints' table

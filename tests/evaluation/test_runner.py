@@ -112,3 +112,36 @@ def test_units_of_a_few_episodes_play_the_same_episodes_as_whole_tasks(tmp_path)
         sorted(p.name for p in (tmp_path / "whole" / "frames").iterdir())
     with pytest.raises(ConfigError, match="eval.unit_episodes"):
         make_config("tiny", **{"eval.unit_episodes": -1})
+
+
+def _eval_unit_killing_its_worker_once(unit, marker_dir, victim, **kwargs):
+    """``eval_unit``, except that the first attempt at the ``victim`` task's test unit SIGKILLs its own worker."""
+    import os
+    import signal
+    from pathlib import Path
+
+    marker = Path(marker_dir) / "killed"
+    if unit["task"] == victim and unit["split"] == "test" and not marker.exists():
+        marker.touch()
+        os.kill(os.getpid(), signal.SIGKILL)
+    return eval_unit(unit, **kwargs)
+
+
+@pytest.mark.slow  # ~35 s on 2 loaded cores: three spawned workers import torch, torchrl and the toy suite
+def test_an_evaluation_whose_worker_is_killed_once_finishes_with_every_episode_counted(tmp_path, caplog):
+    from dnact_rl.runtime import run_units_in_processes
+
+    cfg = small_cfg(**{"eval.generalization": False})
+    units = run_units_in_processes(functools.partial(_eval_unit_killing_its_worker_once, marker_dir=str(tmp_path),
+                                                     victim=TOY_TASKS[1], load_fn={"ck": OraclePolicy()}.__getitem__,
+                                                     env_factory=RecordingFactory(), num_variations=TOY_VARIATIONS),
+                                   workers=2, desc="evaluate units")
+    with caplog.at_level("WARNING", logger="dnact_rl.runtime"):
+        ev = run(cfg, [PolicyRun("p", ("ck",), (0, 1))], tmp_path / "eval", tasks=TOY_TASKS, run_units=units)
+    assert (tmp_path / "killed").exists()
+    assert len(ev.final.episodes) == len(TOY_TASKS) * 2 * cfg.eval.episodes_per_task  # every episode, once
+    assert sorted({(e.task, e.seed, e.episode) for e in ev.final.episodes}) == sorted(
+        (t, s, e) for t in TOY_TASKS for s in (0, 1) for e in range(cfg.eval.episodes_per_task))
+    assert ev.final.overall().mean == 1.0
+    retried = [r.getMessage() for r in caplog.records if "retrying the unit" in r.getMessage()]
+    assert len(retried) == 1 and f"unit {TOY_TASKS[1]} test seeds 0,1 checkpoint ck died: SIGKILL" in retried[0]

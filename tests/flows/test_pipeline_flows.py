@@ -57,6 +57,12 @@ def test_pipeline_produces_checkpoint_table_and_mlflow_runs(first_run):
     parent = client.get_run(out["parent_run_id"])
     assert parent.data.params["train.iterations"] == str(cfg.train.iterations)
     assert "success/mean" in parent.data.metrics
+    # the headline (README "MLflow"): short metrics, the description, the pictures at the top of the artifacts
+    assert parent.data.metrics["success_final"] == parent.data.metrics["success/mean"]
+    assert {"success_best", "wall_minutes"} <= set(parent.data.metrics) and parent.data.metrics["wall_minutes"] > 0
+    assert parent.data.tags["mlflow.note.content"].startswith(f"**{parent.info.run_name}**: success ")
+    top = {a.path for a in client.list_artifacts(out["parent_run_id"])}
+    assert {"success_final.png", "success_best.png", "views.png"} <= top, top
     exp = parent.info.experiment_id
     children = client.search_runs([exp], filter_string=f"tags.mlflow.parentRunId = '{out['parent_run_id']}'")
     assert {r.data.tags["mlflow.runName"] for r in children} >= {"pretrain", "train/seed0", "evaluate"}
@@ -153,3 +159,78 @@ def test_stage_tasks_run_through_fn(first_run):
     unit = {"config_json": cfg.to_json(), "checkpoint": str(read_manifest(_train_dir(out)).path("checkpoint")), "task": TASK,
             "split": "test", "seeds": [0], "out": str(unit_json)}
     assert evaluate_unit.fn(unit) == str(unit_json)
+
+
+def _full_disk_unit(x: int) -> int:
+    import errno
+
+    raise OSError(errno.ENOSPC, "No space left on device", f"/runs/x/unit{x}.json")
+
+
+def test_a_full_disk_in_a_task_fails_the_flow_without_a_traceback_or_a_retry(harness):
+    """The unit task is not retried (a retry cannot free space) and Prefect logs no traceback: the main job ends
+    on its one line."""
+    import errno
+
+    from prefect import flow, task
+
+    from flows._runner import one_line_known_faults, retry_unless_known_fault
+
+    calls = []
+
+    @task(retries=2, retry_delay_seconds=0, retry_condition_fn=retry_unless_known_fault)
+    def unit(x: int) -> int:
+        calls.append(x)
+        return _full_disk_unit(x)
+
+    @flow
+    def job() -> int:
+        one_line_known_faults()
+        return unit(1)
+
+    import logging
+
+    class Keep(logging.Handler):  # on Prefect's run loggers themselves: they may not propagate to the root
+        def __init__(self):
+            super().__init__(logging.INFO)
+            self.records: list[logging.LogRecord] = []
+
+        def emit(self, record):
+            self.records.append(record)
+
+    keep = Keep()
+    loggers = [logging.getLogger(n) for n in ("prefect.flow_runs", "prefect.task_runs")]
+    for lg in loggers:
+        lg.addHandler(keep)
+    try:
+        with pytest.raises(OSError) as e:
+            job()
+    finally:
+        for lg in loggers:
+            lg.removeHandler(keep)
+    assert e.value.errno == errno.ENOSPC and calls == [1]
+    # Prefect's run logs (what its console and its UI show): the failure's line, with no traceback and no retry
+    records = keep.records
+    text = "\n".join(r.getMessage() for r in records)
+    assert "No space left on device" in text and "Finished in state Failed" in text, text
+    assert not any(r.exc_info or r.exc_text for r in records), [r.getMessage() for r in records if r.exc_info or r.exc_text]
+    assert "Traceback" not in text and "Retries are exhausted" not in text, text
+
+
+def test_simulator_units_run_in_replaceable_local_processes_on_a_one_machine_runner(harness):
+    """Prefect's process pool cannot replace a dead worker; the units go to run_units_in_processes there, as on threads."""
+    from prefect import flow, task
+    from prefect.task_runners import ProcessPoolTaskRunner, ThreadPoolTaskRunner
+
+    from flows._runner import units_runner
+
+    @task
+    def unit(u: dict) -> dict:
+        return u
+
+    for runner in (ThreadPoolTaskRunner(max_workers=2), ProcessPoolTaskRunner(max_workers=2)):
+        @flow(task_runner=runner)
+        def which() -> str:
+            return units_runner(unit, dict, workers=2).__qualname__
+
+        assert which() == "run_units_in_processes.<locals>.run", runner

@@ -195,3 +195,23 @@ def test_intermediate_rows_naming_a_missing_sample_are_rejected(tmp_path):
     with pytest.raises(ValueError, match=r"intermediate.keyframe_index must lie in \[0, 3\)"):
         DemoStore(tmp_path).write_episode(**ep)
     assert DemoStore(tmp_path).episode_ids() == []  # nothing half-written
+
+
+def test_a_full_disk_is_an_os_error_naming_the_episode_and_the_store_stays_as_it_was(tmp_path, full_disk):
+    import errno
+
+    from dnact_rl.errors import one_line
+
+    store = DemoStore(tmp_path)
+    store.write_episode(**synthetic_episode(seed=0))
+    full_disk()
+    with pytest.raises(OSError) as e:
+        store.write_episode(**synthetic_episode(seed=1))
+    assert e.value.errno == errno.ENOSPC and e.value.filename == str(store.path_of("Synthetic-A-v0/seed000001"))
+    assert e.value.needed_bytes > 0
+    line = one_line(e.value)
+    assert line.startswith(f"no space left on device writing {store.path_of('Synthetic-A-v0/seed000001')} (errno 28, needs ")
+    assert "free space and rerun the same command to resume" in line
+    assert store.episode_ids() == ["Synthetic-A-v0/seed000000"]
+    assert [p for p in tmp_path.rglob("*") if p.suffix == ".tmp"] == []
+    assert store.verify() == {}
