@@ -101,16 +101,20 @@ def test_multi_task_env_samples_and_selects_tasks():
 def test_the_default_env_runs_on_its_own():
     """``make_env(task, seed=0)`` and nothing else: the specs hold and a random-policy rollout runs.
 
-    The README's first-rollout snippet, verbatim (default cameras and image size, the hashed-words ``LANG_EMB``).
+    The README's first-rollout snippet, read from README.md and run as written (default cameras and image size,
+    the hashed-words ``LANG_EMB``).
     """
-    import envs
-    from torchrl.envs.utils import check_env_specs
+    import re
+    from pathlib import Path
 
-    env = envs.make_env("DNAct-TurnTap-v0", seed=0)    # LANG_EMB from a hashed bag of words: no model, no download
-    check_env_specs(env)                               # TorchRL's spec check: a reset and a short random rollout
-    td = env.rollout(3)                                # 3 random keyframe actions, each executed by the motion planner
-    print(td["next", "success"].squeeze(-1), td["next", "planner_failed"].squeeze(-1))
-    env.close()
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    found = re.search(r"An env in one call[^\n]*\n\n```python\n(.*?)```", readme, re.S)
+    assert found, "README.md lost its 'An env in one call' snippet"
+    snippet = found.group(1)
+    assert 'envs.make_env("DNAct-TurnTap-v0", seed=0)' in snippet and "check_env_specs(env)" in snippet
+    namespace: dict = {}
+    exec(compile(snippet, "README.md", "exec"), namespace)  # noqa: S102 - the documented snippet itself
+    td = namespace["td"]
 
     assert 1 <= td.batch_size[0] <= 3 and td["lang_emb"].shape[-1] == HASHED_LANGUAGE_DIM
     assert td["rgb"].shape[1:] == (len(EnvConfig().camera_names), EnvConfig().image_size, EnvConfig().image_size, 3)
