@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import resource
 import statistics
 import sys
@@ -255,6 +256,15 @@ def main(argv: list[str] | None = None) -> int:
               f"{1e3 / rate / (t_cached * 1e3):.2f} x the cached step of [1])")
         print(f"  data path alone               {data_path_seconds(cfg, args.repeats) * 1e3:10.1f} ms   "
               f"(buffer sample + point-pool draw, {clock})")
+        cores = os.cpu_count() or 1
+        if cores > 1:  # train.threads: the same run on one torch thread and on one per core, alternated
+            rates: dict[int, list[float]] = {1: [], cores: []}
+            for _ in range(2):
+                for n in rates:
+                    rates[n].append(train_policy_steps_per_second(cfg.replace(**{"train.threads": n}), args.train_steps)[0])
+            one, many = statistics.median(rates[1]), statistics.median(rates[cores])
+            print(f"  train.threads=1 vs {cores}           {one:10.2f} vs {many:.2f} steps/s: {one / many:.2f} x "
+                  f"(the preset: train.threads={cfg.train.threads}; alternated, wall-clock)")
     return 0
 
 

@@ -47,16 +47,14 @@ class PointSampler(nn.Module):
     Forward: ``point_map (..., C, H, W, 3), point_mask (..., C, H, W), rgb (..., C, H, W, 3)
     → points (..., N, 3), point_rgb (..., N, 3)`` in [0, 1]. A private generator seeded with
     ``seed`` makes the sampling reproducible and independent of the global RNG; ``above_fraction`` /
-    ``above_height`` / ``salient_colour`` as in ``sample_points`` (``pointnext.above_table_fraction``: the same rule as
+    ``above_height`` as in ``sample_points`` (``pointnext.above_table_fraction``: the same rule as
     training's).
     """
 
-    def __init__(self, num_points: int, seed: int = 0, above_fraction: float = 0.0, above_height: float = 0.01,
-                 salient_colour: float = 0.0) -> None:
+    def __init__(self, num_points: int, seed: int = 0, above_fraction: float = 0.0, above_height: float = 0.01) -> None:
         super().__init__()
         self.num_points = num_points
         self.above_fraction, self.above_height = float(above_fraction), float(above_height)
-        self.salient_colour = float(salient_colour)
         self.generator = torch.Generator().manual_seed(seed)
 
     def forward(self, point_map: Tensor, point_mask: Tensor, rgb: Tensor) -> tuple[Tensor, Tensor]:
@@ -70,8 +68,7 @@ class PointSampler(nn.Module):
         cl = rgb.reshape(-1, *rgb.shape[-4:])
         pts, cols = [], []
         for i in range(pm.shape[0]):
-            p, c = sample_points(pm[i], mk[i], cl[i], self.num_points, self.generator, self.above_fraction, self.above_height,
-                                 self.salient_colour)
+            p, c = sample_points(pm[i], mk[i], cl[i], self.num_points, self.generator, self.above_fraction, self.above_height)
             pts.append(torch.as_tensor(p, dtype=torch.float32))
             cols.append(torch.as_tensor(c, dtype=torch.float32))
         points = torch.stack(pts).reshape(*lead, self.num_points, 3).to(point_map.device)
@@ -174,8 +171,7 @@ class DNActModel(nn.Module):
                                translation=cfg.policy.translation, point_dim=cfg.pointnext.width,
                                semantic_dim=semantic_dim, vote_offset=cfg.policy.vote_offset,
                                language_dim=self.language_dim if cfg.policy.language_film else 0,
-                               pooled_heads=cfg.policy.pooled_heads, relational=cfg.policy.relational_vote,
-                               scene_tokens=cfg.policy.scene_tokens)
+                               pooled_heads=cfg.policy.pooled_heads)
         self.noise_predictor = ConditionalUnet1D(ACTION_DIM, cfg.fusion.fused_dim, cfg.diffusion) if cfg.variant.use_diffusion else None
         horizon = cfg.demos.action_seq_len
         if self.noise_predictor is not None and horizon % self.noise_predictor.horizon_multiple:
@@ -321,8 +317,7 @@ def make_actor(cfg: DNActConfig, encoder: nn.Module | None = None, model: DNActM
     if cfg.variant.use_pretrained_encoder and encoder is None:
         raise ValueError("make_actor: cfg.variant.use_pretrained_encoder=True needs the frozen 3D encoder (encoder=None given)")
     model = DNActModel(cfg) if model is None else model
-    sampler = TensorDictModule(PointSampler(cfg.pointnext.num_points, seed, cfg.pointnext.above_table_fraction, cfg.pointnext.above_height,
-                                                cfg.pointnext.salient_colour),
+    sampler = TensorDictModule(PointSampler(cfg.pointnext.num_points, seed, cfg.pointnext.above_table_fraction, cfg.pointnext.above_height),
                                in_keys=[K.POINT_MAP, K.POINT_MASK, K.RGB],
                                out_keys=[K.POINTS, K.POINT_RGB])
     network = make_network(cfg, model, encoder)

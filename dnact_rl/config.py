@@ -65,6 +65,9 @@ class _Section:
     """Mixin: JSON-friendly dict conversion for one config section."""
 
     _section = "config"
+    #: fields measured, not kept and removed from the code, with the value that meant "off": a saved config (a
+    #: checkpoint's, a stage's) that has one at that value still loads; any other value is an error naming it
+    _retired: dict[str, Any] = {}
 
     def to_dict(self) -> dict[str, Any]:
         return json.loads(json.dumps(dataclasses.asdict(self)))
@@ -73,6 +76,13 @@ class _Section:
     def from_dict(cls, data: dict[str, Any]):
         hints = get_type_hints(cls)
         known = {f.name for f in dataclasses.fields(cls)}
+        data = dict(data)
+        for name, off in cls._retired.items():
+            if name in data and name not in known:
+                value = data.pop(name)
+                if value != off:
+                    raise ConfigError(f"{cls._section}.{name} was removed (measured and not kept: docs/tiny-preset.md, docs/paper-tasks.md); "
+                                      f"only its off value {off!r} loads, got {value!r}")
         unknown = set(data) - known
         if unknown:
             raise ConfigError(f"{cls._section}: unknown field(s) {sorted(unknown)}; known: {sorted(known)}")
@@ -235,6 +245,7 @@ class RenderConfig(_Section):
     """Neural feature field and volume rendering used for pretraining."""
 
     _section = "render"
+    _retired = {"extra_views": 0}
     hidden_dim: int = 256
     num_layers: int = 4
     pos_freqs: int = 6
@@ -245,7 +256,6 @@ class RenderConfig(_Section):
     near: float = 0.05
     far: float = 2.0
     feature_weight: float = 0.01  # lambda_feat
-    extra_views: int = 0  # extra rendered supervision views per keyframe (GNFactor used 21)
     # start-up of the density, not given by the paper: the density head's initial bias b, so each voxel
     # length of empty space starts with optical depth softplus(b) (-3: 0.049, ~50-80 % opacity across the
     # box, "fog"; -6: 0.0025, transparent)
@@ -260,7 +270,7 @@ class RenderConfig(_Section):
 
     def __post_init__(self) -> None:
         _positive(self, "hidden_dim", "num_layers", "ray_batch", "num_samples", "near", "far")
-        _non_negative(self, "pos_freqs", "dir_freqs", "num_importance", "feature_weight", "extra_views", "depth_weight")
+        _non_negative(self, "pos_freqs", "dir_freqs", "num_importance", "feature_weight", "depth_weight")
         _check(self.far > self.near, "render.far", f"must be > render.near={self.near}", self.far)
         _check(isinstance(self.density_bias_init, (int, float)) and not isinstance(self.density_bias_init, bool)
                and -20.0 <= self.density_bias_init <= 20.0, "render.density_bias_init", "must be a number in [-20, 20]", self.density_bias_init)
@@ -311,16 +321,12 @@ class PointNeXtConfig(_Section):
     # above_height (world z, m; table top z = 0) — uniform sampling puts ~87 % of them on the table at tiny
     above_table_fraction: float = 0.0
     above_height: float = 0.01
-    # departure (0 = off): table-level points whose colour is farther than this (RGB in [0, 1]) from the
-    # observation's median table colour count as above the table too (flat coloured targets)
-    salient_colour: float = 0.0
+    _retired = {"salient_colour": 0.0}
 
     def __post_init__(self) -> None:
         _positive(self, "num_points", "width", "num_stages", "stride", "radius", "num_neighbors", "blocks_per_stage")
         _check(isinstance(self.above_table_fraction, (int, float)) and 0.0 <= self.above_table_fraction <= 1.0,
                "pointnext.above_table_fraction", "must be in [0, 1]", self.above_table_fraction)
-        _check(isinstance(self.salient_colour, (int, float)) and not isinstance(self.salient_colour, bool) and self.salient_colour >= 0,
-               "pointnext.salient_colour", "must be a number >= 0", self.salient_colour)
 
 
 @dataclass
@@ -381,19 +387,14 @@ class PolicyConfig(_Section):
     instruction_whitening: bool = False  # LANG_EMB whitened over the distinct training instructions, for every consumer
     language_film: bool = False  # the instruction FiLM-modulates every point's feature in the point vote
     pooled_heads: bool = False  # rotation / open / collision also read the vote-pooled point feature
-    relational_vote: bool = False  # every point also reads its vector to an instruction-located anchor point
-    scene_tokens: int = 0  # > 0: every point reads the scene through this many attention latents (0 = off)
+    _retired = {"relational_vote": False, "scene_tokens": 0}
 
     def __post_init__(self) -> None:
         _positive(self, "hidden_dim", "rotation_bins", "vote_offset")
-        _check(isinstance(self.scene_tokens, int) and not isinstance(self.scene_tokens, bool) and 0 <= self.scene_tokens <= 256,
-               "policy.scene_tokens", "must be an int in [0, 256] (0 = off)", self.scene_tokens)
-        _check(self.scene_tokens == 0 or self.translation == "point_vote", "policy.scene_tokens",
-               "needs policy.translation='point_vote' (it acts on the point vote; with 'mlp' set policy.scene_tokens=0)", self.scene_tokens)
         _check(self.translation in ("mlp", "point_vote"), "policy.translation", "must be 'mlp' or 'point_vote'", self.translation)
-        for f in ("instruction_whitening", "language_film", "pooled_heads", "relational_vote"):
+        for f in ("instruction_whitening", "language_film", "pooled_heads"):
             _check(isinstance(getattr(self, f), bool), f"policy.{f}", "must be a bool", getattr(self, f))
-        for f in ("language_film", "pooled_heads", "relational_vote"):
+        for f in ("language_film", "pooled_heads"):
             _check(not getattr(self, f) or self.translation == "point_vote", f"policy.{f}",
                    f"needs policy.translation='point_vote' (it acts on the point vote; with 'mlp' set policy.{f}=false)",
                    getattr(self, f))

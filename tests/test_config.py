@@ -92,3 +92,17 @@ def test_cli_version_and_config_show():
     out = subprocess.run([sys.executable, "-m", "dnact_rl.cli", "config", "show", "--preset", "paper"],
                          capture_output=True, text=True, check=True)
     assert DNActConfig.from_json(out.stdout) == make_config("paper")
+
+
+@pytest.mark.parametrize("section, field, off, on", [("policy", "relational_vote", False, True), ("policy", "scene_tokens", 0, 16),
+                                                     ("pointnext", "salient_colour", 0.0, 0.4), ("render", "extra_views", 0, 21)])
+def test_a_retired_switch_loads_from_a_saved_config_only_when_off(section, field, off, on):
+    """Switches measured and not kept left the code; a checkpoint's config that still lists one (off) loads."""
+    data = make_config("tiny").to_dict()
+    data[section][field] = off
+    assert DNActConfig.from_dict(data) == make_config("tiny")
+    data[section][field] = on
+    with pytest.raises(ConfigError, match=rf"{section}\.{field} was removed.*{on!r}"):
+        DNActConfig.from_dict(data)
+    with pytest.raises(ConfigError, match="unknown config field"):
+        make_config("tiny", **{f"{section}.{field}": off})

@@ -123,10 +123,8 @@ def test_without_holdout_scenes_evaluation_is_on_training_scenes(tmp_path):
     assert res.metrics["eval_split"] == "train" and "train_psnr_after" in res.metrics
 
 
-def test_extra_views_and_feature_size_mismatch_are_rejected(tmp_path):
+def test_a_feature_size_mismatch_is_rejected(tmp_path):
     scenes = synthetic_box_scenes(1, _smoke_cfg(2), seed=2, image_size=16)
-    with pytest.raises(ConfigError, match="render.extra_views"):
-        pretrain_on_scenes(_smoke_cfg(2, **{"render.extra_views": 3}), scenes, [], tmp_path, progress=False)
     with pytest.raises(ConfigError, match="features.feature_dim"):
         pretrain_on_scenes(_smoke_cfg(2, **{"features.feature_dim": 9}), scenes, [], tmp_path, progress=False)
 

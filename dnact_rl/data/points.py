@@ -48,7 +48,6 @@ def sample_points(
     generator: torch.Generator | None = None,
     above_fraction: float = 0.0,
     above_height: float = 0.01,
-    salient_colour: float = 0.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Sample ``num_points`` valid points of a multi-camera observation.
 
@@ -62,11 +61,6 @@ def sample_points(
             higher than ``above_height`` (world z, metres; the table top is z = 0) — as many as there
             are — and the rest from the others, so objects and the arm are not drowned by the table
             (≈ 87 % of uniformly drawn points at the tiny preset). ``0`` = uniform (the paper).
-        salient_colour: with ``d > 0`` (and ``above_fraction > 0``), table-level points whose colour lies
-            farther than ``d`` (Euclidean, RGB in [0, 1]) from the median colour of this observation's
-            table-level points join the above-table share: flat coloured objects (SlideBlock's targets:
-            ≈ 6 of 512 points per target with the height rule alone) are not explained by the table
-            either. ``0`` = height only.
 
     Returns:
         ``points (N, 3)`` float32 and ``point_rgb (N, 3)`` float32 in [0, 1].
@@ -86,16 +80,8 @@ def sample_points(
     if not bool(flat_mask.any()):
         raise ValueError("cannot sample points: the point mask has no valid pixel (empty point cloud inside the bounds)")
     n = int(num_points)
-    if float(salient_colour) < 0:
-        raise ValueError(f"salient_colour must be >= 0, got {salient_colour!r}")
     if above_fraction > 0:
         high = flat_mask & (pm.reshape(-1, 3)[:, 2] > above_height)
-        if salient_colour > 0:
-            flat_col = _unit_rgb(col.reshape(-1, 3))
-            table = flat_mask & ~high
-            if bool(table.any()):
-                median = flat_col[table].median(dim=0).values
-                high = high | (table & ((flat_col - median).norm(dim=-1) > float(salient_colour)))
         n_high = min(int(round(float(above_fraction) * n)), int(high.sum()))
         parts = [_draw(high.nonzero().squeeze(1), n_high, generator)] if n_high else []
         low = (flat_mask & ~high).nonzero().squeeze(1)

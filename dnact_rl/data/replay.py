@@ -150,7 +150,6 @@ def build_keyframe_dataset(
 
     n_points = int(cfg.pointnext.num_points)
     above_fraction, above_height = float(cfg.pointnext.above_table_fraction), float(cfg.pointnext.above_height)
-    salient = float(cfg.pointnext.salient_colour)
     T = int(cfg.demos.action_seq_len)
     bounds = cfg.env.bounds
     seed = int(cfg.train.seed)
@@ -175,7 +174,7 @@ def build_keyframe_dataset(
             g = torch.Generator().manual_seed(seeds[j])
             try:
                 p, c = sample_points(kf[keys.POINT_MAP][j], kf[keys.POINT_MASK][j], kf[keys.RGB][j], n_points, g,
-                                     above_fraction, above_height, salient)
+                                     above_fraction, above_height)
             except ValueError as e:
                 raise ValueError(f"episode {eid} sample {j}: {e}") from e
             pts.append(p)

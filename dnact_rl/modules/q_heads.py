@@ -26,14 +26,6 @@ Language that selects (departures from the paper, flags the tiny preset turns on
   win the vote instead of reaching them only through the max-pooled v_f.
 * ``pooled_heads`` — the rotation / open / collision MLP also reads ``Σ_i w_i ReLU(h_i)``, the
   point features pooled with the vote's own weights: the features of the object the vote picked.
-* ``relational`` — a first, instruction-conditioned soft-argmax over the points locates an *anchor*
-  ``a = Σ_j softmax(u · ReLU(h_j)) x_j`` (e.g. the target of the named colour), and every point's hidden
-  feature gains an embedding of ``a − x_i`` before it scores and offsets itself. SlideBlock's push must start
-  on the block's side *opposite* the named target, 15–18 cm away: a relation no point's neighbourhood holds.
-* ``scene_tokens`` — :class:`LatentSceneAttention`: every point reads the whole scene through M latent tokens
-  (a Perceiver's gather and broadcast, as PerAct / Act3D let every location see the others): M learned queries
-  attend over the (instruction-FiLMed) points, and every point attends over the M latents, receiving their
-  features and its attention-weighted vector to their positions — many query-dependent anchors instead of one.
 """
 from __future__ import annotations
 
@@ -119,45 +111,6 @@ class InstructionWhitening(nn.Module):
         return (lang_emb.to(self.matrix.dtype) - self.mean) @ self.matrix
 
 
-class LatentSceneAttention(nn.Module):
-    """Every point reads the scene through ``num_tokens`` latents: ``h (..., N, H), xyz (..., N, 3) → h' (..., N, H)``.
-
-    Gather: learned queries ``q_m`` attend over the points, ``a = softmax_N(q rᵀ / √H)`` (..., M, N) with
-    ``r = ReLU(h)``, giving latents ``z = a r`` (..., M, H) at positions ``p = a x`` (..., M, 3). Broadcast:
-    every point attends over the latents, ``b = softmax_M(r_i K(z)ᵀ / √H)`` (..., N, M), and
-    ``h'_i = h_i + b O(z) + E(s · (b p − x_i))`` with ``s`` = :attr:`PointVoteTranslationHead.RELATION_SCALE`.
-    Every learned projection acts on the M latents, not the N points (a point-side projection folds into
-    them: ``(W_q r)·(W_k z) = r·(W_qᵀ W_k z)``), so the N-sized work is four (N × H) × (H × M) products.
-    ``O`` and ``E``'s last layer start at zero, so the head starts as without it; only relative vectors enter,
-    so the vote still moves exactly with the points.
-    """
-
-    #: hidden width of the relation embedding E (3 → RELATION_WIDTH → H)
-    RELATION_WIDTH = 32
-
-    def __init__(self, hidden_dim: int, num_tokens: int, relation_scale: float) -> None:
-        super().__init__()
-        if num_tokens <= 0:
-            raise ValueError(f"num_tokens must be > 0, got {num_tokens}")
-        self.hidden_dim, self.relation_scale = hidden_dim, float(relation_scale)
-        self.queries = nn.Parameter(torch.randn(num_tokens, hidden_dim) / hidden_dim ** 0.5)
-        self.latent_key = nn.Linear(hidden_dim, hidden_dim)
-        self.out = nn.Linear(hidden_dim, hidden_dim)
-        self.relation = nn.Sequential(nn.Linear(3, self.RELATION_WIDTH), nn.ReLU(inplace=True), nn.Linear(self.RELATION_WIDTH, hidden_dim))
-        for layer in (self.out, self.relation[-1]):
-            nn.init.zeros_(layer.weight)
-            nn.init.zeros_(layer.bias)
-
-    def forward(self, h: Tensor, xyz: Tensor) -> Tensor:
-        scale = self.hidden_dim ** -0.5
-        r = torch.relu(h)
-        rt = r.transpose(-1, -2)  # (..., H, N)
-        a = torch.softmax((self.queries * scale) @ rt, dim=-1)  # (..., M, N)
-        z, p = a @ r, a @ xyz  # (..., M, H), (..., M, 3)
-        b = torch.softmax(r @ (self.latent_key(z) * scale).transpose(-1, -2), dim=-1)  # (..., N, M)
-        return h + b @ self.out(z) + self.relation(self.relation_scale * (b @ p - xyz))
-
-
 class PointVoteTranslationHead(nn.Module):
     """Q_trans by voting over points: ``v_f (..., D_f), xyz (..., N, 3), point_features (..., N, D_p)[, lang (..., L)]
     → (translation (..., 3), pooled (..., H), logits (..., N))``.
@@ -167,17 +120,9 @@ class PointVoteTranslationHead(nn.Module):
     and an offset ``o_i = max_offset · tanh(·)`` (metres); the translation is
     ``Σ_i softmax(s)_i (x_i + o_i)``, so it stays within ``max_offset`` of the points' hull.
     ``pooled = Σ_i softmax(s)_i ReLU(h_i)`` is the vote-weighted point feature; ``logits`` are the s_i.
-    With ``relational``: ``h_i ← h_i + E(RELATION_SCALE · (a − x_i))`` before the MLP, where the anchor
-    ``a = Σ_j softmax(u · ReLU(h_j)) x_j`` (..., 3) is located by its own score ``u`` (``E``'s last layer starts
-    at zero, so the head starts as without it). Relative vectors only: the vote still moves exactly with the points.
-    With ``scene_tokens > 0``: ``h ← LatentSceneAttention(h, xyz)`` before the MLP (after the anchor, if both).
     """
 
-    #: metres → decimetres for the relation embedding's input (scene relations are 0.05–0.3 m)
-    RELATION_SCALE = 10.0
-
-    def __init__(self, in_dim: int, point_dim: int, hidden_dim: int, max_offset: float, language_dim: int = 0,
-                 relational: bool = False, scene_tokens: int = 0) -> None:
+    def __init__(self, in_dim: int, point_dim: int, hidden_dim: int, max_offset: float, language_dim: int = 0) -> None:
         super().__init__()
         if point_dim <= 0:
             raise ValueError(f"point-vote translation needs per-point features (point_dim > 0), got {point_dim}")
@@ -194,15 +139,8 @@ class PointVoteTranslationHead(nn.Module):
             nn.init.zeros_(self.film.bias)
         self.mlp = nn.Sequential(nn.ReLU(inplace=False), nn.Linear(hidden_dim, hidden_dim), nn.ReLU(inplace=True),
                                  nn.Linear(hidden_dim, 4))
-        self.anchor_score = self.relation = None
-        if relational:
-            self.anchor_score = nn.Linear(hidden_dim, 1)
-            self.relation = nn.Sequential(nn.Linear(3, hidden_dim), nn.ReLU(inplace=True), nn.Linear(hidden_dim, hidden_dim))
-            nn.init.zeros_(self.relation[-1].weight)
-            nn.init.zeros_(self.relation[-1].bias)
-        self.scene = LatentSceneAttention(hidden_dim, scene_tokens, self.RELATION_SCALE) if scene_tokens else None
 
-    def forward(self, fused: Tensor, xyz: Tensor, point_features: Tensor, lang: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def forward(self, fused: Tensor, xyz: Tensor, point_features: Tensor, lang: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         lead = fused.shape[:-1]
         if xyz.shape[:-2] != lead or xyz.shape[-1] != 3:
             raise ValueError(f"expected points of shape {(*lead, 'N', 3)}, got {tuple(xyz.shape)}")
@@ -217,22 +155,12 @@ class PointVoteTranslationHead(nn.Module):
                                  f"got {None if lang is None else tuple(lang.shape)}")
             h = self._film_hidden(features, fused, lang.to(fused.dtype))
         xyz = xyz.to(fused.dtype)
-        if self.relation is not None:
-            h = h + self.relation(self.RELATION_SCALE * (self.anchor(h, xyz).unsqueeze(-2) - xyz))
-        if self.scene is not None:
-            h = self.scene(h, xyz)
         r = torch.relu(h)  # ReLU(h_i): read by the score / offset MLP (its first layer) and by the pooled feature
         out = self.mlp[1:](r)
         weights = torch.softmax(out[..., 0], dim=-1).unsqueeze(-2)  # (..., 1, N)
         votes = xyz + self.max_offset * torch.tanh(out[..., 1:].contiguous())  # strided tanh: 5x slower on CPU
         pooled = (weights @ r).squeeze(-2)  # Σ_i w_i ReLU(h_i) as one batched matmul, no (..., N, H) product
         return (weights @ votes).squeeze(-2), pooled, out[..., 0]
-
-    def anchor(self, h: Tensor, xyz: Tensor) -> Tensor:
-        """The relational anchor: hidden features h (..., N, H), points xyz (..., N, 3) → (..., 3), the points'
-        mean under the softmax of their anchor scores."""
-        weights = torch.softmax(self.anchor_score(torch.relu(h)).squeeze(-1), dim=-1).unsqueeze(-2)  # (..., 1, N)
-        return (weights @ xyz).squeeze(-2)
 
     def _film_hidden(self, features: Tensor, fused: Tensor, lang: Tensor) -> Tensor:
         """``h_i = (W_p f_i + b_p + W_f v_f) ⊙ (1 + γ) + β`` as one batched matmul-add: (1 + γ) folded into a
@@ -274,27 +202,22 @@ class PolicyMLP(nn.Module):
         vote_offset: largest offset (m) a point may propose.
         language_dim: L of the instruction code that FiLM-modulates the vote (0 = none).
         pooled_heads: the rotation / open / collision MLP also reads the vote-pooled point feature.
-        relational: the vote reads every point's vector to an instruction-located anchor (see
-            :class:`PointVoteTranslationHead`).
-        scene_tokens: latents of the :class:`LatentSceneAttention` every point reads the scene through (0 = none).
     """
 
     def __init__(self, in_dim: int, hidden_dim: int, rotation_bins: int, bounds: Sequence[Sequence[float]],
                  translation: str = "mlp", point_dim: int = 0, semantic_dim: int = 0, vote_offset: float = 0.1,
-                 language_dim: int = 0, pooled_heads: bool = False, relational: bool = False, scene_tokens: int = 0) -> None:
+                 language_dim: int = 0, pooled_heads: bool = False) -> None:
         super().__init__()
         if translation not in ("mlp", "point_vote"):
             raise ValueError(f"translation must be 'mlp' or 'point_vote', got {translation!r}")
-        if translation == "mlp" and (language_dim or pooled_heads or relational or scene_tokens):
-            raise ValueError("language FiLM, pooled heads, the relational vote and scene tokens need translation='point_vote' "
-                             "(they act on the vote)")
+        if translation == "mlp" and (language_dim or pooled_heads):
+            raise ValueError("language FiLM and pooled heads need translation='point_vote' (they act on the vote)")
         self.in_dim, self.mode, self.semantic_dim = in_dim, translation, semantic_dim
         self.language_dim, self.pooled_heads = int(language_dim), bool(pooled_heads)
         if translation == "mlp":
             self.translation = TranslationHead(in_dim, hidden_dim, bounds)
         else:
-            self.translation = PointVoteTranslationHead(in_dim, 3 + point_dim + semantic_dim, hidden_dim, vote_offset, language_dim,
-                                                        relational=relational, scene_tokens=scene_tokens)
+            self.translation = PointVoteTranslationHead(in_dim, 3 + point_dim + semantic_dim, hidden_dim, vote_offset, language_dim)
         self.discrete = DiscreteActionHead(in_dim + (hidden_dim if pooled_heads else 0), hidden_dim, rotation_bins)
 
     def forward(self, fused: Tensor, xyz: Tensor | None = None, point_rgb: Tensor | None = None,

@@ -15,9 +15,8 @@ it, and render ``cfg.render.ray_batch`` rays drawn uniformly among the valid pix
 (``POINT_MASK``) of that keyframe's observation cameras; the rays are supervised with the
 pixel colour and the cached 2D feature (:class:`RenderingLoss`). Pixels outside the
 workspace (mask False) are not supervised: the voxel grid knows nothing about them.
-Extra rendered views (``cfg.render.extra_views > 0``, GNFactor's 21 orbiting cameras)
-would need re-simulating every keyframe and are not implemented: such a config is
-rejected.
+GNFactor's extra rendered views (21 orbiting cameras) would need re-simulating every keyframe
+and are not implemented.
 
 Held-out evaluation: whole episodes (or, with one episode, whole keyframes) are held out
 (``cfg.pretrain.holdout_fraction``); their PSNR is measured before training and every

@@ -42,11 +42,6 @@ class PretrainResult:
 
 
 # ----------------------------------------------------------------------------- training
-def _check_config(cfg: DNActConfig) -> None:
-    if cfg.render.extra_views > 0:
-        raise ConfigError(f"render.extra_views > 0 is not supported by pretraining (would need re-simulated views), got {cfg.render.extra_views}")
-
-
 def build_models(cfg: DNActConfig, feature_dim: int, feature_stats: tuple[Tensor, Tensor] | None = None) -> RenderingLoss:
     """Fresh encoder + feature field wrapped in the rendering loss (``feature_stats`` for ``render.normalize_features``)."""
     encoder = VoxelUNet3D(cfg.encoder, in_channels=cfg.voxel.in_channels)
@@ -66,7 +61,6 @@ def pretrain_on_scenes(cfg: DNActConfig, train_scenes: Sequence[SceneViews], hol
     field; scenes stay on the CPU and each step's voxels and rays are moved over. Resuming is
     bit-exact on CPU (the CUDA RNG is not checkpointed).
     """
-    _check_config(cfg)
     if len(train_scenes) == 0:
         raise ValueError("pretraining needs at least one training scene, got none")
     out_dir = Path(out_dir)

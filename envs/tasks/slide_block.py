@@ -44,18 +44,11 @@ class SlideBlockEnv(DNActTaskEnv):
         num_variations=len(TARGET_COLORS),
         language_template="slide the block to the {color} target",
         description="push a block onto the target of the named colour",
-        expected_keyframes=4,  # 5 with hover_over_target
+        expected_keyframes=4,
     )
     block_half = 0.02
     target_half = 0.045
     push_height = 0.018
-    #: off: the expert first hovers over the named target, then goes behind the block, so the push start
-    #: ("behind the block, away from the named target") becomes a relation between the block and the
-    #: gripper's own position and the colour only has to be found where the target is. Measured (README,
-    #: levers): the hover finds the named target (held-out 90 %) but the push start and end stay unlearnt
-    #: and validation success did not move (1 / 20 vs 0 / 20), so the demos do not use it.
-    hover_over_target = False
-    hover_height = 0.10
 
     @classmethod
     def variation_words(cls, variation: int) -> dict[str, str]:
@@ -89,11 +82,9 @@ class SlideBlockEnv(DNActTaskEnv):
         return {"success": inside & flat, "distance": torch.linalg.norm(block[..., :2] - target[..., :2], dim=-1)}
 
     def expert_keyframes(self) -> Iterator[np.ndarray]:
-        """(Hover over the named target,) close the gripper behind the block, lower it, push through to the target, lift."""
+        """Close the gripper behind the block, lower it, push through to the target, lift."""
         block, _ = self.actor_pose(self.block)
         target, _ = self.actor_pose(self._target())
-        if self.hover_over_target:
-            yield keyframe([*target[:2], self.hover_height], top_down_quat(0.0), 0, 0)
         d = target[:2] - block[:2]
         d /= np.linalg.norm(d)
         quat = top_down_quat(float(np.arctan2(d[1], d[0])))

@@ -86,17 +86,3 @@ def test_above_table_fraction_takes_what_exists_and_fills_from_the_table():
     assert pts.shape == (100, 3) and int((pts[:, 2] > 0.01).sum()) == 10
     with pytest.raises(ValueError, match=r"above_fraction must be in \[0, 1\]"):
         sample_points(pm, mask, rgb, 10, above_fraction=1.5)
-
-
-def test_salient_colour_adds_flat_coloured_points_to_the_above_table_share():
-    pm, mask, rgb = _table_scene(n_table=900, n_object=20)
-    rgb = torch.full(pm.shape, 150, dtype=torch.uint8)  # a grey table
-    rgb.reshape(-1, 3)[:100] = torch.tensor([230, 20, 20], dtype=torch.uint8)  # a flat red target on it (z = 0)
-    on_target = lambda p: ((p - pm.reshape(-1, 3)[:100][:, None]).abs().sum(-1) < 1e-6).any(0)  # noqa: E731
-    height_only, _ = sample_points(pm, mask, rgb, 100, torch.Generator().manual_seed(3), above_fraction=0.5)
-    assert int(on_target(height_only).sum()) < 15  # ~11 % of the table share
-    pts, _ = sample_points(pm, mask, rgb, 100, torch.Generator().manual_seed(3), above_fraction=0.5, salient_colour=0.3)
-    # the above-table share (50) is drawn from the 20 object points and the 100 target points together
-    assert int(((pts[:, 2] > 0.01) | on_target(pts)).sum()) >= 50 and int(on_target(pts).sum()) >= 30
-    with pytest.raises(ValueError, match="salient_colour"):
-        sample_points(pm, mask, rgb, 10, above_fraction=0.5, salient_colour=-1.0)

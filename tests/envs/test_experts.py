@@ -77,11 +77,8 @@ def test_expert_succeeds_on_two_seeds(simulators, env_id):
 
 
 def _push_start(env) -> np.ndarray:
-    """SlideBlock's push start: the first keyframe after the hover over the named target."""
-    frames = iter(env.expert_keyframes())
-    if env.hover_over_target:
-        next(frames)
-    return next(frames)
+    """SlideBlock's push start: its expert's first keyframe."""
+    return next(iter(env.expert_keyframes()))
 
 
 def test_expert_reads_the_current_state():
@@ -95,27 +92,6 @@ def test_expert_reads_the_current_state():
         moved = _push_start(env)
         np.testing.assert_allclose(moved[:2] - first[:2], [0.03, -0.02], atol=0.02)
         assert not np.allclose(moved[:2], first[:2], atol=1e-3)
-    finally:
-        env.close()
-
-
-@pytest.mark.parametrize("variation", range(4))
-def test_slide_block_expert_with_hover_hovers_over_the_named_target_then_starts_behind_the_block(variation):
-    """The hover lies over the instructed colour's target; the push start lies on the far side of the block from
-    where the gripper hovered (so it is a relation between the block and the gripper, not the colour)."""
-    env = TASKS["DNAct-SlideBlock-v0"](obs_mode="none", camera_names=("front",), image_size=32)
-    try:
-        env.hover_over_target = True
-        env.reset(seed=11, options={"variation": variation})
-        hover, start = list(env.expert_keyframes())[:2]
-        target, _ = env.actor_pose(env.targets[variation])
-        block, _ = env.actor_pose(env.block)
-        np.testing.assert_allclose(hover[:2], target[:2], atol=1e-6)
-        others = [env.actor_pose(t)[0][:2] for i, t in enumerate(env.targets) if i != variation]
-        assert all(np.linalg.norm(hover[:2] - o) > 0.1 for o in others)
-        to_hover, to_start = hover[:2] - block[:2], start[:2] - block[:2]
-        cos = to_hover @ to_start / np.linalg.norm(to_hover) / np.linalg.norm(to_start)
-        assert cos < -0.99
     finally:
         env.close()
 
@@ -134,14 +110,3 @@ def test_turn_tap_turn_tolerates_a_grasp_a_few_mm_low(simulators, drop):
             k[2] -= drop
         errors = [r.error for r in map(sim.execute_keyframe, keyframes) if r.planner_failed]
         assert sim.success() and not errors, f"variation {variation}: handle not turned; planner errors: {errors}"
-
-
-def test_slide_block_expert_with_hover_succeeds(simulators):
-    sim = simulators("DNAct-SlideBlock-v0")
-    sim.unwrapped.hover_over_target = True
-    try:
-        for variation in range(2):
-            ok, n, errors = run_expert(sim, seed=200 + variation, variation=variation)
-            assert ok and n == 5, f"variation {variation}: {n} keyframes, planner errors: {errors}"
-    finally:
-        sim.unwrapped.hover_over_target = False
