@@ -21,6 +21,15 @@ from dnact_rl.runtime import default_workers
 log = logging.getLogger(__name__)
 
 
+#: the run folder of a preset when none is given (the main job, every stage flow)
+DEFAULT_WORKDIR = "runs/{preset}"
+
+
+def default_workdir(cfg: DNActConfig, workdir: str | Path | None = None) -> str:
+    """``workdir``, or :data:`DEFAULT_WORKDIR` for the config's preset, as an absolute path."""
+    return str(Path(workdir or DEFAULT_WORKDIR.format(preset=cfg.preset)).resolve())
+
+
 def resolve_config(config_json: str | None, preset: str, overrides: dict[str, Any] | None = None) -> DNActConfig:
     """A config from JSON (what flows pass around) or from a preset plus dotted overrides."""
     cfg = DNActConfig.from_json(config_json) if config_json else make_config(preset)

@@ -7,7 +7,7 @@ from dnact_rl import pipeline
 from dnact_rl.config import DNActConfig
 from dnact_rl.pipeline import cache_key_from_params
 from dnact_rl.runtime import default_workers
-from flows._runner import call_stage, resolve_config, retry_unless_known_fault, task_runner_for, units_runner
+from flows._runner import call_stage, default_workdir, resolve_config, retry_unless_known_fault, task_runner_for, units_runner
 
 
 @task(name="collect-task-demos", retry_condition_fn=retry_unless_known_fault, retries=2, retry_delay_seconds=2)
@@ -28,6 +28,7 @@ def collect(cfg, workdir) -> str:
 
 
 @flow(name="collect_demos", task_runner=task_runner_for())
-def collect_demos_flow(config_json: str | None = None, preset: str = "tiny", workdir: str = "runs/tiny") -> str:
+def collect_demos_flow(config_json: str | None = None, preset: str = "tiny", workdir: str | None = None) -> str:
     """Collect expert demos; returns the stage folder (its ``store/`` is the demo store)."""
-    return collect(resolve_config(config_json, preset), workdir)
+    cfg = resolve_config(config_json, preset)
+    return collect(cfg, default_workdir(cfg, workdir))

@@ -7,14 +7,12 @@ from typing import Any
 
 from prefect import flow
 
-from flows._runner import one_line_known_faults, parent_tracking, task_runner_for
+from flows._runner import default_workdir, one_line_known_faults, parent_tracking, task_runner_for
 from flows.collect_demos import collect
 from flows.evaluate import evaluate
 from flows.extract_features import extract
 from flows.pretrain import pretrain
 from flows.train import train
-
-DEFAULT_WORKDIR = "runs/{preset}"
 
 
 def pipeline_config(preset: str = "tiny", tasks: list[str] | None = None, features: str | None = None,
@@ -57,7 +55,7 @@ def dnact_pipeline(preset: str = "tiny", tasks: list[str] | None = None, workdir
     one_line_known_faults()
     cfg = DNActConfig.from_json(config_json) if config_json else pipeline_config(
         preset, tasks, features, lfs, no_diffusion, actions_from_diffusion, pretrain_tasks, overrides)
-    workdir = str(Path(workdir or DEFAULT_WORKDIR.format(preset=cfg.preset)).resolve())
+    workdir = default_workdir(cfg, workdir)
     name = method_name(cfg)
     start, run_name = time.monotonic(), f"pipeline-{name}"
     with writer_lock(workdir, command=f"pipeline flow {run_name} ({cfg.preset})"), \

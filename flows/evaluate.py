@@ -12,7 +12,7 @@ from dnact_rl.config import DNActConfig
 from dnact_rl.evaluation import eval_unit, eval_workers
 from dnact_rl.evaluation.runner import PAPER_TABLES_MD
 from dnact_rl.pipeline import cache_key_from_params, read_manifest
-from flows._runner import (call_stage, resolve_config, retry_unless_known_fault, stage_tracking, task_runner_for, tracking_ids,
+from flows._runner import (call_stage, default_workdir, resolve_config, retry_unless_known_fault, stage_tracking, task_runner_for, tracking_ids,
                            units_runner)
 
 
@@ -82,8 +82,9 @@ def _links(tracking: dict | None) -> str:
 
 
 @flow(name="evaluate", task_runner=task_runner_for())
-def evaluate_flow(train_dirs: dict[int, str], config_json: str | None = None, preset: str = "tiny", workdir: str = "runs/tiny",
+def evaluate_flow(train_dirs: dict[int, str], config_json: str | None = None, preset: str = "tiny", workdir: str | None = None,
                   name: str = "dnact") -> dict:
     """Evaluate the checkpoints of ``train_dirs`` (training seed → train stage folder) by the one protocol."""
-    res = evaluate(resolve_config(config_json, preset), workdir, train_dirs, name=name)
+    cfg = resolve_config(config_json, preset)
+    res = evaluate(cfg, default_workdir(cfg, workdir), train_dirs, name=name)
     return {"results_dir": str(res["results_dir"]), "table": res["table"]}

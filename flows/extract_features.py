@@ -6,7 +6,7 @@ from prefect import flow, task
 from dnact_rl import pipeline
 from dnact_rl.config import DNActConfig
 from dnact_rl.pipeline import cache_key_from_params
-from flows._runner import call_stage, resolve_config
+from flows._runner import call_stage, default_workdir, resolve_config
 
 
 @task(name="extract-features", cache_key_fn=cache_key_from_params, persist_result=True, retries=1)
@@ -19,6 +19,7 @@ def extract(cfg, workdir, demos_dir: str) -> str:
 
 
 @flow(name="extract_features")
-def extract_features_flow(demos_dir: str, config_json: str | None = None, preset: str = "tiny", workdir: str = "runs/tiny") -> str:
+def extract_features_flow(demos_dir: str, config_json: str | None = None, preset: str = "tiny", workdir: str | None = None) -> str:
     """Extract and cache 2D features for the demos of ``demos_dir`` (a collect stage folder)."""
-    return extract(resolve_config(config_json, preset), workdir, demos_dir)
+    cfg = resolve_config(config_json, preset)
+    return extract(cfg, default_workdir(cfg, workdir), demos_dir)

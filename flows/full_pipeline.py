@@ -17,6 +17,8 @@ import sys
 import time
 from pathlib import Path
 
+from flows._runner import DEFAULT_WORKDIR  # imports no Prefect: PREFECT_HOME is set below, before Prefect loads
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The pipeline's options (shared by ``dnact pipeline``); flags mean what they mean in :mod:`dnact_rl.overrides`."""
@@ -49,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
 
     base = DNActConfig.from_json(args.config) if args.config is not None else None
     preset = base.preset if base is not None else args.preset
-    workdir = Path(args.workdir or f"runs/{preset}").resolve()
+    workdir = Path(args.workdir or DEFAULT_WORKDIR.format(preset=preset)).resolve()
     with writer_lock(workdir):  # before Prefect starts: a second job on this workdir stops at once
         # Prefect's temporary server and its results live in the run folder too (set before Prefect is imported).
         os.environ.setdefault("PREFECT_HOME", str(workdir / ".prefect"))

@@ -6,7 +6,7 @@ from prefect import flow, task
 from dnact_rl import pipeline
 from dnact_rl.config import DNActConfig
 from dnact_rl.pipeline import cache_key_from_params
-from flows._runner import call_stage, resolve_config, stage_tracking, tracking_ids
+from flows._runner import call_stage, default_workdir, resolve_config, stage_tracking, tracking_ids
 
 
 @task(name="pretrain-encoder", cache_key_fn=cache_key_from_params, persist_result=True)
@@ -24,6 +24,7 @@ def pretrain(cfg, workdir, demos_dir: str, features_dir: str, tracking: dict | N
 
 @flow(name="pretrain")
 def pretrain_flow(demos_dir: str, features_dir: str, config_json: str | None = None, preset: str = "tiny",
-                  workdir: str = "runs/tiny") -> str:
+                  workdir: str | None = None) -> str:
     """Pretrain the 3D encoder on the stored demos and their cached 2D features."""
-    return pretrain(resolve_config(config_json, preset), workdir, demos_dir, features_dir)
+    cfg = resolve_config(config_json, preset)
+    return pretrain(cfg, default_workdir(cfg, workdir), demos_dir, features_dir)

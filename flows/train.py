@@ -7,7 +7,7 @@ from dnact_rl import pipeline
 from dnact_rl.config import DNActConfig
 from dnact_rl.evaluation.protocol import seed_config, train_seeds
 from dnact_rl.pipeline import cache_key_from_params
-from flows._runner import call_stage, resolve_config, stage_tracking, tracking_ids
+from flows._runner import call_stage, default_workdir, resolve_config, stage_tracking, tracking_ids
 
 
 @task(name="train-policy", cache_key_fn=cache_key_from_params, persist_result=True)
@@ -30,6 +30,7 @@ def train(cfg, workdir, demos_dir: str, pretrain_dir: str | None, name: str = "d
 
 @flow(name="train")
 def train_flow(demos_dir: str, pretrain_dir: str | None = None, config_json: str | None = None, preset: str = "tiny",
-               workdir: str = "runs/tiny", name: str = "dnact") -> dict[int, str]:
+               workdir: str | None = None, name: str = "dnact") -> dict[int, str]:
     """Train the policies (one per training seed) on the demos of ``demos_dir`` with the encoder of ``pretrain_dir``."""
-    return train(resolve_config(config_json, preset), workdir, demos_dir, pretrain_dir, name=name)
+    cfg = resolve_config(config_json, preset)
+    return train(cfg, default_workdir(cfg, workdir), demos_dir, pretrain_dir, name=name)

@@ -234,3 +234,22 @@ def test_simulator_units_run_in_replaceable_local_processes_on_a_one_machine_run
             return units_runner(unit, dict, workers=2).__qualname__
 
         assert which() == "run_units_in_processes.<locals>.run", runner
+
+
+def test_every_stage_flow_defaults_to_the_presets_run_folder(tmp_path, monkeypatch):
+    """One default run folder, ``runs/<preset>``, for the main job and every stage flow (not ``runs/tiny`` for all)."""
+    import inspect
+
+    import flows.collect_demos
+    import flows.evaluate
+    import flows.extract_features
+    import flows.pretrain
+    import flows.train
+    from flows._runner import default_workdir
+
+    for fn in (flows.collect_demos.collect_demos_flow, flows.extract_features.extract_features_flow, flows.pretrain.pretrain_flow,
+               flows.train.train_flow, flows.evaluate.evaluate_flow):
+        assert inspect.signature(fn.fn).parameters["workdir"].default is None, fn.name
+    monkeypatch.chdir(tmp_path)
+    assert default_workdir(make_config("paper-tasks")) == str(tmp_path / "runs" / "paper-tasks")
+    assert default_workdir(make_config("paper-tasks"), "elsewhere") == str(tmp_path / "elsewhere")
