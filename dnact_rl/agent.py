@@ -30,7 +30,7 @@ from torch import Tensor, nn
 from dnact_rl import keys as K
 from dnact_rl.config import DNActConfig
 from dnact_rl.modules.fusion import FusionDecoder
-from dnact_rl.modules.noise_predictor import ConditionalUnet1D
+from dnact_rl.modules.noise_predictor import ConditionalUnet1D, ddpm_scheduler
 from dnact_rl.modules.pointnext import PointNeXt, num_parameters
 from dnact_rl.modules.q_heads import InstructionWhitening, PolicyMLP
 
@@ -207,14 +207,6 @@ class ActionDecoder(nn.Module):
                           q_collision.argmax(-1, keepdim=True).to(q_trans)], dim=-1)
 
 
-def make_scheduler(cfg: DNActConfig):
-    """diffusers ``DDPMScheduler``: ``num_train_timesteps``, ``beta_schedule``, ε-prediction, clipped samples."""
-    from diffusers import DDPMScheduler
-
-    return DDPMScheduler(num_train_timesteps=cfg.diffusion.num_train_timesteps, beta_schedule=cfg.diffusion.beta_schedule,
-                         prediction_type="epsilon", clip_sample=True, clip_sample_range=1.0)
-
-
 class DiffusionActionSampler(nn.Module):
     """Actions from the diffusion model: DDPM-sample ``a^0_T`` conditioned on v_f, execute its first action.
 
@@ -232,7 +224,7 @@ class DiffusionActionSampler(nn.Module):
         self.horizon = cfg.demos.action_seq_len
         self.num_inference_steps = cfg.diffusion.num_inference_steps
         self.bounds = cfg.env.bounds
-        self.scheduler = make_scheduler(cfg)
+        self.scheduler = ddpm_scheduler(cfg.diffusion)
         self.generator = torch.Generator().manual_seed(seed)
 
     @torch.no_grad()

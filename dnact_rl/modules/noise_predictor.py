@@ -7,7 +7,7 @@ final ``Conv1d → GroupNorm → Mish`` and ``Conv1d``. The condition — the fu
 and the diffusion step ``k`` — modulates every block through FiLM, ``γ·x + β`` with
 ``(γ, β)`` predicted from the condition (after the block's first convolution, as Diffusion
 Policy does). diffusers' ``UNet1DModel`` has no such conditioning input, hence this module;
-the noise *schedule* (``DDPMScheduler``) lives in the loss and the sampler, not here.
+the noise *schedule* is :func:`ddpm_scheduler`, which the loss and the sampler both build.
 
 Dimensions: ``T`` horizon (action sequence length; must be divisible by
 ``2**(len(down_dims) - 1)``), ``D_a`` action size (9), ``D_f`` condition size (v_f).
@@ -148,3 +148,13 @@ class ConditionalUnet1D(nn.Module):
             x = upsample(res2(res1(x, c), c))
         x = self.final(x)
         return x.transpose(1, 2).reshape(*lead, T, self.action_dim)
+
+
+def ddpm_scheduler(cfg: DiffusionConfig):
+    """The one DDPM noise schedule (diffusers ``DDPMScheduler``) the loss noises with and the sampler denoises with:
+    ``num_train_timesteps``, ``beta_schedule``, ε-prediction, samples clipped to [-1, 1] (the normalised action range;
+    clipping acts only in ``step``, not in ``add_noise``)."""
+    from diffusers import DDPMScheduler
+
+    return DDPMScheduler(num_train_timesteps=cfg.num_train_timesteps, beta_schedule=cfg.beta_schedule,
+                         prediction_type="epsilon", clip_sample=True, clip_sample_range=1.0)

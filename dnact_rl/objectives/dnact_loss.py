@@ -115,10 +115,9 @@ class DNActLoss(LossModule):
         self.diffusion_cfg = diffusion if diffusion is not None else DiffusionConfig()
         self._scheduler = None
         if noise_predictor is not None:
-            from diffusers import DDPMScheduler
+            from dnact_rl.modules.noise_predictor import ddpm_scheduler
 
-            self._scheduler = DDPMScheduler(num_train_timesteps=self.diffusion_cfg.num_train_timesteps,
-                                            beta_schedule=self.diffusion_cfg.beta_schedule, prediction_type="epsilon")
+            self._scheduler = ddpm_scheduler(self.diffusion_cfg)
 
     @property
     def functional(self) -> bool:

@@ -81,3 +81,18 @@ def test_ddpm_training_reduces_epsilon_error_on_a_conditional_toy_problem(one_th
     with torch.no_grad():
         after = float(loss_at(1024))
     assert after < 0.75 * before, (before, after)  # an untrained / broken net stays at ~1.0
+
+
+def test_the_loss_and_the_sampler_share_one_noise_schedule():
+    """Training noises and acting denoises with the same DDPM schedule (built once, by ``ddpm_scheduler``)."""
+    from dnact_rl.agent import DiffusionActionSampler, DNActModel, make_network
+    from dnact_rl.config import make_config
+    from dnact_rl.objectives.dnact_loss import DNActLoss
+
+    cfg = make_config("smoke")
+    model = DNActModel(cfg)
+    loss = DNActLoss(make_network(cfg, model), model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion)
+    sampler = DiffusionActionSampler(model.noise_predictor, cfg)
+    assert dict(loss._scheduler.config) == dict(sampler.scheduler.config)
+    torch.testing.assert_close(loss._scheduler.alphas_cumprod, sampler.scheduler.alphas_cumprod)
+    assert sampler.scheduler.config.num_train_timesteps == cfg.diffusion.num_train_timesteps
