@@ -3,14 +3,11 @@ from __future__ import annotations
 
 import os
 
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
-os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
-os.environ.setdefault("DO_NOT_TRACK", "true")
-os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+from dnact_rl.runtime import configure_process_env
 
-import dnact_rl  # noqa: E402,F401  (sets the Vulkan ICD and the rest)
+# the project's process defaults (dnact_rl.runtime.DEFAULTS: passive OpenMP, telemetry off, the Vulkan ICD ...),
+# and offline model hubs: a test never downloads
+configure_process_env(offline=True)
 
 
 import pytest  # noqa: E402
