@@ -245,8 +245,11 @@ def compare_methods(cfg: DNActConfig, methods: Sequence[str] | str | None, workd
     from dnact_rl.evaluation.selection import checkpoint_step
     from dnact_rl.tracking import MLflowTracker
 
+    from dnact_rl.features import require_feature_models
+
     start = time.monotonic()
     specs = resolve_methods(methods)
+    require_feature_models(cfg)  # the foundation models' weights at hand before any stage runs
     root = Path(workdir).expanduser().resolve()
     root.mkdir(parents=True, exist_ok=True)
     tasks = list(tasks if tasks is not None else default_tasks(cfg))

@@ -611,7 +611,10 @@ class DNActConfig(_Section):
 
 def paper_config() -> DNActConfig:
     """The paper's ten tasks at the paper's sizes (the dataclass defaults)."""
-    return DNActConfig(preset="paper", demos=DemoConfig(tasks=PAPER_TASKS))
+    # the paper's models: Stable Diffusion features, CLIP language (512-d); a pipeline without their weights at hand
+    # stops before collecting (dnact_rl.features.require_feature_models)
+    return DNActConfig(preset="paper", demos=DemoConfig(tasks=PAPER_TASKS),
+                       features=FeatureConfig(extractor="stable-diffusion", language_encoder="clip", language_dim=512))
 
 
 def tiny_config() -> DNActConfig:

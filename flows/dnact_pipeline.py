@@ -49,12 +49,14 @@ def dnact_pipeline(preset: str = "tiny", tasks: list[str] | None = None, workdir
     Prefect starts): a second pipeline on the same workdir stops at once.
     """
     from dnact_rl.config import DNActConfig
+    from dnact_rl.features import require_feature_models
     from dnact_rl.locks import writer_lock
     from dnact_rl.pipeline import method_name
 
     one_line_known_faults()
     cfg = DNActConfig.from_json(config_json) if config_json else pipeline_config(
         preset, tasks, features, lfs, no_diffusion, actions_from_diffusion, pretrain_tasks, overrides)
+    require_feature_models(cfg)  # the foundation models' weights at hand, before the hours of work that lead to them
     workdir = default_workdir(cfg, workdir)
     name = method_name(cfg)
     start, run_name = time.monotonic(), f"pipeline-{name}"

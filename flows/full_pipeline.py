@@ -61,6 +61,9 @@ def run(args: argparse.Namespace) -> int:
 
         cfg = pipeline_config(preset, args.tasks, args.features, pretrain_tasks=args.pretrain_tasks,
                               overrides={**ablation_overrides(args), **parse_set(args.set)}, base=base)
+        from dnact_rl.features import require_feature_models
+
+        require_feature_models(cfg)  # in seconds, before Prefect's server starts: the weights the config needs
         start = time.time()
         out = run_pipeline(cfg, workdir, args.tracking_uri)
     minutes = (time.time() - start) / 60

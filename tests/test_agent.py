@@ -130,7 +130,8 @@ def test_paper_preset_has_11_1M_parameters_and_runs_a_forward_pass():
     assert n == 4096
     lo, hi = torch.tensor(cfg.env.bounds)
     td = TensorDict({K.POINTS: lo + (hi - lo) * torch.rand(2, n, 3), K.POINT_RGB: torch.rand(2, n, 3),
-                     K.SEMANTIC_FEATURES: torch.randn(2, n, 64), K.LANG_EMB: torch.randn(2, 384), K.PROPRIO: torch.randn(2, 18)}, [2])
+                     K.SEMANTIC_FEATURES: torch.randn(2, n, 64), K.LANG_EMB: torch.randn(2, cfg.features.language_dim),
+                     K.PROPRIO: torch.randn(2, 18)}, [2])
     with torch.no_grad():
         out = net(td)
     assert out[K.POINT_FEATURES].shape == (2, 4096, 32)

@@ -14,7 +14,8 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-__all__ = ["FeatureExtractor", "FeatureModelUnavailable", "expected_description", "extractor_key", "make_extractor"]
+__all__ = ["FeatureExtractor", "FeatureModelUnavailable", "expected_description", "extractor_key", "make_extractor",
+           "require_feature_models"]
 
 
 def __getattr__(name: str) -> Any:

@@ -71,3 +71,47 @@ def test_expected_description_matches_built_extractor():
 def test_config_layers_round_trip_through_json():
     cfg = make_config("tiny", **{"features.layers": (3, 10)})
     assert type(cfg).from_json(cfg.to_json()).features.layers == (3, 10)
+
+
+def test_require_model_finds_a_local_folder_and_names_a_missing_model_at_once(tmp_path):
+    import time
+
+    from dnact_rl.features.base import FeatureModelUnavailable, require_model
+
+    require_model(str(tmp_path), "some extractor")  # a local snapshot folder is at hand
+    t0 = time.monotonic()
+    with pytest.raises(FeatureModelUnavailable, match=r"'nobody/no-such-model-xyz'.*features\.model_path=/path/to/snapshot"):
+        require_model("nobody/no-such-model-xyz", "some extractor")  # the tests run offline (HF_HUB_OFFLINE=1)
+    assert time.monotonic() - t0 < 10
+
+
+def test_the_paper_presets_models_are_checked_before_any_work(tmp_path):
+    """tiny / paper-tasks use packaged models; the paper preset's Stable Diffusion and CLIP need their weights, each
+    named with its own config field and offline alternative."""
+    from dnact_rl.config import make_config
+    from dnact_rl.features import FeatureModelUnavailable, require_feature_models
+
+    for preset in ("tiny", "paper-tasks"):
+        require_feature_models(make_config(preset))
+    paper = make_config("paper")
+    assert (paper.features.extractor, paper.features.language_encoder, paper.features.language_dim) == ("stable-diffusion", "clip", 512)
+    with pytest.raises(FeatureModelUnavailable, match="stable-diffusion feature extractor.*features.model_path"):
+        require_feature_models(paper)
+    with pytest.raises(FeatureModelUnavailable, match="clip language encoder.*features.language_model_path.*language_encoder=minilm"):
+        require_feature_models(paper.replace(**{"features.model_path": str(tmp_path)}))
+    require_feature_models(paper.replace(**{"features.model_path": str(tmp_path), "features.language_model_path": str(tmp_path)}))
+
+
+@pytest.mark.timeout(120)
+def test_the_main_job_at_the_paper_preset_without_weights_stops_in_seconds_on_one_line(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    t0 = time.monotonic()
+    out = subprocess.run([sys.executable, "-m", "flows.full_pipeline", "--preset", "paper", "--workdir", str(tmp_path / "run")],
+                         capture_output=True, text=True, timeout=110)
+    lines = [line for line in (out.stdout + out.stderr).splitlines() if line.strip()]
+    assert out.returncode == 1 and time.monotonic() - t0 < 60
+    assert lines[-1].startswith("pipeline: stable-diffusion feature extractor: model weights") and "Traceback" not in out.stderr, lines[-5:]
+    assert not (tmp_path / "run" / "collect").exists()  # nothing was collected
