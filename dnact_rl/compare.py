@@ -57,12 +57,20 @@ class MethodSpec:
     description: str = ""
 
 
+def _ablation(flag: str) -> dict[str, Any]:
+    """The overrides of one ablation flag (:data:`dnact_rl.overrides.ABLATIONS`): a method and the CLI flag of the same
+    name are one config, so they share their stages."""
+    from dnact_rl.overrides import ablation_overrides
+
+    return ablation_overrides({flag.lstrip("-").replace("-", "_"): True})
+
+
 METHODS: dict[str, MethodSpec] = {m.name: m for m in (
     MethodSpec("dnact", "DNAct", {}, paper_success=59.6,
                description="pretrained 3D encoder (neural rendering + 2D feature distillation) + diffusion training"),
-    MethodSpec("lfs", "LfS", {"variant.use_pretrained_encoder": False}, paper_success=33.2,
+    MethodSpec("lfs", "LfS", _ablation("--lfs"), paper_success=33.2,
                description="learning from scratch: PointNeXt features only, no pretrained 3D encoder"),
-    MethodSpec("no-diffusion", "w/o diffusion objective", {"variant.use_diffusion": False, "loss.diffusion": 0.0},
+    MethodSpec("no-diffusion", "w/o diffusion objective", _ablation("--no-diffusion"),
                paper_success=51.8, description="behaviour cloning of the Q-heads only"),
     MethodSpec("dinov2", "SD → DINOv2", {"features.extractor": "dinov2"}, paper_success=52.4,
                description="distil DINOv2 features instead of the default extractor"),
@@ -70,7 +78,7 @@ METHODS: dict[str, MethodSpec] = {m.name: m for m in (
                description="distil CLIP features instead of the default extractor"),
     MethodSpec("task-agnostic", "task-agnostic pretraining", {}, pretrain_on_other_tasks=True, paper_success=54.1,
                description="pretrain the 3D encoder on demos of tasks that are not trained or evaluated on"),
-    MethodSpec("diffusion-actions", "actions from diffusion", {}, {"variant.actions_from_diffusion": True},
+    MethodSpec("diffusion-actions", "actions from diffusion", {}, _ablation("--actions-from-diffusion"),
                paper_success=14.2, description="act with DDPM samples of the noise predictor instead of the Q-heads"),
 )}
 

@@ -74,6 +74,21 @@ def test_methods_share_exactly_the_stages_their_configs_share():
     assert method_stage_keys(cfg, "dnact", SUITE[:1], SUITE, seed=1)["train"] != method_stage_keys(cfg, "dnact", SUITE[:1], SUITE, seed=0)["train"]
 
 
+def test_a_method_and_the_cli_flag_of_the_same_ablation_are_one_config():
+    """`dnact compare --methods no-diffusion` and `dnact pipeline --no-diffusion` train the same config (one train
+    stage, not two that differ by a redundant loss weight); the same for LfS."""
+    from dnact_rl.overrides import ablation_overrides
+    from dnact_rl.pipeline import stage_key
+    from flows.dnact_pipeline import pipeline_config
+
+    cfg = make_config("smoke")
+    for method, flag in (("no-diffusion", "no_diffusion"), ("lfs", "lfs")):
+        assert dict(METHODS[method].overrides) == ablation_overrides({flag: True})
+        via_flag = pipeline_config("smoke", overrides=ablation_overrides({flag: True}))
+        assert stage_key(cfg.replace(**METHODS[method].overrides), "train") == stage_key(via_flag, "train"), method
+    assert dict(METHODS["diffusion-actions"].inference_overrides) == ablation_overrides({"actions_from_diffusion": True})
+
+
 @pytest.mark.slow
 @pytest.mark.sim
 def test_comparison_at_the_smoke_preset_gives_one_run_per_method_with_matching_metrics(tmp_path):
