@@ -364,7 +364,7 @@ def test_params_cli_prints_every_module_and_the_total(capsys):
     text = capsys.readouterr().out
     for name in ("3D encoder", "PointNeXt", "fusion decoder", "noise predictor", "policy MLP", "total"):
         assert name in text
-    assert "11,310,232" in text
+    assert "11,318,424" in text  # with CLIP's 512-d instruction embedding (MiniLM's 384-d: 11,310,232)
 
 
 def test_augmentation_can_keep_the_cached_features_without_the_encoder(tmp_path):

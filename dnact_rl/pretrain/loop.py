@@ -222,7 +222,6 @@ def pretrain_encoder(cfg: DNActConfig, demo_dir: str | Path, feature_dir: str | 
     from dnact_rl import keys
     from storage.demo_store import DemoStore
 
-    _check_config(cfg)
     store = DemoStore(demo_dir)
     cache = open_feature_cache(feature_dir, cfg)
     tasks = set(pretrain_tasks(cfg))
