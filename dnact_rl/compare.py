@@ -60,9 +60,9 @@ class MethodSpec:
 def _ablation(flag: str) -> dict[str, Any]:
     """The overrides of one ablation flag (:data:`dnact_rl.overrides.ABLATIONS`): a method and the CLI flag of the same
     name are one config, so they share their stages."""
-    from dnact_rl.overrides import ablation_overrides
+    from dnact_rl.overrides import ABLATIONS
 
-    return ablation_overrides({flag.lstrip("-").replace("-", "_"): True})
+    return {a.key: a.value for a in ABLATIONS if a.flag == flag}
 
 
 METHODS: dict[str, MethodSpec] = {m.name: m for m in (
