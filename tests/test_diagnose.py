@@ -106,6 +106,7 @@ def test_expert_keyframes_score_full_selection_and_the_other_variations_targets_
     assert float(own["trans_err_cm"].abs().max()) < 1e-4
     for name in ("rot_exact", "rot_within1", "yaw_exact", "open_acc", "collision_acc"):
         assert own[name].mean() == 1.0, name
+    assert float(own["rot_err_deg"].max()) < 5.0  # the expert's rotation vs its own 5-degree bins
     assert own["wrong_target"].sum() == 0
 
     wrong = torch.as_tensor(targets).clone()

@@ -20,6 +20,14 @@ and returns the bins whose decoded rotation is *nearest* to the input (geodesic 
 keeps the round trip within 4.3° everywhere (measured on 200k random rotations) and never
 moves an axis by more than one bin from plain rounding.
 
+At gimbal lock itself (the β bin at exactly ±90°) the triple is not unique: with β = −90° only
+α + γ matters, with β = +90° only γ − α, so a whole line of (α, γ) bin pairs decodes to the same
+rotation, and which pair the refinement returns depends on noise in α and γ of the input. A
+classifier trained on such targets sees the same gripper orientation under different labels
+(PutInSafe's pitched insertions: rotation within one bin stayed at 43 % even on training demos).
+:func:`quaternion_to_bins` therefore returns the **canonical** triple there: α = 0° (bin
+``num_bins // 2``) and the whole residual rotation in γ. The decoded rotation is unchanged.
+
 Everything is plain torch and accepts any leading batch shape; NumPy arrays are accepted and
 NumPy arrays are returned.
 """
@@ -36,6 +44,7 @@ from dnact_rl.geometry import _as_tensor, _out, canonical_quaternion, quaternion
 __all__ = [
     "bins_to_euler",
     "bins_to_quaternion",
+    "canonical_bins",
     "euler_to_bins",
     "euler_to_quaternion",
     "quaternion_to_bins",
@@ -130,5 +139,25 @@ def quaternion_to_bins(q: torch.Tensor | np.ndarray, num_bins: int = 72) -> torc
     err = err - 1e-9 * (torch.arange(27) == 13).to(err.dtype)
     best = err.argmin(-1, keepdim=True)
     out = torch.take_along_dim(cand, best.unsqueeze(-1).expand(*best.shape[:-1], 1, 3), dim=-2).squeeze(-2)
-    return _out(out, is_np)
+    return _out(canonical_bins(out, num_bins), is_np)
+
+
+def canonical_bins(bins: torch.Tensor, num_bins: int = 72) -> torch.Tensor:
+    """The canonical representative ``(..., 3)`` int64 of rotation bins ``(..., 3)`` at gimbal lock.
+
+    Where the β bin is exactly −90° (bin ``num_bins // 4``) the rotation depends on α + γ only,
+    where it is +90° (bin ``3 num_bins // 4``) on γ − α only: α is set to 0° (bin ``num_bins // 2``)
+    and γ takes the sum / difference, so every triple on such a line maps to one triple that decodes
+    to the same rotation. Other triples are returned as they are. ``num_bins`` not divisible by 4
+    has no bin at ±90° and nothing to fold.
+    """
+    if num_bins % 4:
+        return bins
+    a, b, g = bins.unbind(-1)
+    zero = num_bins // 2
+    down, up = b == num_bins // 4, b == 3 * num_bins // 4
+    g = torch.where(down, torch.remainder(a + g - zero, num_bins), g)
+    g = torch.where(up, torch.remainder(g - a + zero, num_bins), g)
+    a = torch.where(down | up, torch.full_like(a, zero), a)
+    return torch.stack([a, b, g], -1)
 

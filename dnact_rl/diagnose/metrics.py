@@ -23,6 +23,7 @@ METRICS: dict[str, str] = {
     "wrong_target": "lands at another variation's target",
     "rot_exact": "all 3 rotation bins exact",
     "rot_within1": "all 3 rotation bins within ±1",
+    "rot_err_deg": "mean geodesic angle to the target's rotation (degrees)",
     "yaw_exact": "yaw bin exact",
     "yaw_within1": "yaw bin within ±1",
     "open_acc": "gripper open/close correct",
@@ -82,7 +83,8 @@ def keyframe_metrics(pred: torch.Tensor, data: TensorDict, num_bins: int, radius
     Returns:
         ``{name: (N,) float}``: ``trans_err_cm`` and the 0/1 scores of :data:`METRICS`.
     """
-    from dnact_rl.data.rotation import quaternion_to_bins
+    from dnact_rl.data.rotation import bins_to_quaternion, quaternion_to_bins
+    from dnact_rl.geometry import quaternion_angle
 
     if pred.ndim != 2 or pred.shape[-1] != 9 or pred.shape[0] != data.shape[0]:
         raise ValueError(f"expected predicted actions of shape ({data.shape[0]}, 9), got {tuple(pred.shape)}")
@@ -103,6 +105,8 @@ def keyframe_metrics(pred: torch.Tensor, data: TensorDict, num_bins: int, radius
         "wrong_target": wrong.float(),
         "rot_exact": (dist == 0).all(-1).float(),
         "rot_within1": (dist <= 1).all(-1).float(),
+        # convention-free: the bins above compare Euler triples, this the rotations themselves
+        "rot_err_deg": quaternion_angle(pred[:, 3:7].double(), bins_to_quaternion(data[K.TARGET_ROT].reshape(-1, 3), num_bins).double()).float(),
         "yaw_exact": (dist[:, 2] == 0).float(),
         "yaw_within1": (dist[:, 2] <= 1).float(),
         "open_acc": ((pred[:, 7] > 0.5).long() == data[K.TARGET_OPEN].reshape(-1).long()).float(),

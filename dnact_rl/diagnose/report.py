@@ -23,15 +23,15 @@ def _short(task: str) -> str:
 
 def format_table(rows: Sequence[Mapping[str, Any]]) -> str:
     """A plain-text table of the summary rows (percentages for the accuracies)."""
-    heads = ["split", "task", "k", "n", "err cm", "med cm", "select", "wrong", "rot", "rot±1", "yaw", "yaw±1",
+    heads = ["split", "task", "k", "n", "err cm", "med cm", "select", "wrong", "rot", "rot±1", "rot°", "yaw", "yaw±1",
              "open", "coll", "swap→", "swap="]
-    names = ["trans_err_cm", "trans_err_median_cm", "selection", "wrong_target", "rot_exact", "rot_within1", "yaw_exact",
+    names = ["trans_err_cm", "trans_err_median_cm", "selection", "wrong_target", "rot_exact", "rot_within1", "rot_err_deg", "yaw_exact",
              "yaw_within1", "open_acc", "collision_acc", "swap_selection", "swap_stayed"]
 
     def fmt(name: str, v: float) -> str:
         if not isinstance(v, float) or math.isnan(v):
             return "–"
-        return f"{v:.1f}" if name.endswith("_cm") else f"{100 * v:.0f}%"
+        return f"{v:.1f}" if name.endswith(("_cm", "_deg")) else f"{100 * v:.0f}%"
 
     body = [[r["split"], _short(r["task"]), str(r["keyframe"]), str(r["n"])] + [fmt(n, r[n]) for n in names] for r in rows]
     widths = [max(len(h), *(len(b[i]) for b in body)) if body else len(h) for i, h in enumerate(heads)]

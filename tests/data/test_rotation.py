@@ -103,3 +103,37 @@ def test_bad_inputs_are_named():
         bins_to_quaternion(np.array([0.0, 1.0, 2.0]))
     with pytest.raises(ValueError, match="num_bins"):
         quaternion_to_bins(np.array([1.0, 0, 0, 0]), num_bins=7)
+
+
+@pytest.mark.parametrize("beta_bin", [18, 54])
+def test_gimbal_lock_bins_are_canonical_and_decode_unchanged(beta_bin):
+    # at beta = -+90 deg a whole line of (alpha, gamma) pairs is one rotation: one label for it
+    a, g = np.meshgrid(np.arange(72), np.arange(0, 72, 7), indexing="ij")
+    bins = np.stack([a.ravel(), np.full(a.size, beta_bin), g.ravel()], -1)
+    q = bins_to_quaternion(bins)
+    out = quaternion_to_bins(q)
+    assert (out[:, 0] == 36).all() and (out[:, 1] == beta_bin).all()
+    assert quaternion_angle(bins_to_quaternion(out), q).max() < 0.1  # float32 decoding
+    # the same rotation reached through different (alpha, gamma) gets the same bins
+    inv = (bins[:, 0] + bins[:, 2]) % 72 if beta_bin == 18 else (bins[:, 2] - bins[:, 0]) % 72
+    for s in np.unique(inv):
+        assert len({tuple(r) for r in out[inv == s]}) == 1
+
+
+def test_near_gimbal_lock_noise_gives_one_label():
+    # PutInSafe's insertions: pitch -89.7 deg, alpha / gamma swing by 180 deg between demos
+    e = np.array([[91.08, -89.72, 86.69], [-95.65, -89.71, -87.99], [-90.91, -89.73, -96.53]])
+    q = Rotation.from_euler("xyz", e, degrees=True).as_quat(scalar_first=True)
+    out = quaternion_to_bins(q)
+    assert (out[:, :2] == [36, 18]).all()
+    assert np.abs(((out[:, 2] - out[0, 2] + 36) % 72) - 36).max() <= 1  # within one bin of each other
+    assert quaternion_angle(bins_to_quaternion(out), q).max() < 5.0
+
+
+def test_canonical_bins_leave_regular_triples_and_other_bin_counts():
+    from dnact_rl.data.rotation import canonical_bins
+
+    t = torch.tensor([[10, 30, 20], [5, 40, 70]])
+    assert torch.equal(canonical_bins(t), t)
+    t = torch.tensor([[1, 2, 3]])
+    assert torch.equal(canonical_bins(t, num_bins=10), t)
