@@ -67,6 +67,44 @@ def test_sweep_to_dustpan_expert_sweeps_all_the_dirt_onto_the_named_dustpan(simu
             f"seed {seed} variation {variation}: success {ok}, {n} keyframes, {int(info['in_named'])} particles in the named pan, planner errors: {errors}")
 
 
+def test_push_button_expert_presses_the_named_button_in_its_expected_keyframes(simulators):
+    sim = simulators("DNAct-PushButton-v0")
+    env = sim.unwrapped
+    for seed in (0, 1, 2, 3):
+        ok, n, errors = run_expert(sim, seed)
+        depths = env.press_depths()[0].numpy()
+        assert ok and not errors and n == env.SPEC.expected_keyframes, (
+            f"seed {seed} ({sim.instruction}): success {ok}, {n} keyframes, depths {depths}, planner errors: {errors}")
+        assert depths[env.named_button()] > env.pressed_depth and np.delete(depths, env.named_button()).max() < 1e-3
+
+
+@pytest.mark.parametrize("dz", [-0.006, 0.004])
+def test_push_button_press_tolerates_a_keyframe_a_few_mm_off(simulators, dz):
+    """A policy's press is millimetres off: ``dz`` m below, the cap's lower stop (10 mm above the housing) takes the
+    push, not the housing (an IK collision); above, the cap still goes down past the success depth."""
+    sim = simulators("DNAct-PushButton-v0")
+    for seed in (10, 11):
+        sim.reset(seed=seed)
+        keyframes = [np.array(k, dtype=np.float64) for k in sim.unwrapped.expert_keyframes()]
+        keyframes[1][2] += dz
+        errors = [r.error for r in map(sim.execute_keyframe, keyframes) if r.planner_failed]
+        assert sim.success() and not errors, f"seed {seed}: not pressed; planner errors: {errors}"
+
+
+def test_pressing_another_button_than_the_named_one_is_not_success(simulators):
+    """The expert's press aimed at each other button, executed: that button goes down, the task stays unsolved."""
+    sim = simulators("DNAct-PushButton-v0")
+    env = sim.unwrapped
+    for seed in (4, 5):
+        sim.reset(seed=seed)
+        for wrong in [i for i in range(env.num_buttons) if i != env.named_button()]:
+            sim.reset(seed=seed)
+            errors = [r.error for r in map(sim.execute_keyframe, env.press_keyframes(wrong)) if r.planner_failed]
+            depths = env.press_depths()[0].numpy()
+            assert not errors and depths[wrong] > env.pressed_depth, (seed, wrong, depths, errors)
+            assert not sim.success() and depths[env.named_button()] < 1e-3
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("env_id", sorted(ALL_TASKS))
 def test_expert_succeeds_on_two_seeds(simulators, env_id):

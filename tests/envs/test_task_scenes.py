@@ -68,11 +68,23 @@ def _reset(env, seed: int, variation: int):
 
 
 def _render_rgba(actor) -> list[float]:
-    """Base colour of the first visual part of an actor, as the renderer holds it."""
+    """Base colour of the first visual part of an actor or an articulation link, as the renderer holds it."""
     import sapien
 
-    body = actor._objs[0].find_component_by_type(sapien.render.RenderBodyComponent)
+    obj = actor._objs[0]
+    entity = getattr(obj, "entity", obj)  # a link's objects are physx components, an actor's are entities
+    body = entity.find_component_by_type(sapien.render.RenderBodyComponent)
     return [float(c) for c in body.render_shapes[0].parts[0].material.base_color]
+
+
+def _assert_named_colour_on_one(env, variation: int, objects, target: int) -> None:
+    """The instruction names the colour of ``variation``, which ``objects[target]`` alone has; their colours differ."""
+    named = COLOR_NAMES[variation]
+    assert named in env.instruction
+    rendered = [_render_rgba(o) for o in objects]
+    matches = [i for i, c in enumerate(rendered) if np.allclose(c, color_rgba(named))]
+    assert matches == [target], (named, rendered)
+    assert len({tuple(c) for c in rendered}) == len(rendered), f"colours must differ: {rendered}"
 
 
 def _success(env) -> bool:
@@ -86,13 +98,7 @@ def _success(env) -> bool:
 def instruction_names_the_colour_of_exactly_one_bowl(env):
     for variation in (0, 7, 19):
         for seed in SEEDS[:3]:
-            _reset(env, seed, variation)
-            named = COLOR_NAMES[variation]
-            assert named in env.instruction
-            rendered = [_render_rgba(b) for b in env.bowls]
-            matches = [i for i, c in enumerate(rendered) if np.allclose(c, color_rgba(named))]
-            assert matches == [env.target_bowl], (named, rendered)
-            assert len({tuple(c) for c in rendered}) == len(rendered), "bowl colours must differ"
+            _assert_named_colour_on_one(_reset(env, seed, variation), variation, env.bowls, env.target_bowl)
 
 
 @scene_check("DNAct-PutInBowl-v0")
@@ -130,6 +136,56 @@ def instruction_names_one_target_and_success_needs_that_target(env):
     _reset(env, 4, 0)
     cube, _ = env.actor_pose(env.cube)
     assert all(cube[0] > env.actor_pose(t)[0][0] + 0.15 for t in env.targets)
+
+
+def _press(env, depths) -> None:
+    """Hold each button's cap at the given depth (m), still."""
+    import torch
+
+    for button, d in zip(env.buttons, depths):
+        button.set_qpos(torch.tensor([[float(d)]]))
+        button.set_qvel(torch.zeros(1, 1))
+
+
+@scene_check("DNAct-PushButton-v0")
+def instruction_names_the_colour_of_exactly_one_button_and_not_its_place(env):
+    targets = set()
+    for variation in (0, 7, 19):
+        for seed in SEEDS[:4]:
+            _assert_named_colour_on_one(_reset(env, seed, variation), variation, env.caps, env.target_button)
+            assert env.named_button() == env.target_button  # the expert's and the success check's button
+            targets.add(env.target_button)
+    assert len(targets) > 1  # which button has the named colour changes between episodes
+
+
+@scene_check("DNAct-PushButton-v0")
+def success_needs_the_named_button_pressed_and_no_other(env):
+    env = _reset(env, 3, 12)
+    assert not _success(env) and np.allclose(env.press_depths().numpy(), 0.0)
+    named, n = env.named_button(), env.num_buttons
+    other = (named + 1) % n
+    deep, shallow = env.travel, env.pressed_depth - 0.003
+    for depths, expected in (
+        ({named: deep}, True),
+        ({named: env.pressed_depth + 0.001}, True),
+        ({named: shallow}, False),  # touched, not pressed
+        ({other: deep}, False),  # the wrong button
+        ({named: deep, other: deep}, False),  # the named one and another
+    ):
+        _press(env, [depths.get(i, 0.0) for i in range(n)])
+        assert _success(env) is expected, depths
+
+
+@scene_check("DNAct-PushButton-v0")
+def caps_rest_at_their_upper_stop_and_spring_back_when_released(env):
+    env = _reset(env, 1, 4)
+    for _ in range(30):  # gravity alone does not press a button
+        env.scene.step()
+    assert np.abs(env.press_depths().numpy()).max() < 1e-4
+    _press(env, [env.travel] * env.num_buttons)
+    for _ in range(100):
+        env.scene.step()
+    assert np.abs(env.press_depths().numpy()).max() < 1e-3 and not _success(env)
 
 
 # ----------------------------------------------------------------------------- placement tasks
