@@ -13,9 +13,9 @@ Prints, in one run (all numbers measured here, medians over ``--repeats``):
 3. **train_policy throughput**: steps/s of a real :func:`dnact_rl.train.train_policy` run
    (``--train-steps`` steps) on a small synthetic keyframe dataset with cached v_s and the
    preset's point pool, so the data path — replay-buffer sampling, point-pool draws,
-   collation, augmentation — is in the number. Where the preset recomputes v_s per step under
-   augmentation (paper), the run keeps the cached v_s instead (``train.augment_recompute=False``;
-   line [1] gives the recompute cost). Beside it, the data path alone (replay-buffer sample + point-pool
+   collation — is in the number. Where the preset augments (paper: v_s recomputed through the frozen
+   encoder on every moved batch), the run turns augmentation off (``train.augment=False``) and keeps the
+   cached v_s; line [1] gives the recompute cost. Beside it, the data path alone (replay-buffer sample + point-pool
    draw of one batch) on the clock of [1] and [2].
 
 [1] also prints the cached step with the compiled point kernels against the torch / NumPy index ops they
@@ -92,7 +92,7 @@ def synthetic_batch(cfg, batch: int, seed: int = 0) -> TensorDict:
     pts, cols = zip(*(sample_points(pm[i], mask[i], rgb[i], n, g) for i in range(batch)))
     return TensorDict({
         K.POINT_MAP: pm, K.POINT_MASK: mask, K.RGB: rgb, K.POINTS: torch.stack(pts), K.POINT_RGB: torch.stack(cols),
-        K.PROPRIO: torch.randn(batch, 18, generator=g), K.LANG_EMB: torch.randn(batch, cfg.features.language_dim, generator=g),
+        K.PROPRIO: torch.randn(batch, 18, generator=g), K.LANG_EMB: torch.randn(batch, cfg.features.language_embed_dim, generator=g),
         K.TARGET_TRANS: lo + (hi - lo) * torch.rand(batch, 3, generator=g), K.TARGET_ROT: torch.randint(0, 72, (batch, 3), generator=g),
         K.TARGET_OPEN: torch.randint(0, 2, (batch,), generator=g), K.TARGET_COLLISION: torch.randint(0, 2, (batch,), generator=g),
         K.ACTION_SEQ: torch.rand(batch, T, 9, generator=g) * 2 - 1,
@@ -107,7 +107,7 @@ def synthetic_dataset(cfg, tasks: int = 3, per_task: int = 8, seed: int = 0) -> 
     pool = cfg.pointnext.num_points * cfg.train.point_pool
     lo, hi = torch.tensor(cfg.env.bounds)
     centre = (lo + hi) / 2
-    lang = torch.randn(tasks, cfg.features.language_dim, generator=g)
+    lang = torch.randn(tasks, cfg.features.language_embed_dim, generator=g)
     task = torch.arange(tasks).repeat_interleave(per_task)
     return TensorDict({
         K.POINTS: centre + 0.3 * (torch.rand(n, pool, 3, generator=g) - 0.5), K.POINT_RGB: torch.rand(n, pool, 3, generator=g),
@@ -154,8 +154,8 @@ def data_path_seconds(cfg, repeats: int) -> float:
 def train_policy_steps_per_second(cfg, steps: int) -> tuple[float, dict]:
     """Steps/s of ``train_policy`` over ``steps`` steps (its own mean step time: sampling to Adam) and the overrides used."""
     over = {"train.iterations": steps, "train.log_every": steps, "train.checkpoint_every": steps}
-    if cfg.train.augment and cfg.train.augment_recompute:
-        over["train.augment_recompute"] = False  # cached v_s: no frozen encoder in the loop (line [1] prices it)
+    if cfg.train.augment:
+        over["train.augment"] = False  # cached v_s: no frozen encoder in the loop (line [1] prices it)
     run_cfg = cfg.replace(**over)
     with tempfile.TemporaryDirectory() as out:
         result = train_policy(run_cfg, synthetic_dataset(run_cfg), out, progress=False)
@@ -250,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.train_steps > 0:
         rate, over = train_policy_steps_per_second(cfg, args.train_steps)
         print(f"\n[3] train_policy, {args.train_steps} steps on a synthetic dataset (buffer sampling, point-pool draws, "
-              f"collation{', augmentation' if cfg.train.augment else ''}){' with ' + str(over) if over else ''}")
+              f"collation{', augmentation' if over.get('train.augment', cfg.train.augment) else ''}){' with ' + str(over) if over else ''}")
         clock = "CPU time" if args.cpu_time else "wall-clock"
         print(f"  steps/s                       {rate:10.2f}      ({1e3 / rate:.1f} ms a step, wall-clock; "
               f"{1e3 / rate / (t_cached * 1e3):.2f} x the cached step of [1])")

@@ -158,19 +158,19 @@ class DNActModel(nn.Module):
     ``policy.instruction_whitening``; fitted on the training instructions by ``train_policy``).
     """
 
-    def __init__(self, cfg: DNActConfig, language_dim: int | None = None, semantic_dim: int | None = None) -> None:
+    def __init__(self, cfg: DNActConfig, language_embed_dim: int | None = None, semantic_dim: int | None = None) -> None:
         super().__init__()
         use_vs = cfg.variant.use_pretrained_encoder
         semantic_dim = (cfg.encoder.out_channels if semantic_dim is None else semantic_dim) if use_vs else 0
-        self.language_dim = cfg.features.language_dim if language_dim is None else language_dim
+        self.language_embed_dim = cfg.features.language_embed_dim if language_embed_dim is None else language_embed_dim
         self.semantic_dim = semantic_dim
         self.point_encoder = PointEncoder(PointNeXt(cfg.pointnext, in_dim=6), cfg.env.bounds)
-        self.fusion = FusionDecoder(cfg.fusion, semantic_dim, cfg.pointnext.width, self.language_dim, PROPRIO_DIM)
-        self.instruction_whitening = InstructionWhitening(self.language_dim) if cfg.policy.instruction_whitening else None
+        self.fusion = FusionDecoder(cfg.fusion, semantic_dim, cfg.pointnext.width, self.language_embed_dim, PROPRIO_DIM)
+        self.instruction_whitening = InstructionWhitening(self.language_embed_dim) if cfg.policy.instruction_whitening else None
         self.heads = PolicyMLP(cfg.fusion.fused_dim, cfg.policy.hidden_dim, cfg.policy.rotation_bins, cfg.env.bounds,
                                translation=cfg.policy.translation, point_dim=cfg.pointnext.width,
                                semantic_dim=semantic_dim, vote_offset=cfg.policy.vote_offset,
-                               language_dim=self.language_dim if cfg.policy.language_film else 0,
+                               film_dim=self.language_embed_dim if cfg.policy.language_film else 0,
                                pooled_heads=cfg.policy.pooled_heads)
         self.noise_predictor = ConditionalUnet1D(ACTION_DIM, cfg.fusion.fused_dim, cfg.diffusion) if cfg.variant.use_diffusion else None
         horizon = cfg.demos.action_seq_len

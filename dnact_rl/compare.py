@@ -1,23 +1,26 @@
 """One protocol for every method: DNAct and its ablations, trained and evaluated the same way.
 
 :data:`METHODS` is the list of methods (the paper's ablation table): the config overrides that
-make each. :func:`compare_methods` runs every method through the pipeline's stages with
-``dnact_rl.pipeline.run_stage`` — collect → features → pretrain → train (one policy per
-training seed, ``evaluation.protocol.train_seeds``) → evaluate (``dnact_rl.evaluation.run``, the
-same evaluate stage the flows run) — on the same demos, with the same seeds. Stage outputs live
-in folders named by a hash of exactly the config they depend on (:func:`method_stage_keys`) and
-finish with a manifest that is checked before reuse, so every stage output two methods share is
-made once: the ablations that change only training flags share the pretrained encoder, LfS skips
-pretraining, the feature-extractor ablations share the demos, and "actions from diffusion" (an
-inference-time switch) shares DNAct's trained weights. A method whose evaluate stage is already
-done is not run again (nor tracked again): a rerun only rewrites the comparison tables.
+make each. :func:`compare_methods` runs every method through the pipeline's one stage runner
+(``dnact_rl.pipeline.run_stages`` over ``pipeline.STAGES``, the runner the Prefect flows use) in this
+process, from the demos to the evaluation (``dnact_rl.evaluation.run``), on the same demos, with the same
+seeds. Stage outputs live in folders named by a hash of exactly the config they depend on
+(:func:`method_stage_keys`) and finish with a manifest that is checked before reuse, so every stage output
+two methods share is made once: every method
+trains on the same demos, the ablations that change only training flags share the pretrained encoder, LfS skips
+pretraining, the feature-extractor ablations share the demos, task-agnostic pretraining collects only its
+pretraining tasks' demos, and "actions from diffusion" (an inference-time switch) shares DNAct's trained weights.
+A method whose stages are all done is not run again (nor tracked again): a rerun only rewrites the comparison
+tables. Each evaluated method's best-on-validation policy is registered by the evaluate stage itself
+(``pipeline.register_policy``: ``<model_name>-<method>``, DNAct's as ``<model_name>``, alias ``champion``), as
+in the flows.
 
 Output: each method's evaluate stage folder ``<workdir>/evaluate/<method>-<key>/`` (tables, charts,
 rollout frames), the comparison ``<workdir>/eval/compare/{final,best,generalization}/results.{md,csv,json}``
 with ``success_<kind>.png``, ``validation_curves.png`` and ``summary.md``, and an MLflow parent run
-with one nested run per method; each carries its headline (``MLflowTracker.log_headline``: the short metrics
-``success_final`` ... — ``success_final/<method>`` on the parent —, the table as the run's description, the charts
-as top-level artifacts).
+with one nested run per method (and in it one per stage that ran); each carries its headline
+(``MLflowTracker.log_headline``: the short metrics ``success_final`` ... — ``success_final/<method>`` on the
+parent —, the table as the run's description, the charts as top-level artifacts).
 """
 from __future__ import annotations
 
@@ -32,7 +35,7 @@ from typing import Any
 
 from dnact_rl.config import DNActConfig
 from dnact_rl.errors import DNActError
-from dnact_rl.evaluation import EvalResult, Evaluation, default_tasks, seed_config, train_seeds
+from dnact_rl.evaluation import EvalResult, Evaluation, default_tasks, seed_config
 
 log = logging.getLogger(__name__)
 
@@ -136,7 +139,6 @@ class MethodResult:
     train_dirs: list[Path]
     pretrain_dir: Path | None
     mlflow_run_id: str | None = None
-    model_version: str | None = None
     reused: bool = False  # finished by an earlier run: nothing ran and nothing was tracked again
 
     @property
@@ -169,61 +171,17 @@ class ComparisonResult:
 
 
 # ============================================================================ stages
-def _pretrain_cfg(train_cfg: DNActConfig, tasks: Sequence[str]) -> DNActConfig:
-    """The config the encoder's collect/features/pretrain stages run with.
-
-    Pretraining on other tasks gets its own demo store (``demos.tasks`` = those tasks), so
-    its collect stage never reuses a store that lacks them.
-    """
-    others = tuple(train_cfg.pretrain.tasks)
-    if others and set(others) != set(tasks):
-        return train_cfg.replace(**{"demos.tasks": others})
-    return train_cfg
-
-
 def method_stage_keys(cfg: DNActConfig, method: MethodSpec | str, tasks: Sequence[str] | None = None,
                       suite: Sequence[str] | None = None, seed: int | None = None) -> dict[str, str | None]:
-    """The ``dnact_rl.pipeline`` stage keys a method runs (equal keys = one shared stage output)."""
-    from dnact_rl.pipeline import stage_key
+    """The ``dnact_rl.pipeline`` stage keys a method runs (equal keys = one shared stage output; None = no such stage)."""
+    from dnact_rl import pipeline
 
     spec = METHODS[method] if isinstance(method, str) else method
     tasks = list(tasks if tasks is not None else default_tasks(cfg))
     train_cfg, _ = method_config(cfg.replace(**{"demos.tasks": tuple(tasks)}), spec, tasks, suite)
     if seed is not None:
         train_cfg = seed_config(train_cfg, seed)
-    out: dict[str, str | None] = {"collect": stage_key(train_cfg, "collect"), "pretrain_collect": None,
-                                  "features": None, "pretrain": None}
-    if train_cfg.variant.use_pretrained_encoder:
-        pre = _pretrain_cfg(train_cfg, tasks)
-        out.update(pretrain_collect=stage_key(pre, "collect"), features=stage_key(pre, "features"),
-                   pretrain=stage_key(pre, "pretrain"))
-    out["train"] = stage_key(train_cfg, "train")
-    return out
-
-
-class _Stages:
-    """Runs (or reuses) stages through ``pipeline.run_stage``, each in a nested tracking run when it runs;
-    ``ran`` records the stages actually run, as ``(stage, key)``."""
-
-    def __init__(self, workdir: Path, tracker: Any) -> None:
-        self.workdir = workdir
-        self.tracker = tracker
-        self.ran: list[tuple[str, str]] = []
-
-    def __call__(self, stage: str, cfg: DNActConfig, run_name: str, **inputs: Any) -> Path:
-        from dnact_rl.pipeline import run_stage
-
-        tracker = self.tracker
-
-        @contextlib.contextmanager
-        def tracking():
-            with tracker.stage_run(run_name):
-                yield tracker
-
-        res = run_stage(stage, cfg, self.workdir, tracking=tracking if tracker is not None else None, **inputs)
-        if res.ran:
-            self.ran.append((stage, res.key))
-        return res.folder
+    return pipeline.method_stage_keys(train_cfg, spec.inference_overrides)
 
 
 def _jsonable(obj: Any) -> Any:
@@ -264,7 +222,7 @@ def compare_methods(cfg: DNActConfig, methods: Sequence[str] | str | None, workd
     cfg = cfg.replace(**{"demos.tasks": tuple(tasks)})
     factory = logger_factory or (lambda c, w: MLflowTracker.from_config(c, w))
     tracker = factory(cfg, root)
-    stages = _Stages(root, tracker)
+    ran: list[tuple[str, str]] = []
     results: dict[str, MethodResult] = {}
     failures: dict[str, str] = {}
 
@@ -273,10 +231,9 @@ def compare_methods(cfg: DNActConfig, methods: Sequence[str] | str | None, workd
         if tracker is not None:
             tracker.log_config(cfg)
             tracker.log_params({"compare": {"methods": [m.name for m in specs], "tasks": tasks}})
-        demo_dir = stages("collect", cfg, "collect")
         for spec in specs:
             try:
-                results[spec.name] = _run_method(spec, cfg, tasks, demo_dir, stages, log_models, progress)
+                results[spec.name] = _run_method(spec, cfg, tasks, root, tracker, ran, log_models, progress)
             except Exception as e:  # noqa: BLE001 - recorded or re-raised below
                 if not keep_going:
                     raise
@@ -326,48 +283,33 @@ def compare_methods(cfg: DNActConfig, methods: Sequence[str] | str | None, workd
             for n, r in results.items():
                 tracker.log_metrics({f"{n}/success/mean": r.final.overall().mean, f"{n}/best/success/mean": r.best.overall().mean})
     return ComparisonResult(methods=results, tables=tables, figures=figures, markdown=md,
-                            mlflow_run_id=parent_id if tracker is not None else None, stages_ran=list(stages.ran),
+                            mlflow_run_id=parent_id if tracker is not None else None, stages_ran=ran,
                             failures=failures)
 
 
-def _run_method(spec: MethodSpec, cfg: DNActConfig, tasks: list[str], demo_dir: Path, stages: _Stages,
-                log_models: bool, progress: bool) -> MethodResult:
-    """One method's stages: [collect, features, pretrain of its encoder] → train per seed → evaluate."""
-    from dnact_rl.pipeline import method_name, stage_dir, stage_status
+def _run_method(spec: MethodSpec, cfg: DNActConfig, tasks: list[str], workdir: Path, tracker: Any,
+                ran: list[tuple[str, str]], log_models: bool, progress: bool) -> MethodResult:
+    """One method: the pipeline's stages for its config (``pipeline.run_stages`` in this process), in a tracking run
+    of its own that is opened only when a stage runs; the stages that ran are appended to ``ran`` as ``(stage, key)``."""
+    from dnact_rl.pipeline import LocalExecutor, log_pretrain_pictures, plan_stages
 
     train_cfg, eval_cfg = method_config(cfg, spec, tasks)
-    pre_cfg = _pretrain_cfg(train_cfg, tasks) if train_cfg.variant.use_pretrained_encoder else None
-    seeds = train_seeds(train_cfg)
-    name = method_name(eval_cfg)
-    finished = stage_status(eval_cfg, stages.workdir, "evaluate", name)
-    if finished.done:  # an earlier run evaluated this method: reuse it, open no tracking run
-        return MethodResult(name=spec.name, evaluation=Evaluation.load(finished.folder), evaluate_dir=finished.folder,
-                            train_dirs=[stage_dir(stages.workdir, seed_config(train_cfg, s), "train", method_name(train_cfg))
-                                        for s in seeds],
-                            pretrain_dir=stage_dir(stages.workdir, pre_cfg, "pretrain") if pre_cfg is not None else None,
-                            reused=True)
-    tracker = stages.tracker
+    if not log_models:
+        train_cfg = train_cfg.replace(**{"tracking.register_model": False})
+    plan = plan_stages(train_cfg, workdir, inference_overrides=spec.inference_overrides)
+    out, pretrain_dir = plan.folders["evaluate"], plan.folders.get("pretrain")
+    train_dirs = list(plan.folders["train"].values())
+    if not plan.pending:  # an earlier run made every stage of this method: reuse it, open no tracking run
+        return MethodResult(name=spec.name, evaluation=Evaluation.load(out), evaluate_dir=out, train_dirs=train_dirs,
+                            pretrain_dir=pretrain_dir, reused=True)
     start = time.monotonic()
     run_cm = tracker.parent_run(spec.name, {"dnact.kind": "method", "dnact.method": spec.name}) if tracker else contextlib.nullcontext()
     with run_cm as run_id:
         if tracker is not None:
             tracker.log_config(eval_cfg)
             tracker.log_params({"method": {"name": spec.name, "label": spec.label}})
-        pretrain_dir = None
-        if pre_cfg is not None:
-            from dnact_rl.pipeline import log_pretrain_pictures
-
-            pre_demos = stages("collect", pre_cfg, "collect")
-            feats = stages("features", pre_cfg, f"features/{pre_cfg.features.extractor}", demos_dir=pre_demos,
-                           progress=progress)
-            pretrain_dir = stages("pretrain", pre_cfg, "pretrain", demos_dir=pre_demos, features_dir=feats, progress=progress)
-            log_pretrain_pictures(pretrain_dir, tracker)  # on every method run using this encoder
-        train_dirs = {s: stages("train", seed_config(train_cfg, s), f"train/seed{s}", name=method_name(train_cfg),
-                                demos_dir=demo_dir, pretrain_dir=pretrain_dir, progress=progress) for s in seeds}
-        out = stages("evaluate", eval_cfg, "evaluate", name=name, train_dirs=train_dirs,
-                     inference_overrides=dict(spec.inference_overrides))
+        ran.extend((c.stage, c.key) for c in plan.run(LocalExecutor(tracker=tracker, progress=progress)))
         ev = Evaluation.load(out)
-        version = None
         if tracker is not None:
             from dnact_rl.evaluation.report import log_evaluation_headline
             from dnact_rl.pipeline import headline_pictures
@@ -375,14 +317,7 @@ def _run_method(spec: MethodSpec, cfg: DNActConfig, tasks: list[str], demo_dir: 
             log_evaluation_headline(tracker, spec.label, ev.final, ev.best, ev.generalization,  # first: listed first
                                     wall_seconds=time.monotonic() - start, pictures=headline_pictures(out, pretrain_dir))
             tracker.log_metrics(ev.metrics())
-            if log_models and eval_cfg.tracking.register_model and not spec.inference_overrides:
-                # (a method defined by inference-only overrides shares another method's weights: not registered again)
-                model = eval_cfg.tracking.model_name if spec.name == "dnact" else f"{eval_cfg.tracking.model_name}-{spec.name}"
-                from dnact_rl.pipeline import policy_input_example
-
-                info = tracker.log_policy_model(ev.final_checkpoints[str(train_dirs[seeds[0]])], registered_model_name=model,
-                                                input_example=policy_input_example(demo_dir, train_cfg))
-                version = str(getattr(info, "registered_model_version", None) or "") or None
-    return MethodResult(name=spec.name, evaluation=ev, evaluate_dir=out, train_dirs=list(train_dirs.values()),
-                        pretrain_dir=pretrain_dir, mlflow_run_id=run_id if tracker is not None else None,
-                        model_version=version)
+            if pretrain_dir is not None:
+                log_pretrain_pictures(pretrain_dir, tracker)  # on every method run using this encoder
+    return MethodResult(name=spec.name, evaluation=ev, evaluate_dir=out, train_dirs=train_dirs,
+                        pretrain_dir=pretrain_dir, mlflow_run_id=run_id if tracker is not None else None)

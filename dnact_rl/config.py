@@ -68,6 +68,8 @@ class _Section:
     #: fields measured, not kept and removed from the code, with the value that meant "off": a saved config (a
     #: checkpoint's, a stage's) that has one at that value still loads; any other value is an error naming it
     _retired: dict[str, Any] = {}
+    #: fields renamed, old name → new name: a saved config that has the old name loads it into the new one
+    _renamed: dict[str, str] = {}
 
     def to_dict(self) -> dict[str, Any]:
         return json.loads(json.dumps(dataclasses.asdict(self)))
@@ -77,11 +79,16 @@ class _Section:
         hints = get_type_hints(cls)
         known = {f.name for f in dataclasses.fields(cls)}
         data = dict(data)
+        for old, new in cls._renamed.items():
+            if old in data and old not in known:
+                if new in data:
+                    raise ConfigError(f"{cls._section}.{old} was renamed {cls._section}.{new}; got both")
+                data[new] = data.pop(old)
         for name, off in cls._retired.items():
             if name in data and name not in known:
                 value = data.pop(name)
                 if value != off:
-                    raise ConfigError(f"{cls._section}.{name} was removed (measured and not kept: docs/tiny-preset.md, docs/paper-tasks.md); "
+                    raise ConfigError(f"{cls._section}.{name} was removed (measured and not kept: docs/experiments.md); "
                                       f"only its off value {off!r} loads, got {value!r}")
         unknown = set(data) - known
         if unknown:
@@ -143,6 +150,7 @@ class DemoConfig(_Section):
     """Expert demonstrations and keyframe extraction."""
 
     _section = "demos"
+    _retired = {"intermediate_every": 0}
     tasks: tuple[str, ...] = ()  # empty = every task of the suite
     demos_per_task: int = 50
     seed_offset: int = 0  # demo seeds are seed_offset + i; evaluation seeds start at 10_000
@@ -154,10 +162,6 @@ class DemoConfig(_Section):
     # (exact where contact holds the hand back, e.g. a door handle); "measured" = the TCP pose at
     # the keyframe frame (PerAct / the paper on RLBench; used for imports, which have no commands)
     target_pose: str = "commanded"
-    # PerAct's demo augmentation: every k-th recorded frame between two keyframe samples is stored as an extra
-    # sample with the next keyframe as its target (training reads them; the diagnostic and pretraining do not);
-    # 0 = none (the paper's keyframe samples only)
-    intermediate_every: int = 0
     # held-out demos (``<collect stage>/holdout``, never read by training) for the offline diagnostic
     # ``dnact diagnose``: seeds holdout_seed_offset + i, above every training attempt's seed and below
     # the evaluation seeds (eval.seed_base >= 10_000); 0 = collect none
@@ -167,9 +171,7 @@ class DemoConfig(_Section):
     def __post_init__(self) -> None:
         _positive(self, "demos_per_task", "velocity_threshold", "action_seq_len", "max_attempts_factor")
         _check(self.target_pose in ("commanded", "measured"), "demos.target_pose", "must be 'commanded' or 'measured'", self.target_pose)
-        _non_negative(self, "seed_offset", "stopped_buffer", "holdout_per_task", "intermediate_every")
-        _check(isinstance(self.intermediate_every, int) and not isinstance(self.intermediate_every, bool), "demos.intermediate_every",
-               "must be an int (0 = no intermediate samples)", self.intermediate_every)
+        _non_negative(self, "seed_offset", "stopped_buffer", "holdout_per_task")
         attempts = 1 + self.max_attempts_factor  # a task makes at most demos × (1 + factor) attempts, one seed each
         _check(self.holdout_per_task == 0 or self.holdout_seed_offset >= self.seed_offset + self.demos_per_task * attempts,
                "demos.holdout_seed_offset",
@@ -187,12 +189,13 @@ class FeatureConfig(_Section):
     """2D foundation-model features distilled by neural rendering, and the language encoder."""
 
     _section = "features"
+    _renamed = {"language_dim": "language_embed_dim"}
     extractor: str = "efficientnet"
     model_path: str | None = None  # local directory or hub id; None = the extractor's default
     feature_dim: int = 512
     language_encoder: str = "minilm"
     language_model_path: str | None = None
-    language_dim: int = 384
+    language_embed_dim: int = 384  # L: size of the language encoder's sentence embedding (LANG_EMB)
     batch_size: int = 16
     # internal layers tapped and concatenated (efficientnet: block indices, stable-diffusion:
     # UNet up-block indices, clip/dinov2: hidden-state indices; negative = from the end);
@@ -207,7 +210,7 @@ class FeatureConfig(_Section):
     def __post_init__(self) -> None:
         _check(self.extractor in EXTRACTORS, "features.extractor", f"must be one of {tuple(EXTRACTORS)}", self.extractor)
         _check(self.language_encoder in LANGUAGE_ENCODERS, "features.language_encoder", f"must be one of {LANGUAGE_ENCODERS}", self.language_encoder)
-        _positive(self, "feature_dim", "language_dim", "batch_size")
+        _positive(self, "feature_dim", "language_embed_dim", "batch_size")
         _check(all(isinstance(i, int) and not isinstance(i, bool) for i in self.layers), "features.layers", "must be a tuple of ints", self.layers)
         _check(isinstance(self.input_size, int) and self.input_size >= 0, "features.input_size", "must be an int >= 0 (0 = extractor default)", self.input_size)
         _check(isinstance(self.projection_seed, int) and self.projection_seed >= 0, "features.projection_seed", "must be an int >= 0", self.projection_seed)
@@ -256,16 +259,14 @@ class RenderConfig(_Section):
     near: float = 0.05
     far: float = 2.0
     feature_weight: float = 0.01  # lambda_feat
-    # start-up of the density, not given by the paper: the density head's initial bias b, so each voxel
-    # length of empty space starts with optical depth softplus(b) (-3: 0.049, ~50-80 % opacity across the
-    # box, "fog"; -6: 0.0025, transparent)
+    # the density head's initial bias b (not given by the paper): empty space starts with optical depth
+    # softplus(b) per voxel length (docs/paper-vs-code.md: -3 starts foggy, -6 transparent)
     density_bias_init: float = -3.0
-    # departure from the paper (off at the paper preset): standardise the 2D feature targets per channel
-    # with the training features' mean / std (saved with the encoder) before the lambda_feat-weighted
-    # loss; the paper's lambda_feat = 0.01 was set for Stable Diffusion features, not another extractor's scale
+    # departure (off at the paper preset): standardise the 2D feature targets per channel (statistics saved with
+    # the encoder); the paper's lambda_feat = 0.01 was set for Stable Diffusion features' scale
     normalize_features: bool = False
-    # departure from the paper (0 at the paper preset): weight of an L1 term on the rendered depth
-    # against the observed depth of each ray (metres), as DS-NeRF / GNFactor-style depth supervision
+    # departure (0 at the paper preset): weight of an L1 term on the rendered depth against the observed depth
+    # of each ray (metres), DS-NeRF-style depth supervision
     depth_weight: float = 0.0
 
     def __post_init__(self) -> None:
@@ -282,6 +283,7 @@ class PretrainConfig(_Section):
     """3D encoder pretraining by neural rendering."""
 
     _section = "pretrain"
+    _retired = {"lr_schedule": "constant", "lr_min_ratio": 0.05}  # a constant lr, as GNFactor / DNAct
     tasks: tuple[str, ...] = ()  # demos to pretrain on; empty = the training tasks (task-agnostic ablation: others)
     iterations: int = 20000
     lr: float = 5e-4
@@ -293,16 +295,11 @@ class PretrainConfig(_Section):
     eval_keyframes: int = 8  # held-out keyframes measured at every evaluation (PSNR before/after)
     eval_rays: int = 1024  # fixed rays per evaluated keyframe
     feature_stats_keyframes: int = 64  # training keyframes (evenly spaced) whose features give render.normalize_features' statistics
-    # "constant" (GNFactor's / DNAct's setting) or "cosine" decay to lr_min_ratio × lr at the last step (a departure)
-    lr_schedule: str = "constant"
-    lr_min_ratio: float = 0.05
 
     def __post_init__(self) -> None:
         _positive(self, "iterations", "lr", "log_every", "eval_every", "checkpoint_every", "eval_keyframes", "eval_rays",
                   "feature_stats_keyframes")
         _check(0 <= self.holdout_fraction < 1, "pretrain.holdout_fraction", "must be in [0, 1)", self.holdout_fraction)
-        _check(self.lr_schedule in ("constant", "cosine"), "pretrain.lr_schedule", "must be 'constant' or 'cosine'", self.lr_schedule)
-        _check(0 <= self.lr_min_ratio <= 1, "pretrain.lr_min_ratio", "must be in [0, 1]", self.lr_min_ratio)
 
 
 @dataclass
@@ -318,7 +315,7 @@ class PointNeXtConfig(_Section):
     num_neighbors: int = 16
     blocks_per_stage: int = 1
     # departure (0 at the paper preset): this fraction of the sampled points comes from points above
-    # above_height (world z, m; table top z = 0) — uniform sampling puts ~87 % of them on the table at tiny
+    # above_height (world z, m; table top z = 0), so the objects are not outnumbered by the table
     above_table_fraction: float = 0.0
     above_height: float = 0.01
     _retired = {"salient_colour": 0.0}
@@ -334,7 +331,8 @@ class FusionConfig(_Section):
     """Fusion decoder of set-abstraction layers → v_f."""
 
     _section = "fusion"
-    language_dim: int = 64
+    _renamed = {"language_dim": "language_proj_dim"}
+    language_proj_dim: int = 64  # LANG_EMB projected to this size before fusion
     proprio_dim: int = 32
     fused_dim: int = 1024
     sa_points: tuple[int, ...] = (512, 128)  # centroids of each set-abstraction layer
@@ -343,7 +341,7 @@ class FusionConfig(_Section):
     num_neighbors: int = 32
 
     def __post_init__(self) -> None:
-        _positive(self, "language_dim", "proprio_dim", "fused_dim", "num_neighbors")
+        _positive(self, "language_proj_dim", "proprio_dim", "fused_dim", "num_neighbors")
         _check(len(self.sa_points) == len(self.sa_widths) == len(self.sa_radius) and len(self.sa_points) > 0,
                "fusion.sa_points", "must have the same non-zero length as sa_widths and sa_radius", self.sa_points)
 
@@ -356,7 +354,7 @@ class DiffusionConfig(_Section):
     num_train_timesteps: int = 100
     num_inference_steps: int = 100
     beta_schedule: str = "squaredcos_cap_v2"
-    # widths chosen so the paper preset totals 11.1M parameters with the 4.72M 3D encoder (see README/agent.py)
+    # widths that bring the paper preset to the paper's 11.1M parameters with its 4.72M 3D encoder
     down_dims: tuple[int, ...] = (64, 128, 256)
     kernel_size: int = 5
     n_groups: int = 8
@@ -444,6 +442,7 @@ class TrainConfig(_Section):
     """Policy training."""
 
     _section = "train"
+    _retired = {"augment_recompute": True}  # augmentation recomputes v_s on the moved scene
     batch_size: int = 32
     lr: float = 5e-4
     lr_schedule: str = "constant"  # paper: no scheduler; "cosine" decays lr to lr_min_ratio × lr at the last step
@@ -456,19 +455,14 @@ class TrainConfig(_Section):
     augment: bool = True  # SE(3) augmentation
     augment_translation: float = 0.125
     augment_yaw_deg: float = 45.0
-    # with augmentation: True = recompute v_s through the frozen encoder on the moved scene every step
-    # (exact, as the baselines do); False = keep the cached v_s attached to the moved points (no encoder per step)
-    augment_recompute: bool = True
-    # departure (the tiny preset's augmentation): this many SE(3)-augmented copies of every keyframe sample are
-    # made once, before the v_s cache, and their v_s is computed through the frozen encoder on the moved scene —
-    # augmentation consistent with the cached v_s at no per-step encoder cost. 0 = off (paper).
+    # departure (0 = off, at every preset): this many SE(3)-augmented copies of every keyframe sample, made once
+    # before the v_s cache, their v_s computed on the moved scene — augmentation without the encoder per step
     augment_copies: int = 0
     # Each keyframe stores point_pool × pointnext.num_points sampled points (with their cached v_s);
     # every step draws a fresh pointnext.num_points of them, so the policy never sees one fixed sample.
     point_pool: int = 1
     buffer_storage: str = "memmap"  # "memmap" (LazyMemmapStorage) or "memory" (LazyTensorStorage)
-    # torch intra-op threads while training (0 = torch's default, one per core). Small models on few cores are
-    # faster on one: the ops are too small to split, and the second thread's hand-offs cost more than they save
+    # torch intra-op threads while training (0 = torch's default, one per core); small models on few cores train faster on one
     threads: int = 0
 
     def __post_init__(self) -> None:
@@ -478,8 +472,7 @@ class TrainConfig(_Section):
         _non_negative(self, "weight_decay", "augment_translation", "augment_yaw_deg", "lr_min_ratio")
         _check(self.lr_schedule in ("constant", "cosine"), "train.lr_schedule", "must be 'constant' or 'cosine'", self.lr_schedule)
         _check(self.lr_min_ratio <= 1.0, "train.lr_min_ratio", "must be <= 1", self.lr_min_ratio)
-        for f in ("augment", "augment_recompute"):
-            _check(isinstance(getattr(self, f), bool), f"train.{f}", "must be a bool", getattr(self, f))
+        _check(isinstance(self.augment, bool), "train.augment", "must be a bool", self.augment)
         _check(isinstance(self.point_pool, int) and self.point_pool >= 1, "train.point_pool", "must be an int >= 1", self.point_pool)
         _check(isinstance(self.augment_copies, int) and not isinstance(self.augment_copies, bool) and self.augment_copies >= 0,
                "train.augment_copies", "must be an int >= 0", self.augment_copies)
@@ -505,7 +498,7 @@ class EvalConfig(_Section):
     # Units are deterministic, so the results do not depend on it.
     workers: int = 0
     # episodes of one task in one unit (0 = all of them): smaller units share the workers evenly when tasks take
-    # unequal time (a MeatOffGrill episode takes ~3x a TurnTap one); each unit reloads the policy and the env
+    # unequal time; each unit reloads the policy and the env
     unit_episodes: int = 0
 
     def __post_init__(self) -> None:
@@ -604,7 +597,11 @@ class DNActConfig(_Section):
                     raise ConfigError(f"unknown config section {p!r} in override {key!r}")
                 node = node[p]
             if parts[-1] not in node:
-                raise ConfigError(f"unknown config field {key!r}")
+                section: Any = DNActConfig
+                for p in parts[:-1]:
+                    section = get_type_hints(section)[p]
+                new = section._renamed.get(parts[-1])
+                raise ConfigError(f"unknown config field {key!r}" + (f" (renamed {'.'.join([*parts[:-1], new])})" if new else ""))
             node[parts[-1]] = list(value) if isinstance(value, tuple) else value
         return DNActConfig.from_dict(data)
 
@@ -614,44 +611,38 @@ def paper_config() -> DNActConfig:
     # the paper's models: Stable Diffusion features, CLIP language (512-d); a pipeline without their weights at hand
     # stops before collecting (dnact_rl.features.require_feature_models)
     return DNActConfig(preset="paper", demos=DemoConfig(tasks=PAPER_TASKS),
-                       features=FeatureConfig(extractor="stable-diffusion", language_encoder="clip", language_dim=512))
+                       features=FeatureConfig(extractor="stable-diffusion", language_encoder="clip", language_embed_dim=512))
 
 
 def tiny_config() -> DNActConfig:
-    """Same architecture, scaled so the full pipeline runs on 2 CPU cores in minutes."""
+    """Same architecture, scaled so the full pipeline runs on 2 CPU cores in minutes (each value's evidence:
+    docs/experiments.md)."""
     return DNActConfig(
         preset="tiny",
         env=EnvConfig(image_size=64, max_keyframes=12),
-        # three language-conditioned tasks, two of the paper's: SlideBlock was replaced by MeatOffGrill (docs/tiny-preset.md
-        # "Measured": SlideBlock's push start, a relation between the block and a target 15-18 cm away, stayed at
-        # 0-4 % through seven levers; `--set demos.tasks=...` trains it)
+        # three language-conditioned tasks, two of the paper's; MeatOffGrill, not SlideBlock, whose push start no
+        # lever moved (docs/tiny-preset.md "The tiny preset's task set")
         demos=DemoConfig(demos_per_task=25, action_seq_len=4,
                          tasks=("DNAct-TurnTap-v0", "DNAct-LiftCylinder-v0", "DNAct-MeatOffGrill-v0")),
         features=FeatureConfig(feature_dim=64, batch_size=8, input_size=128),
         voxel=VoxelConfig(resolution=32),
-        # pretraining that reconstructs the scene (docs/tiny-preset.md "Pretraining at the tiny preset"): full-resolution width 16
-        # (4 lost the voxel colours), transparent start, standardised EfficientNet targets, depth term (a departure),
-        # 8 position frequencies (the table is the same in every scene), 600 steps (held-out PSNR still rising at 400)
+        # pretraining that reconstructs the scene: docs/tiny-preset.md "Pretraining at the tiny preset"
         encoder=EncoderConfig(widths=(16, 16, 16, 32, 32, 64), out_channels=16),
         render=RenderConfig(hidden_dim=64, num_layers=2, ray_batch=256, num_samples=24, num_importance=8, pos_freqs=8, dir_freqs=2,
                             density_bias_init=-6.0, normalize_features=True, depth_weight=0.1),
         pretrain=PretrainConfig(iterations=600, lr=2e-3, log_every=20, eval_every=100, checkpoint_every=200, eval_keyframes=4),
-        # half of the points above the table (uniform draws put ~87 % on it; the objects had ~15 of 512)
+        # half of the points above the table, where the objects are
         pointnext=PointNeXtConfig(num_points=512, width=16, num_stages=2, stride=4, radius=0.08, num_neighbors=8,
                                   above_table_fraction=0.5),
-        fusion=FusionConfig(language_dim=32, proprio_dim=16, fused_dim=128, sa_points=(64, 16), sa_widths=(64, 128), sa_radius=(0.15, 0.3), num_neighbors=8),
+        fusion=FusionConfig(language_proj_dim=32, proprio_dim=16, fused_dim=128, sa_points=(64, 16), sa_widths=(64, 128), sa_radius=(0.15, 0.3), num_neighbors=8),
         diffusion=DiffusionConfig(down_dims=(32, 64), kernel_size=3, step_embed_dim=32, cond_embed_dim=64, num_inference_steps=100),
-        # point-vote translation: a global xyz regressor fits these few demos to only ~2.4 cm in 3000 CPU steps
-        # language that selects: whitened instruction codes FiLM the vote; rotation reads the voted points
+        # point-vote translation and language that selects (docs/paper-vs-code.md "Departures")
         policy=PolicyConfig(hidden_dim=128, translation="point_vote", instruction_whitening=True, language_film=True, pooled_heads=True),
-        # the vote is told which points should win (held-out LiftCylinder k0: the height followed the instruction,
-        # the xy landed between the cylinders — every point voted a long offset); 5° bins smoothed over ±1 bin
+        # the vote is told which points should win; 5° rotation bins smoothed over ±1 bin
         loss=LossConfig(vote_heatmap=1.0, rot_smoothing=1.0),
         train=TrainConfig(batch_size=16, lr=1e-3, lr_schedule="cosine", iterations=3000, checkpoint_every=1000, log_every=25, augment=False,
                           point_pool=4, buffer_storage="memory"),
-        # one trained policy, 25 test episodes per task (the paper's count; 10 gave ±25-point intervals);
-        # the paper preset trains one policy per seed and runs 25 episodes on each of 3 seeds; units of 5 episodes
-        # keep both workers busy to the end (whole-task units: MeatOffGrill's two took 6 of the stage's 8 minutes)
+        # one trained policy, the paper's 25 test episodes per task; units of 5 episodes keep both workers busy
         eval=EvalConfig(episodes_per_task=25, seeds=(0,), validation_episodes=2, train_per_seed=False, unit_episodes=5),
     )
 
@@ -667,13 +658,12 @@ def paper_tasks_config() -> DNActConfig:
         "pretrain.iterations": 1000,
         "pretrain.checkpoint_every": 500,
         "pretrain.eval_every": 250,
-        # 16000 steps (one thread makes them affordable): held-out selection 81 % at step 16000 of a longer run
-        # vs 76 % after 8000, fit 96 vs 90 % (docs/paper-tasks.md "Levers")
+        # held-out selection rose from 8000 to 16000 steps (docs/paper-tasks.md "Levers tried on this task set")
         "train.iterations": 16000,
-        # two checkpoints on validation: a third of the evaluate stage's episodes, not half (the best one is tested too)
+        # two checkpoints chosen between on validation (the best one is tested too)
         "train.checkpoint_every": 8000,
         "train.log_every": 50,
-        # one torch thread: 8.5 steps/s on one, 6.7 on two, same data on this 2-core VM (docs/paper-tasks.md)
+        # one torch thread trains faster on a 2-core VM (docs/paper-tasks.md "Throughput")
         "train.threads": 1,
     })
 

@@ -86,6 +86,27 @@ class MotionPlan:
 
 
 @dataclass
+class PlanContext:
+    """What one plan's validity check (:meth:`PandaPlanner.is_valid`) allows; :meth:`PandaPlanner.plan` fills it in.
+
+    start: ``(7,)`` start configuration; near_start: obstacles the arm touches at the start, allowed while it stays
+    within ``NEAR_START`` rad of it; start_self_pairs: self-collision link pairs already in contact at the start;
+    held: the grasped objects attached to the TCP, each ``(FCL CollisionObject, pose relative to the TCP (7,),
+    bounding-sphere centre, radius)``; check_held: whether the held objects are checked against the obstacles (not
+    while solving IK); held_ignore: obstacles the held objects may touch (at the start and at the goal); checks:
+    collision checks made so far (the plan's ``collision_checks``). The default allows nothing beyond the obstacles.
+    """
+
+    start: np.ndarray = field(default_factory=lambda: np.zeros(ARM_DOF))
+    near_start: frozenset[str] = frozenset()
+    start_self_pairs: frozenset[tuple[str, str]] = frozenset()
+    held: tuple = ()
+    check_held: bool = False
+    held_ignore: frozenset[str] = frozenset()
+    checks: int = 0
+
+
+@dataclass
 class _SceneObject:
     name: str
     environment: bool  # static / kinematic (table, fixtures) vs movable
@@ -146,20 +167,13 @@ class PandaPlanner:
         self.lower = limits[:ARM_DOF, 0].astype(np.float64)
         self.upper = limits[:ARM_DOF, 1].astype(np.float64)
         self._rng = np.random.default_rng(0 if seed is None else seed)
-        self._checks = 0
+        # the scene as last mirrored (sync) and the obstacles now in the FCL world (_activate)
         self._obstacles: dict[str, _SceneObject] = {}
         self._active: set[str] = set()
-        self._ignore_self_pairs: set[tuple[str, str]] = set()
         self._fingers = np.zeros(2)
         self._env_names: set[str] = set()
         self._base = _robot_base_pose(self.robot)
         self._active_objects: dict[str, list] = {}  # name -> FCL CollisionObjects of active obstacles
-        self._attached: list = []  # (FCL CollisionObject, pose relative to the TCP) of grasped objects
-        self._attached_names: tuple[str, ...] = ()
-        self._attached_ignore: set[str] = set()
-        self._check_attached = False
-        self._near_start: set[str] = set()  # obstacles touched at the start: allowed only near it
-        self._start_q = np.zeros(ARM_DOF)
 
     # ------------------------------------------------------------------ robot state
     def current_qpos(self) -> np.ndarray:
@@ -183,9 +197,6 @@ class PandaPlanner:
             self.world.remove_normal_object(name)
         self._active = set()
         self._active_objects = {}
-        self._attached, self._attached_names, self._attached_ignore = [], (), set()
-        self._check_attached = False
-        self._near_start = set()
         self._obstacles = {}
         for obj in _scene_objects(self.env):
             self._obstacles[obj.name] = obj
@@ -210,14 +221,15 @@ class PandaPlanner:
             self._active_objects[name] = fcl_objects
         self._active = set(names)
 
-    def _attach_grasped(self, start: np.ndarray) -> tuple[str, ...]:
-        """Attach the objects the gripper holds (ManiSkill's ``is_grasping``) to the TCP; they stop being obstacles."""
+    def _grasped(self, start: np.ndarray) -> tuple[tuple[str, ...], tuple]:
+        """The objects the gripper holds (ManiSkill's ``is_grasping``) at ``start``, attached to the TCP:
+        ``(names, attached)``, ``attached`` as :attr:`PlanContext.held`; they stop being obstacles."""
         from mplib.pymp.collision_detection import fcl
 
         agent = self.env.agent
         tcp = self.forward_kinematics(start)
         inv = pose_inverse(tcp)
-        names = []
+        names, attached = [], []
         for name, obj in self._obstacles.items():
             if obj.environment or obj.actor is None:
                 continue
@@ -235,27 +247,26 @@ class PandaPlanner:
                 geom, local = g
                 rel = pose_multiply(inv, pose_multiply(world_pose, local))
                 co = fcl.CollisionObject(geom, rel[:3], rel[3:])
-                self._attached.append((co, rel, *_bounding_sphere(geom, rel)))
+                attached.append((co, rel, *_bounding_sphere(geom, rel)))
             names.append(name)
-        self._attached_names = tuple(names)
-        return self._attached_names
+        return tuple(names), tuple(attached)
 
-    def _attached_collisions(self, q_arm: np.ndarray) -> set[str]:
-        """Active obstacles the held objects overlap at ``q_arm``."""
+    def _held_collisions(self, q_arm: np.ndarray, attached: tuple, ignore: frozenset[str] = frozenset()) -> set[str]:
+        """Active obstacles, other than ``ignore``, the ``attached`` objects (:attr:`PlanContext.held`) overlap at ``q_arm``."""
         from mplib.pymp.collision_detection import fcl
 
-        if not self._attached:
+        if not attached:
             return set()
         tcp = self.forward_kinematics(q_arm)
         request = fcl.CollisionRequest()
         rot = quat_to_matrix(tcp[3:])
         held = []
-        for co, rel, center, radius in self._attached:
+        for co, rel, center, radius in attached:
             co.set_transformation(pose_multiply(tcp, rel))
             held.append((co, rot @ center + tcp[:3], radius))  # centre: TCP-frame → world
         hit: set[str] = set()
         for name, objects in self._active_objects.items():
-            if name in self._attached_ignore:
+            if name in ignore:
                 continue
             for other, o_center, o_radius in objects:
                 if any(np.linalg.norm(c - o_center) <= r + o_radius and fcl.collide(co, other, request).is_collision()
@@ -267,9 +278,9 @@ class PandaPlanner:
     def _set_q(self, q_arm: np.ndarray) -> None:
         self.model.set_qpos(np.concatenate([q_arm, self._fingers]), True)
 
-    def _collisions(self, q_arm: np.ndarray) -> tuple[set[str], set[tuple[str, str]]]:
-        """(objects in contact with the arm, self-collision link pairs) at ``q_arm``."""
-        self._checks += 1
+    def _collisions(self, q_arm: np.ndarray, ctx: PlanContext) -> tuple[set[str], set[tuple[str, str]]]:
+        """(objects in contact with the arm, self-collision link pairs) at ``q_arm``; counts the check in ``ctx``."""
+        ctx.checks += 1
         self._set_q(q_arm)
         objects: set[str] = set()
         for r in self.world.collide_with_others():
@@ -280,20 +291,24 @@ class PandaPlanner:
         pairs = {tuple(sorted((r.link_name1, r.link_name2))) for r in self.world.self_collide()}
         return objects, pairs
 
-    def is_valid(self, q_arm: np.ndarray) -> bool:
-        """Inside joint limits, no self-collision (beyond pairs colliding at the start), no active obstacle."""
+    def is_valid(self, q_arm: np.ndarray, ctx: PlanContext | None = None) -> bool:
+        """Inside joint limits, no self-collision (beyond ``ctx``'s pairs colliding at the start), no active obstacle
+        (beyond what ``ctx`` allows near the start), held objects clear (when ``ctx`` checks them)."""
+        ctx = PlanContext() if ctx is None else ctx
         if np.any(q_arm < self.lower - 1e-6) or np.any(q_arm > self.upper + 1e-6):
             return False
-        objects, pairs = self._collisions(q_arm)
-        if objects and not (objects <= self._near_start and np.max(np.abs(q_arm - self._start_q)) < NEAR_START):
+        objects, pairs = self._collisions(q_arm, ctx)
+        if objects and not (objects <= ctx.near_start and np.max(np.abs(q_arm - ctx.start)) < NEAR_START):
             return False
-        if not pairs <= self._ignore_self_pairs:
+        if not pairs <= ctx.start_self_pairs:
             return False
-        return not (self._check_attached and self._attached_collisions(q_arm))
+        return not (ctx.check_held and self._held_collisions(q_arm, ctx.held, ctx.held_ignore))
 
     # ------------------------------------------------------------------ IK
-    def inverse_kinematics(self, target_pose: np.ndarray, seed_qpos: np.ndarray, restarts: int | None = None) -> tuple[np.ndarray | None, str | None]:
-        """Arm configuration ``(7,)`` reaching the world TCP ``target_pose`` ``(7,)``, valid under the active obstacles.
+    def inverse_kinematics(self, target_pose: np.ndarray, seed_qpos: np.ndarray, restarts: int | None = None,
+                           ctx: PlanContext | None = None) -> tuple[np.ndarray | None, str | None]:
+        """Arm configuration ``(7,)`` reaching the world TCP ``target_pose`` ``(7,)``, valid under the active obstacles
+        (:meth:`is_valid` with ``ctx``).
 
         Returns ``(q, None)`` or ``(None, reason)``.
         """
@@ -301,6 +316,7 @@ class PandaPlanner:
         local = pose_multiply(pose_inverse(self._base), target_pose)
         mask = [False] * ARM_DOF + [True, True]
         n = self.ik_restarts if restarts is None else restarts
+        ctx = PlanContext() if ctx is None else ctx
         best, best_dist, reasons = None, np.inf, set()
         seed = np.asarray(seed_qpos, dtype=np.float64)[:ARM_DOF]
         for attempt in range(n + 1):
@@ -315,7 +331,7 @@ class PandaPlanner:
             if np.any(q < self.lower) or np.any(q > self.upper):
                 reasons.add("joint limits")
                 continue
-            if not self.is_valid(q):
+            if not self.is_valid(q, ctx):
                 reasons.add("collision")
                 continue
             dist = float(np.max(np.abs(q - seed)))
@@ -341,51 +357,51 @@ class PandaPlanner:
             return MotionPlan(False, np.zeros((0, ARM_DOF)), "none", error="target quaternion has zero norm")
         target_pose[3:] /= np.linalg.norm(target_pose[3:])
         t0 = time.perf_counter()
-        self._checks = 0
         self.sync()
         start = self.current_qpos()[:ARM_DOF]
         start = np.clip(start, self.lower, self.upper)
 
         # obstacles: what the collision flag allows, minus what is touched at the start
-        held = self._attach_grasped(start)
+        held, attached = self._grasped(start)
         self._activate(set(self._obstacles) - set(held))
-        touched_start, self._ignore_self_pairs = self._collisions(start)
+        ctx = PlanContext(start=start.copy(), held=attached)
+        touched_start, start_pairs = self._collisions(start, ctx)
         wanted = set(self._env_names) if ignore_collisions else set(self._obstacles)
         wanted -= set(held)
         # what the arm touches now may be touched while it stays near the start configuration
-        self._start_q, self._near_start = start.copy(), touched_start & wanted
+        ctx.near_start, ctx.start_self_pairs = frozenset(touched_start & wanted), frozenset(start_pairs)
         self._activate(wanted & self._env_names)  # IK goals must avoid the environment and the robot itself
-        goal, err = self.inverse_kinematics(target_pose, start)
+        goal, err = self.inverse_kinematics(target_pose, start, ctx=ctx)
         ik_time = time.perf_counter() - t0
         if goal is None:
             return MotionPlan(False, np.zeros((0, ARM_DOF)), "none", error=err, ik_time=ik_time,
-                              collision_checks=self._checks, ignored=tuple(sorted(touched_start)))
+                              collision_checks=ctx.checks, ignored=tuple(sorted(touched_start)))
         # movable objects the arm must touch at the goal are not obstacles
         self._activate(wanted)
-        touched_goal, _ = self._collisions(goal)
+        touched_goal, _ = self._collisions(goal, ctx)
         movable_goal = {n for n in touched_goal if n not in self._env_names}
         wanted -= movable_goal
         self._activate(wanted)
         # held objects: may touch at the goal what they touch there (placing), and what they touch now
-        self._attached_ignore = self._attached_collisions(start) | self._attached_collisions(goal)
-        self._check_attached = bool(self._attached)
+        ctx.held_ignore = frozenset(self._held_collisions(start, attached) | self._held_collisions(goal, attached))
+        ctx.check_held = bool(attached)
         ignored = tuple(sorted(touched_start | movable_goal | set(held)))
 
         t1 = time.perf_counter()
-        path = self._linear_path(start, target_pose)
+        path = self._linear_path(start, target_pose, ctx)
         method = "linear"
-        if path is None and self._motion_valid(start, goal):
+        if path is None and self._motion_valid(start, goal, ctx):
             path, method = np.stack([start, goal]), "joint_interpolation"
         if path is None:
-            path, err = self._rrt_connect(start, goal)
+            path, err = self._rrt_connect(start, goal, ctx)
             method = "rrt_connect"
             if path is None:
                 return MotionPlan(False, np.zeros((0, ARM_DOF)), "none", goal_qpos=goal, error=err, ik_time=ik_time,
-                                  plan_time=time.perf_counter() - t1, collision_checks=self._checks, ignored=ignored)
+                                  plan_time=time.perf_counter() - t1, collision_checks=ctx.checks, ignored=ignored)
         return MotionPlan(True, path, method, goal_qpos=path[-1], ik_time=ik_time, plan_time=time.perf_counter() - t1,
-                          collision_checks=self._checks, ignored=ignored, held=held)
+                          collision_checks=ctx.checks, ignored=ignored, held=held)
 
-    def _linear_path(self, start: np.ndarray, target_pose: np.ndarray) -> np.ndarray | None:
+    def _linear_path(self, start: np.ndarray, target_pose: np.ndarray, ctx: PlanContext) -> np.ndarray | None:
         """Straight Cartesian TCP line as joint waypoints, or None when any step fails."""
         current = self.forward_kinematics(start)
         dist = float(np.linalg.norm(target_pose[:3] - current[:3]))
@@ -405,24 +421,24 @@ class PandaPlanner:
             if not ok or np.max(np.abs(q_new - q)) > max_jump:
                 return None
             err_p, err_r = self._pose_error(q_new, pose)
-            if err_p > 1e-3 or err_r > math.radians(0.5) or not self.is_valid(q_new):
+            if err_p > 1e-3 or err_r > math.radians(0.5) or not self.is_valid(q_new, ctx):
                 return None
             q = q_new
             path.append(q.copy())
         return np.asarray(path)
 
-    def _motion_valid(self, a: np.ndarray, b: np.ndarray) -> bool:
+    def _motion_valid(self, a: np.ndarray, b: np.ndarray, ctx: PlanContext) -> bool:
         """Every configuration on the joint-space segment a → b (every ``validity_resolution`` rad) is valid."""
         n = max(2, int(math.ceil(float(np.max(np.abs(b - a))) / self.validity_resolution)) + 1)
-        return all(self.is_valid(a + t * (b - a)) for t in np.linspace(0.0, 1.0, n))
+        return all(self.is_valid(a + t * (b - a), ctx) for t in np.linspace(0.0, 1.0, n))
 
-    def _rrt_connect(self, start: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray | None, str | None]:
+    def _rrt_connect(self, start: np.ndarray, goal: np.ndarray, ctx: PlanContext) -> tuple[np.ndarray | None, str | None]:
         from ompl import base as ob
         from ompl import geometric as og
 
-        if not self.is_valid(start):
+        if not self.is_valid(start, ctx):
             return None, "start configuration is in collision"
-        if not self.is_valid(goal):
+        if not self.is_valid(goal, ctx):
             return None, "goal configuration is in collision"
         space = ob.RealVectorStateSpace(ARM_DOF)
         bounds = ob.RealVectorBounds(ARM_DOF)
@@ -431,7 +447,7 @@ class PandaPlanner:
             bounds.setHigh(i, float(self.upper[i]))
         space.setBounds(bounds)
         ss = og.SimpleSetup(space)
-        ss.setStateValidityChecker(lambda s: self.is_valid(np.fromiter((s[i] for i in range(ARM_DOF)), dtype=np.float64, count=ARM_DOF)))
+        ss.setStateValidityChecker(lambda s: self.is_valid(np.fromiter((s[i] for i in range(ARM_DOF)), dtype=np.float64, count=ARM_DOF), ctx))
         si = ss.getSpaceInformation()
         extent = float(np.linalg.norm(self.upper - self.lower))
         si.setStateValidityCheckingResolution(self.validity_resolution / extent)

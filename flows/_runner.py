@@ -1,4 +1,4 @@
-"""Shared wiring for the stage flows: configs, task runners, MLflow runs, Prefect-mapped units, and faults.
+"""Shared wiring for the flows: configs, task runners, MLflow runs, Prefect-mapped units, and faults.
 
 Faults: simulator units run where a dead worker is replaced (:func:`units_runner`); a unit task is retried by
 Prefect unless its error is one a retry cannot fix (:func:`retry_unless_known_fault`); and a project error or a
@@ -15,7 +15,6 @@ from typing import Any, Iterator
 
 from dnact_rl.config import DNActConfig, make_config
 from dnact_rl.errors import DNActError, is_disk_error
-from dnact_rl.pipeline import stage_status
 from dnact_rl.runtime import default_workers
 
 log = logging.getLogger(__name__)
@@ -34,22 +33,6 @@ def resolve_config(config_json: str | None, preset: str, overrides: dict[str, An
     """A config from JSON (what flows pass around) or from a preset plus dotted overrides."""
     cfg = DNActConfig.from_json(config_json) if config_json else make_config(preset)
     return cfg.replace(**overrides) if overrides else cfg
-
-
-def call_stage(task, cfg: DNActConfig, workdir: str | Path, stage: str, name: str | None = None, submit: bool = False,
-               **params: Any):
-    """Call a stage ``task`` with its cache key; Prefect's cache is refreshed when the stage's manifest is invalid.
-
-    The task receives ``config_json``, ``workdir``, ``stage``, ``key`` and ``params`` (paths of
-    upstream outputs, tracking ids) and returns the stage folder. Its body calls
-    ``dnact_rl.pipeline.run_stage``, which itself skips work whose manifest is valid. ``submit=True``
-    returns a Prefect future instead (to run several stages side by side on the flow's task runner).
-    """
-    status = stage_status(cfg, workdir, stage, name)
-    log.info("stage %s: %s", stage, "cached" if status.done else "runs")
-    t = task.with_options(refresh_cache=not status.done)
-    call = t.submit if submit else t
-    return call(config_json=cfg.to_json(), workdir=str(workdir), stage=stage, key=status.key, **params)
 
 
 def mapped(task):
@@ -167,20 +150,15 @@ def parent_tracking(cfg: DNActConfig, workdir: str | Path, tracking_uri: str | N
 
 
 @contextlib.contextmanager
-def stage_logger(tracking: dict[str, Any] | None, stage: str, cfg: DNActConfig) -> Iterator[Any]:
-    """A nested MLflow run for one stage under the pipeline's parent run (None when untracked)."""
+def attached_tracker(tracking: dict[str, Any] | None) -> Iterator[Any]:
+    """A tracker whose current run is the pipeline's parent run (opened by the flow, maybe in another process),
+    for a stage task to nest its stage run under (``pipeline.stage_tracking``); None when untracked."""
     if not tracking:
         yield None
         return
     tracker = _tracker(tracking)
-    with tracker.attach(tracking["parent_run_id"]), tracker.stage_run(stage):
-        tracker.log_config(cfg)
+    with tracker.attach(tracking["parent_run_id"]):
         yield tracker
-
-
-def stage_tracking(tracking: dict[str, Any] | None, stage: str, cfg: DNActConfig):
-    """``run_stage``'s ``tracking``: :func:`stage_logger`, opened only when the stage runs."""
-    return lambda: stage_logger(tracking, stage, cfg)
 
 
 def tracking_ids(tracking: dict[str, Any] | None) -> dict[str, Any] | None:

@@ -27,6 +27,7 @@ def deployments(preset: str = "tiny", workdir: str = "runs/served", by_module: b
     """
     from prefect.types.entrypoint import EntrypointType
 
+    from dnact_rl.pipeline import STAGES
     from flows.collect_demos import collect_demos_flow
     from flows.dnact_pipeline import dnact_pipeline
     from flows.evaluate import evaluate_flow
@@ -38,7 +39,7 @@ def deployments(preset: str = "tiny", workdir: str = "runs/served", by_module: b
     kind = {"entrypoint_type": EntrypointType.MODULE_PATH} if by_module else {}
     return [
         dnact_pipeline.to_deployment(name="dnact-pipeline", parameters=dict(base), tags=["dnact"],
-                                     description="collect → features → pretrain → train → evaluate", **kind),
+                                     description=" → ".join(s.name for s in STAGES), **kind),
         collect_demos_flow.to_deployment(name="collect-demos", parameters=dict(base), tags=["dnact", "stage"], **kind),
         extract_features_flow.to_deployment(name="extract-features", parameters=dict(base), tags=["dnact", "stage"], **kind),
         pretrain_flow.to_deployment(name="pretrain", parameters=dict(base), tags=["dnact", "stage"], **kind),

@@ -7,12 +7,9 @@ from typing import Any
 
 from prefect import flow
 
-from flows._runner import default_workdir, one_line_known_faults, parent_tracking, task_runner_for
-from flows.collect_demos import collect
-from flows.evaluate import evaluate
-from flows.extract_features import extract
-from flows.pretrain import pretrain
-from flows.train import train
+from flows._runner import default_workdir, one_line_known_faults, parent_tracking, task_runner_for, tracking_ids
+from flows.evaluate import results_table
+from flows.stages import PrefectExecutor
 
 
 def pipeline_config(preset: str = "tiny", tasks: list[str] | None = None, features: str | None = None,
@@ -42,7 +39,8 @@ def dnact_pipeline(preset: str = "tiny", tasks: list[str] | None = None, workdir
                    no_diffusion: bool = False, actions_from_diffusion: bool = False,
                    pretrain_tasks: list[str] | None = None, overrides: dict[str, Any] | None = None,
                    config_json: str | None = None) -> dict:
-    """collect → features → pretrain → train → evaluate; returns stage folders and the results table.
+    """The pipeline's stages (``dnact_rl.pipeline.STAGES``) through the one runner, each stage call that runs a
+    Prefect task; returns the stage folders and the results table.
 
     ``config_json`` (a full config) takes precedence over ``preset`` and the option flags. The run holds the
     workdir's writer lock (:func:`dnact_rl.locks.writer_lock`; ``python -m flows.full_pipeline`` takes it before
@@ -51,7 +49,7 @@ def dnact_pipeline(preset: str = "tiny", tasks: list[str] | None = None, workdir
     from dnact_rl.config import DNActConfig
     from dnact_rl.features import require_feature_models
     from dnact_rl.locks import writer_lock
-    from dnact_rl.pipeline import method_name
+    from dnact_rl.pipeline import method_name, run_stages
 
     one_line_known_faults()
     cfg = DNActConfig.from_json(config_json) if config_json else pipeline_config(
@@ -62,15 +60,19 @@ def dnact_pipeline(preset: str = "tiny", tasks: list[str] | None = None, workdir
     start, run_name = time.monotonic(), f"pipeline-{name}"
     with writer_lock(workdir, command=f"pipeline flow {run_name} ({cfg.preset})"), \
             parent_tracking(cfg, workdir, tracking_uri, run_name=run_name) as tracking:
-        demos = collect(cfg, workdir)
-        feats = extract(cfg, workdir, demos)
-        pre = pretrain(cfg, workdir, demos, feats, tracking=tracking) if cfg.variant.use_pretrained_encoder else None
-        trained = train(cfg, workdir, demos, pre, name=name, tracking=tracking)
-        ev = evaluate(cfg, workdir, trained, name=name, tracking=tracking)
-        _log_summary(tracking, run_name, ev["results_dir"], pre, time.monotonic() - start)
-    return {"demos": demos, "features": feats, "pretrain": pre, "train": trained, "results_dir": str(ev["results_dir"]),
-            "table": ev["table"], "diagnosis": _diagnosis_table(trained),
+        folders = run_stages(cfg, workdir, executor=PrefectExecutor(tracking_ids(tracking))).folders
+        results_dir, pre = folders["evaluate"], folders.get("pretrain")
+        table = results_table(results_dir, name, tracking)
+        _log_summary(tracking, run_name, results_dir, pre, time.monotonic() - start)
+    trained = {s: str(p) for s, p in folders["train"].items()}
+    return {"demos": str(folders["collect"]), "pretrain_demos": _str(folders.get("pretrain_collect")),
+            "features": _str(folders.get("features")), "pretrain": _str(pre), "train": trained,
+            "results_dir": str(results_dir), "table": table, "diagnosis": _diagnosis_table(trained),
             "tracking_uri": tracking["tracking_uri"], "parent_run_id": tracking["parent_run_id"]}
+
+
+def _str(path: Path | None) -> str | None:
+    return None if path is None else str(path)
 
 
 def _diagnosis_table(trained: dict) -> str:

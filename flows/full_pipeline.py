@@ -1,4 +1,4 @@
-"""The main job: collect → features → pretrain → train → evaluate, as one Prefect flow.
+"""The main job: every pipeline stage, from the demos to the evaluation, as one Prefect flow.
 
 ``python -m flows.full_pipeline`` (or ``dnact pipeline``, the same options) runs the tiny preset
 with embedded defaults that need no setup: Prefect's temporary local server, MLflow on SQLite in

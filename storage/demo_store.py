@@ -42,12 +42,10 @@ Tensors (``S`` control steps, ``K`` keyframe samples, ``C`` cameras):
   observation), ``action (K, 9)`` (target: the next keyframe's pose — commanded by the expert
   action that reached it, or measured there, see ``meta.target_pose`` — gripper open state and
   ignore_collisions flag);
-* ``intermediate.<key>`` — optional (``demos.intermediate_every > 0``, PerAct's "demo
-  augmentation"): observations of frames *between* two keyframe samples, with the same keys as
-  ``keyframes``; row ``e`` is paired with the target of the keyframe sample it follows
-  (``keyframe_index[e]``), so ``action`` repeats that sample's target. ``meta`` then holds
-  ``num_intermediate_samples``;
 * ``extra.<name>`` — anything else (e.g. the expert's commanded keyframe actions).
+
+Tensors under any other prefix (older stores may hold ``intermediate.<key>`` rows) are checksummed
+with the rest and otherwise ignored.
 
 The point cloud is **derived on load** (``POINT_MAP``/``POINT_MASK`` from depth + intrinsics +
 extrinsics with :func:`envs.observation.depth_to_point_map` and :func:`envs.observation.crop_mask`
@@ -123,9 +121,7 @@ class Episode:
 
     ``keyframes`` (batch ``[K]``) holds :data:`dnact_rl.keys.OBSERVATION_KEYS`,
     :data:`dnact_rl.keys.TARGET_KEYS` and ``ACTION`` (plus ``frame``); ``steps`` (batch ``[S]``)
-    the per-control-step records; ``meta`` the JSON metadata (see the module docstring);
-    ``intermediate`` (batch ``[E]``, the same keys; ``None`` when none were stored) the frames
-    between keyframe samples, each with the targets of the sample it follows.
+    the per-control-step records; ``meta`` the JSON metadata (see the module docstring).
     """
 
     episode_id: str
@@ -134,11 +130,10 @@ class Episode:
     steps: TensorDict
     extra: dict[str, torch.Tensor] = field(default_factory=dict)
     path: Path | None = None
-    intermediate: TensorDict | None = None
 
 
 def _put_rows(tensors: dict[str, torch.Tensor], episode_id: str, group: str, rows: Mapping[str, Any] | TensorDict) -> int:
-    """Validate one group of observation rows (``keyframes`` / ``intermediate``), add them to ``tensors``; returns the row count."""
+    """Validate one group of observation rows (``keyframes``), add them to ``tensors``; returns the row count."""
     rows = dict(rows.items()) if isinstance(rows, TensorDict) else dict(rows)
     missing = [k for k in STORED_KEYFRAME_KEYS if k not in rows]
     if missing:
@@ -154,7 +149,7 @@ def _put_rows(tensors: dict[str, torch.Tensor], episode_id: str, group: str, row
         raise ValueError(f"episode {episode_id}: {group}.rgb must be uint8, got {tensors[f'{group}.{keys.RGB}'].dtype}")
     a = tensors[f"{group}.{keys.ACTION}"]
     if a.shape[1:] != (9,):
-        raise ValueError(f"episode {episode_id}: {group}.action must be ({'K' if group == 'keyframes' else 'E'}, 9), got {tuple(a.shape)}")
+        raise ValueError(f"episode {episode_id}: {group}.action must be (K, 9), got {tuple(a.shape)}")
     return int(n)
 
 
@@ -267,12 +262,11 @@ class DemoStore:
         keyframes: Mapping[str, Any] | TensorDict,
         extra: Mapping[str, Any] | None = None,
         overwrite: bool = False,
-        intermediate: Mapping[str, Any] | TensorDict | None = None,
     ) -> Path:
         """Write one episode atomically; an existing id is an error unless ``overwrite``.
 
-        ``intermediate``: optional rows with the keyframe keys (see the module docstring). A write that fails
-        (full disk, read-only folder) raises the ``OSError`` naming the episode's file and leaves the store as it was."""
+        A write that fails (full disk, read-only folder) raises the ``OSError`` naming the episode's file and
+        leaves the store as it was."""
         path = self.path_of(episode_id)
         if path.exists() and not overwrite:
             raise DemoStoreError(f"episode {episode_id} already exists at {path}")
@@ -296,12 +290,6 @@ class DemoStore:
         if K == 0:
             raise ValueError(f"episode {episode_id}: no keyframe samples")
         counts = {"num_steps": int(S), "num_keyframe_samples": int(K)}
-        if intermediate is not None:
-            E = _put_rows(tensors, episode_id, "intermediate", intermediate)
-            index = tensors[f"intermediate.{keys.KEYFRAME_INDEX}"]
-            if E and (int(index.min()) < 0 or int(index.max()) >= K):
-                raise ValueError(f"episode {episode_id}: intermediate.keyframe_index must lie in [0, {K}), got {index.tolist()}")
-            counts["num_intermediate_samples"] = int(E)
         for k, v in (extra or {}).items():
             tensors[f"extra.{k}"] = _to_tensor(v, f"extra.{k}")
         doc = {
@@ -370,7 +358,6 @@ class DemoStore:
         bounds = as_bounds(meta["bounds"] if bounds is None else bounds)
         T = int(meta["action_seq_len"] if action_seq_len is None else action_seq_len)
         kf = {k[len("keyframes."):]: v for k, v in tensors.items() if k.startswith("keyframes.")}
-        mid = {k[len("intermediate."):]: v for k, v in tensors.items() if k.startswith("intermediate.")}
         steps = {k[len("steps."):]: v for k, v in tensors.items() if k.startswith("steps.")}
         extra = {k[len("extra."):]: v for k, v in tensors.items() if k.startswith("extra.")}
         K = kf[keys.ACTION].shape[0]
@@ -385,14 +372,6 @@ class DemoStore:
         out[keys.TARGET_COLLISION] = (action[:, 8] > 0.5).to(torch.int64)
         out[keys.ACTION_SEQ] = action_sequences(action, T, bounds)
         keyframes = TensorDict(out, batch_size=[K])
-        intermediate = None
-        if mid:
-            E = mid[keys.ACTION].shape[0]
-            rows = _observation_rows(mid, bounds, path)
-            follows = mid[keys.KEYFRAME_INDEX].to(torch.int64)
-            for k in (keys.TASK_ID, keys.VARIATION, keys.KEYFRAME_INDEX, *keys.TARGET_KEYS):
-                rows[k] = keyframes[k][follows]  # the targets of the keyframe sample each row follows
-            intermediate = TensorDict(rows, batch_size=[E])
         S = next(iter(steps.values())).shape[0] if steps else 0
         return Episode(
             episode_id=episode_id,
@@ -401,7 +380,6 @@ class DemoStore:
             steps=TensorDict(steps, batch_size=[S]),
             extra=extra,
             path=path,
-            intermediate=intermediate,
         )
 
     def verify(self, episode_ids: Iterable[str] | None = None) -> dict[str, str]:
@@ -428,6 +406,50 @@ class DemoStore:
         for eid in self.failed_ids():
             out.setdefault(eid.split("/")[0], {"episodes": 0, "failed": 0, "keyframes": 0})["failed"] += 1
         return out
+
+
+
+class DemoStores:
+    """Several demo stores read as one (the training tasks' and the pretraining-only tasks'): an episode id names
+    its task, so stores of different tasks never share one, and a shared id is an error naming both stores."""
+
+    def __init__(self, roots: Iterable[str | Path]) -> None:
+        self.stores = [DemoStore(r) for r in roots]
+        self._store_of: dict[str, DemoStore] = {}
+        for store in self.stores:
+            for eid in store.episode_ids():
+                if eid in self._store_of:
+                    raise DemoStoreError(f"episode {eid} is in both {self._store_of[eid].root} and {store.root}")
+                self._store_of[eid] = store
+
+    def _store(self, episode_id: str) -> DemoStore:
+        try:
+            return self._store_of[episode_id]
+        except KeyError:
+            raise DemoStoreError(f"episode {episode_id} is in none of {[str(s.root) for s in self.stores]}") from None
+
+    def episode_ids(self, env_id: str | None = None) -> list[str]:
+        """The stores' ids, store by store (each store's sorted)."""
+        return [eid for store in self.stores for eid in store.episode_ids(env_id)]
+
+    def read_header(self, episode_id: str) -> dict[str, Any]:
+        return self._store(episode_id).read_header(episode_id)
+
+    def load_raw(self, episode_id: str, verify: bool = True) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+        return self._store(episode_id).load_raw(episode_id, verify=verify)
+
+    def load_episode(self, episode_id: str, **kwargs: Any) -> Episode:
+        return self._store(episode_id).load_episode(episode_id, **kwargs)
+
+
+def open_demo_stores(roots: str | Path | Iterable[str | Path]) -> DemoStore | DemoStores:
+    """One store for one folder, :class:`DemoStores` for several."""
+    if isinstance(roots, (str, Path)):
+        return DemoStore(roots)
+    roots = list(roots)
+    if not roots:
+        raise DemoStoreError("expected at least one demo store folder, got none")
+    return DemoStore(roots[0]) if len(roots) == 1 else DemoStores(roots)
 
 
 def _json_default(o: Any) -> Any:

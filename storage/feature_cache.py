@@ -392,11 +392,12 @@ def _camera_names_of(meta: dict[str, Any], count: int, default: Sequence[str]) -
     return None
 
 
-def _demo_episodes(demo_dir: Path, default_cameras: Sequence[str]) -> tuple[list[str], Iterator[EpisodeImages]]:
+def _demo_episodes(demo_dirs: str | Path | Sequence[str | Path],
+                   default_cameras: Sequence[str]) -> tuple[list[str], Iterator[EpisodeImages]]:
     from dnact_rl import keys
-    from storage.demo_store import DemoStore
+    from storage.demo_store import open_demo_stores
 
-    store = DemoStore(demo_dir)
+    store = open_demo_stores(demo_dirs)
     ids = list(store.episode_ids())
 
     def gen() -> Iterator[EpisodeImages]:
@@ -409,9 +410,10 @@ def _demo_episodes(demo_dir: Path, default_cameras: Sequence[str]) -> tuple[list
     return [str(i) for i in ids], gen()
 
 
-def build_feature_cache(demo_dir: str | Path, cache_dir: str | Path, cfg: Any, progress: bool = True, *,
-                        rebuild: bool = False, extractor: Any = None) -> Path:
-    """Compute (or reuse) the features of every keyframe image of the demo store ``demo_dir`` into ``cache_dir``.
+def build_feature_cache(demo_dir: str | Path | Sequence[str | Path], cache_dir: str | Path, cfg: Any, progress: bool = True,
+                        *, rebuild: bool = False, extractor: Any = None) -> Path:
+    """Compute (or reuse) the features of every keyframe image of the demo store ``demo_dir`` (or of several stores,
+    :class:`storage.demo_store.DemoStores`) into ``cache_dir``.
 
     ``cfg`` is a ``DNActConfig`` (or a ``FeatureConfig``); ``extractor`` overrides
     ``make_extractor(cfg)``. A cache of another extractor configuration in ``cache_dir``
@@ -423,7 +425,7 @@ def build_feature_cache(demo_dir: str | Path, cache_dir: str | Path, cfg: Any, p
     env = getattr(cfg, "env", None)
     default_cameras = tuple(env.camera_names) if env is not None else ()
     extractor = extractor if extractor is not None else make_extractor(fc)
-    ids, episodes = _demo_episodes(Path(demo_dir), default_cameras)
+    ids, episodes = _demo_episodes(demo_dir, default_cameras)
     cache, stats = build_from_episodes(episodes, cache_dir, extractor, batch_size=fc.batch_size, rebuild=rebuild,
                                        progress=progress, total=len(ids), keep_only=ids)
     log.info("feature cache %s: %d episodes computed (%d images, %.1fs), %d reused, %d removed", cache.root,

@@ -26,7 +26,7 @@ def _obs(cfg, *shape, seed=0):
         K.POINT_MASK: torch.rand(*shape, C, H, W, generator=g) > 0.2,
         K.RGB: torch.randint(0, 256, (*shape, C, H, W, 3), generator=g, dtype=torch.uint8),
         K.PROPRIO: torch.randn(*shape, 18, generator=g),
-        K.LANG_EMB: torch.randn(*shape, cfg.features.language_dim, generator=g),
+        K.LANG_EMB: torch.randn(*shape, cfg.features.language_embed_dim, generator=g),
     }, batch_size=shape)
 
 
@@ -130,7 +130,7 @@ def test_paper_preset_has_11_1M_parameters_and_runs_a_forward_pass():
     assert n == 4096
     lo, hi = torch.tensor(cfg.env.bounds)
     td = TensorDict({K.POINTS: lo + (hi - lo) * torch.rand(2, n, 3), K.POINT_RGB: torch.rand(2, n, 3),
-                     K.SEMANTIC_FEATURES: torch.randn(2, n, 64), K.LANG_EMB: torch.randn(2, cfg.features.language_dim),
+                     K.SEMANTIC_FEATURES: torch.randn(2, n, 64), K.LANG_EMB: torch.randn(2, cfg.features.language_embed_dim),
                      K.PROPRIO: torch.randn(2, 18)}, [2])
     with torch.no_grad():
         out = net(td)
@@ -149,7 +149,7 @@ def test_actor_drives_the_torchrl_env():
     from dnact_rl.config import EnvConfig
 
     env_cfg = EnvConfig(camera_names=("front",), image_size=32, max_keyframes=2)
-    cfg = make_config("smoke", **{"features.language_dim": 16, "env.camera_names": ("front",), "env.image_size": 32})
+    cfg = make_config("smoke", **{"features.language_embed_dim": 16, "env.camera_names": ("front",), "env.image_size": 32})
     env = make_env("DNAct-SlideBlock-v0", seed=0, config=env_cfg, language_encoder=HashedBagOfWords(16))
     try:
         actor = make_actor(cfg, encoder=VoxelUNet3D(cfg.encoder)).eval()

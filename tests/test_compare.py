@@ -46,6 +46,20 @@ def test_task_agnostic_pretraining_uses_only_other_tasks():
         method_config(cfg, METHODS["task-agnostic"], tasks=SUITE, suite=SUITE)
 
 
+def test_task_agnostic_pretrains_on_the_five_suite_tasks_outside_the_papers_ten():
+    """The paper's DNAct*: the 3D encoder pretrained on five tasks that are neither trained nor evaluated on (no
+    generalization variant among them)."""
+    import envs
+    from dnact_rl.config import PAPER_TASKS
+
+    for preset in ("paper-tasks", "paper"):
+        train_cfg, _ = method_config(make_config(preset), METHODS["task-agnostic"])
+        assert train_cfg.demos.tasks == PAPER_TASKS
+        assert train_cfg.pretrain.tasks == ("DNAct-LiftCylinder-v0", "DNAct-OpenDoor-v0", "DNAct-PushButton-v0",
+                                            "DNAct-PutInBowl-v0", "DNAct-StackBlocks-v0")
+        assert set(train_cfg.pretrain.tasks) <= set(envs.list_tasks()) - set(PAPER_TASKS)
+
+
 def test_resolve_methods_rejects_unknown_names():
     assert [m.name for m in resolve_methods("dnact, lfs")] == ["dnact", "lfs"]
     assert len(resolve_methods(None)) == len(METHODS)
@@ -58,20 +72,33 @@ def test_resolve_methods_rejects_unknown_names():
 def test_methods_share_exactly_the_stages_their_configs_share():
     cfg = make_config("smoke")
     k = {m: method_stage_keys(cfg, m, tasks=SUITE[:1], suite=SUITE) for m in METHODS}
-    # the same demos for every method; task-agnostic's store holds its pretraining tasks' demos as well
-    assert len({v["collect"] for m, v in k.items() if m != "task-agnostic"}) == 1
-    assert k["task-agnostic"]["collect"] != k["dnact"]["collect"]
+    # the same demos for every method, task-agnostic's too: its pretraining tasks' demos are a stage of their own
+    assert len({v["collect"] for v in k.values()}) == 1
+    assert k["task-agnostic"]["pretrain_collect"] and all(v["pretrain_collect"] is None for m, v in k.items() if m != "task-agnostic")
     # training flags only: the pretrained encoder is shared, training is not
     assert k["no-diffusion"]["pretrain"] == k["dnact"]["pretrain"] and k["no-diffusion"]["train"] != k["dnact"]["train"]
     # an inference-time switch shares the trained weights too
     assert k["diffusion-actions"]["train"] == k["dnact"]["train"]
     # another feature extractor: new features and encoder, same demos
     assert k["dinov2"]["features"] != k["dnact"]["features"] and k["dinov2"]["pretrain"] != k["dnact"]["pretrain"]
-    # learning from scratch skips pretraining; task-agnostic pretrains on its own demos
-    assert k["lfs"]["pretrain"] is None
-    assert k["task-agnostic"]["pretrain_collect"] != k["dnact"]["collect"]
+    # learning from scratch skips pretraining (and its features); task-agnostic pretrains on its own demos
+    assert k["lfs"]["pretrain"] is None and k["lfs"]["features"] is None
+    assert k["task-agnostic"]["pretrain"] != k["dnact"]["pretrain"]
     # one policy per evaluation seed
     assert method_stage_keys(cfg, "dnact", SUITE[:1], SUITE, seed=1)["train"] != method_stage_keys(cfg, "dnact", SUITE[:1], SUITE, seed=0)["train"]
+
+
+def test_task_agnostic_pretraining_is_one_config_whichever_path_runs_it():
+    """`dnact compare --methods task-agnostic` and `dnact pipeline --pretrain-tasks <the other tasks>` run the same
+    stages, and their training demos are DNAct's."""
+    from dnact_rl import pipeline
+    from flows.dnact_pipeline import pipeline_config
+
+    cfg = make_config("smoke")
+    compared = method_stage_keys(cfg, "task-agnostic", tasks=SUITE[:1], suite=SUITE)
+    via_flag = pipeline.method_stage_keys(pipeline_config("smoke", list(SUITE[:1]), pretrain_tasks=list(SUITE[1:])))
+    assert compared == via_flag
+    assert via_flag["collect"] == pipeline.method_stage_keys(pipeline_config("smoke", list(SUITE[:1])))["collect"]
 
 
 def test_a_method_and_the_cli_flag_of_the_same_ablation_are_one_config():
@@ -123,6 +150,7 @@ def test_comparison_at_the_smoke_preset_gives_one_run_per_method_with_matching_m
     assert {r.data.params["variant.actions_from_diffusion"] for r in runs} == {"true", "false"}
     # registered policies load back and act on an observation of the suite env
     assert tracker.latest_model_version(f"{cfg.tracking.model_name}-lfs") == "1"
+    assert tracker.model_version_by_alias(f"{cfg.tracking.model_name}-lfs", "champion") == "1"  # as the flows register
     model = tracker.load_model(f"models:/{cfg.tracking.model_name}/{tracker.latest_model_version(cfg.tracking.model_name)}")
     import envs
     from dnact_rl import keys
@@ -213,10 +241,8 @@ def test_compare_and_the_pipeline_evaluate_the_same_checkpoint_identically(compa
     lfs = res.methods["lfs"]
     flow_cfg = pipeline_config("smoke", [GEN_TASK], lfs=True, overrides={"eval.generalization": True})
     seeds = train_seeds(flow_cfg)
-    assert [pipeline.stage_dir(workdir, seed_config(flow_cfg, s), "train", pipeline.method_name(flow_cfg))
-            for s in seeds] == lfs.train_dirs
-    out = pipeline.run_stage("evaluate", flow_cfg, tmp_path, name=pipeline.method_name(flow_cfg),
-                             train_dirs=dict(zip(seeds, map(str, lfs.train_dirs)))).folder
+    assert [pipeline.stage_dir(workdir, seed_config(flow_cfg, s), "train") for s in seeds] == lfs.train_dirs
+    out = pipeline.run_stages(flow_cfg, tmp_path, given={"train": dict(zip(seeds, lfs.train_dirs))}).folders["evaluate"]
     flow_ev = Evaluation.load(out)
     variants = [v for v in envs.list_generalization_tasks() if envs.task_spec(v).generalization_of == GEN_TASK]
     assert lfs.generalization is not None and list(lfs.generalization.tasks) == list(flow_ev.generalization.tasks) == variants

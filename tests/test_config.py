@@ -22,7 +22,7 @@ def test_paper_preset_has_paper_sizes():
     assert c.voxel.resolution == 100 and c.voxel.in_channels == 10
     assert c.encoder.out_channels == 64
     assert c.pointnext.num_points == 4096 and c.pointnext.width == 32
-    assert (c.fusion.language_dim, c.fusion.proprio_dim, c.fusion.fused_dim) == (64, 32, 1024)
+    assert (c.fusion.language_proj_dim, c.fusion.proprio_dim, c.fusion.fused_dim) == (64, 32, 1024)
     assert c.features.feature_dim == 512 and c.policy.rotation_bins == 72
     assert c.diffusion.num_train_timesteps == 100
     assert (c.train.batch_size, c.train.lr, c.train.weight_decay, c.train.iterations) == (32, 5e-4, 1e-6, 50000)
@@ -95,7 +95,9 @@ def test_cli_version_and_config_show():
 
 
 @pytest.mark.parametrize("section, field, off, on", [("policy", "relational_vote", False, True), ("policy", "scene_tokens", 0, 16),
-                                                     ("pointnext", "salient_colour", 0.0, 0.4), ("render", "extra_views", 0, 21)])
+                                                     ("pointnext", "salient_colour", 0.0, 0.4), ("render", "extra_views", 0, 21),
+                                                     ("train", "augment_recompute", True, False), ("demos", "intermediate_every", 0, 10),
+                                                     ("pretrain", "lr_schedule", "constant", "cosine"), ("pretrain", "lr_min_ratio", 0.05, 0.1)])
 def test_a_retired_switch_loads_from_a_saved_config_only_when_off(section, field, off, on):
     """Switches measured and not kept left the code; a checkpoint's config that still lists one (off) loads."""
     data = make_config("tiny").to_dict()
@@ -106,3 +108,30 @@ def test_a_retired_switch_loads_from_a_saved_config_only_when_off(section, field
         DNActConfig.from_dict(data)
     with pytest.raises(ConfigError, match="unknown config field"):
         make_config("tiny", **{f"{section}.{field}": off})
+
+
+@pytest.mark.parametrize("section, old, new", [("features", "language_dim", "language_embed_dim"),
+                                               ("fusion", "language_dim", "language_proj_dim")])
+def test_a_renamed_field_loads_from_a_saved_config_under_its_new_name(section, old, new):
+    """Checkpoints and stage configs written before the rename carry the old name; their value lands in the new field."""
+    data = make_config("tiny").to_dict()
+    data[section][old] = data[section].pop(new) * 2
+    loaded = DNActConfig.from_dict(data)
+    assert getattr(getattr(loaded, section), new) == 2 * getattr(getattr(make_config("tiny"), section), new)
+    data[section][new] = 8
+    with pytest.raises(ConfigError, match=rf"{section}\.{old} was renamed {section}\.{new}; got both"):
+        DNActConfig.from_dict(data)
+    with pytest.raises(ConfigError, match=rf"unknown config field '{section}\.{old}' \(renamed {section}\.{new}\)"):
+        make_config("tiny", **{f"{section}.{old}": 8})
+
+
+def test_the_three_language_sizes_have_three_names():
+    c = make_config("paper")
+    assert (c.features.language_embed_dim, c.fusion.language_proj_dim) == (512, 64)
+    from dnact_rl.agent import DNActModel
+
+    model = DNActModel(make_config("smoke"))
+    smoke = make_config("smoke")
+    assert model.fusion.language_proj.in_features == smoke.features.language_embed_dim
+    assert model.fusion.language_proj.out_features == smoke.fusion.language_proj_dim
+    assert model.heads.translation.film_dim == (smoke.features.language_embed_dim if smoke.policy.language_film else 0)

@@ -169,7 +169,7 @@ def test_swapping_the_instruction_of_a_trained_toy_policy_moves_its_selection(tm
     cfg = make_config("smoke", **{"variant.use_pretrained_encoder": False, "variant.use_diffusion": False,
                                   "train.iterations": steps, "train.checkpoint_every": steps, "train.batch_size": 16,
                                   "train.lr_schedule": "constant", "train.buffer_storage": "memory", "train.log_every": 50})
-    lang = torch.nn.functional.normalize(torch.randn(2, cfg.features.language_dim, generator=torch.Generator().manual_seed(0)), dim=-1)
+    lang = torch.nn.functional.normalize(torch.randn(2, cfg.features.language_embed_dim, generator=torch.Generator().manual_seed(0)), dim=-1)
     res = train_policy(cfg, toy_dataset(cfg, 32, seed=1, lang=lang), tmp_path, progress=False)
     model, encoder, ck_cfg = load_model(res.checkpoint)
     heldout = toy_dataset(cfg, 20, seed=2, lang=lang)  # scenes the policy never saw
@@ -281,14 +281,16 @@ def test_holdout_seeds_never_overlap_training_or_evaluation_seeds():
 
 
 def test_collect_stage_units_put_heldout_demos_in_their_own_store_and_seed_range(tmp_path):
-    from dnact_rl.pipeline import HOLDOUT, collect_units
+    from dnact_rl.pipeline import HOLDOUT, collect_units, pretrain_demos_config
 
     cfg = make_config("tiny", **{"pretrain.tasks": ("DNAct-OpenDoor-v0",)})
     units = collect_units(cfg, tmp_path)
     train = [u for u in units if Path(u["store"]).name == "store"]
     held = [u for u in units if Path(u["store"]).name == HOLDOUT]
-    assert {u["task"] for u in train} == set(cfg.demos.tasks) | {"DNAct-OpenDoor-v0"}
+    assert {u["task"] for u in train} == set(cfg.demos.tasks)  # the pretraining-only tasks have a stage of their own
     assert {u["task"] for u in held} == set(cfg.demos.tasks)  # only the tasks the policy is trained on
+    others = collect_units(pretrain_demos_config(cfg), tmp_path / "other")
+    assert [(Path(u["store"]).name, u["task"]) for u in others] == [("store", "DNAct-OpenDoor-v0")]  # no held-out demos
     assert all(u["seed_offset"] == 5_000 and u["demos_per_task"] == 10 for u in held)
     assert all("seed_offset" not in u for u in train)
     none = collect_units(cfg.replace(**{"demos.holdout_per_task": 0}), tmp_path)

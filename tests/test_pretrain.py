@@ -160,6 +160,30 @@ def test_load_encoder_rejects_other_checkpoints(tmp_path):
         load_encoder(tmp_path / "ck")
 
 
+@pytest.mark.parametrize("tasks, scenes", [(("Synthetic-B-v0",), 6), (("Synthetic-A-v0", "Synthetic-B-v0"), 12)])
+def test_pretraining_reads_the_episodes_of_its_tasks_from_every_store(tmp_path, tasks, scenes):
+    """The training tasks' store and the pretraining-only tasks' store are read as one; only the pretraining tasks'
+    keyframes are scenes (two episodes of three keyframes per store)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent / "storage"))
+    from synthetic_demos import synthetic_episode
+
+    from dnact_rl.pretrain import pretrain_encoder
+    from storage.demo_store import DemoStore
+    from storage.feature_cache import build_feature_cache
+
+    stores = [tmp_path / "a", tmp_path / "b"]
+    for i, (root, env_id) in enumerate(zip(stores, ("Synthetic-A-v0", "Synthetic-B-v0"))):
+        for seed in range(2):
+            DemoStore(root).write_episode(**synthetic_episode(env_id=env_id, seed=seed, task_id=i, size=16))
+    cfg = _smoke_cfg(2, **{"pretrain.tasks": tasks, "pretrain.holdout_fraction": 0.5})
+    build_feature_cache(stores, tmp_path / "features", cfg, progress=False)
+    res = pretrain_encoder(cfg, stores, tmp_path / "features", tmp_path / "out", progress=False)
+    assert res.metrics["train_scenes"] + res.metrics["holdout_scenes"] == scenes
+
+
 def test_cli_reports_missing_folders_as_usage_errors(tmp_path, capsys):
     from dnact_rl.cli import main
 
@@ -189,16 +213,3 @@ def test_pretraining_on_collected_demos_raises_psnr(tmp_path):
     assert m["holdout_psnr_after"] > m["holdout_psnr_before"] + 2.0, m
     assert m["train_loss_last"] < m["train_loss_first"], m
     assert load_encoder(res.checkpoint).out_channels == cfg.encoder.out_channels
-
-
-def test_pretrain_learning_rate_is_constant_or_a_cosine_from_lr_to_its_floor():
-    from dnact_rl.train.loop import scheduled_lr
-
-    const = make_config("tiny")
-    assert {scheduled_lr(const.pretrain, s) for s in (1, 300, 600)} == {const.pretrain.lr}
-    cos = make_config("tiny", **{"pretrain.lr_schedule": "cosine", "pretrain.lr_min_ratio": 0.1})
-    lrs = [scheduled_lr(cos.pretrain, s) for s in range(1, cos.pretrain.iterations + 1)]
-    assert lrs[0] == pytest.approx(cos.pretrain.lr) and lrs[-1] == pytest.approx(0.1 * cos.pretrain.lr)
-    assert all(a >= b for a, b in zip(lrs, lrs[1:]))
-    with pytest.raises(ConfigError, match="pretrain.lr_schedule"):
-        make_config("tiny", **{"pretrain.lr_schedule": "step"})

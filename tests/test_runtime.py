@@ -175,7 +175,7 @@ import resource, torch, dnact_rl
 from dnact_rl.modules.q_heads import PointVoteTranslationHead
 torch.set_num_threads(1)
 torch.manual_seed(0)
-head = PointVoteTranslationHead(128, 35, 128, 0.25, language_dim=32)
+head = PointVoteTranslationHead(128, 35, 128, 0.25, film_dim=32)
 fused, xyz, feats, lang = torch.randn(16, 128), torch.rand(16, 512, 3), torch.randn(16, 512, 35), torch.randn(16, 32)
 def step():
     t, p, l = head(fused, xyz, feats, lang)

@@ -39,7 +39,7 @@ def synthetic_dataset(cfg, num_tasks: int = 2, episodes_per_task: int = 2, keyfr
     n, T = cfg.pointnext.num_points * cfg.train.point_pool, cfg.demos.action_seq_len  # the stored point pool
     rows = []
     for task in range(num_tasks):
-        lang = torch.randn(cfg.features.language_dim, generator=g)
+        lang = torch.randn(cfg.features.language_embed_dim, generator=g)
         for ep in range(episodes_per_task):
             bins = torch.randint(18, 54, (keyframes, 3), generator=g)
             quat = bins_to_quaternion(bins, 72)
@@ -286,6 +286,30 @@ def test_learning_from_scratch_trains_without_an_encoder(tmp_path):
     assert K.SEMANTIC_FEATURES not in actor.out_keys
 
 
+def test_a_checkpoint_written_before_the_renames_and_removals_loads(tmp_path):
+    """Checkpoints of older code name the language sizes ``language_dim`` and list removed switches at their off values."""
+    import json
+
+    cfg = smoke_cfg(**{"train.iterations": 1, "variant.use_pretrained_encoder": False, "variant.use_diffusion": False})
+    res = train_policy(cfg, synthetic_dataset(cfg), tmp_path, progress=False)
+    meta_path = res.checkpoint / "meta.json"
+    doc = json.loads(meta_path.read_text())
+    meta = doc["meta"]
+    meta["language_dim"] = meta.pop("language_embed_dim")
+    old = meta["config"]
+    old["features"]["language_dim"] = old["features"].pop("language_embed_dim")
+    old["fusion"]["language_dim"] = old["fusion"].pop("language_proj_dim")
+    old["train"]["augment_recompute"] = True
+    old["demos"]["intermediate_every"] = 0
+    old["pretrain"].update(lr_schedule="constant", lr_min_ratio=0.05)
+    meta_path.write_text(json.dumps(doc))
+    actor, loaded = load_policy(res.checkpoint)
+    assert loaded.to_dict() == cfg.to_dict()
+    data = synthetic_dataset(cfg)[:2].select(K.POINT_MAP, K.POINT_MASK, K.RGB, K.PROPRIO, K.LANG_EMB)
+    with torch.no_grad():
+        assert actor(data)[K.ACTION].shape == (2, 9)
+
+
 def test_train_threads_hold_while_training_and_are_restored_after(tmp_path):
     cfg = smoke_cfg(**{"train.iterations": 1, "train.threads": 1, "variant.use_pretrained_encoder": False,
                        "variant.use_diffusion": False})
@@ -367,18 +391,15 @@ def test_params_cli_prints_every_module_and_the_total(capsys):
     assert "11,318,424" in text  # with CLIP's 512-d instruction embedding (MiniLM's 384-d: 11,310,232)
 
 
-def test_augmentation_can_keep_the_cached_features_without_the_encoder(tmp_path):
-    cfg = smoke_cfg(**{"train.iterations": 2, "train.augment": True, "train.augment_recompute": False})
+def test_augmentation_recomputes_the_features_so_a_cache_alone_is_not_enough(tmp_path):
+    cfg = smoke_cfg(**{"train.iterations": 2, "train.augment": True})
     data = synthetic_dataset(cfg)
-    cache = compute_semantic_features(data, VoxelUNet3D(cfg.encoder), cfg)
-    data = data.exclude(K.POINT_MAP, K.POINT_MASK, K.RGB)  # no observation images: nothing to recompute from
-    data[K.SEMANTIC_FEATURES] = cache[K.SEMANTIC_FEATURES]
-    res = train_policy(cfg, data, tmp_path, encoder=None, progress=False)
-    assert res.metrics["loss"] > 0
+    data[K.SEMANTIC_FEATURES] = compute_semantic_features(data, VoxelUNet3D(cfg.encoder), cfg)[K.SEMANTIC_FEATURES]
+    with pytest.raises(ValueError, match="needs the frozen 3D encoder"):
+        train_policy(cfg, data, tmp_path, encoder=None, progress=False)  # the cached v_s is stale once the scene moves
     torch.manual_seed(0)
-    aug = augment_batch(data[:3], cfg, keep_semantic_features=True)
-    assert torch.equal(aug[K.SEMANTIC_FEATURES], data[:3][K.SEMANTIC_FEATURES])
-    assert not torch.allclose(aug[K.POINTS], data[:3][K.POINTS])
+    aug = augment_batch(data[:3], cfg)
+    assert K.SEMANTIC_FEATURES not in aug.keys() and not torch.allclose(aug[K.POINTS], data[:3][K.POINTS])
 
 
 def test_cosine_learning_rate_decays_from_lr_to_its_floor_and_constant_stays():

@@ -7,9 +7,9 @@ import argparse
 def register(subparsers: argparse._SubParsersAction) -> None:
     from flows.full_pipeline import add_arguments
 
-    p = subparsers.add_parser("pipeline", help="run collect → features → pretrain → train → evaluate (Prefect)",
-                              description="collect → features → pretrain → train → evaluate as one Prefect flow; stages "
-                                          "whose outputs exist and are valid are skipped.")
+    p = subparsers.add_parser("pipeline", help="run every pipeline stage, from demos to the evaluation (Prefect)",
+                              description="every stage of dnact_rl.pipeline.STAGES, from the demos to the evaluation, as "
+                                          "one Prefect flow; stages whose outputs exist and are valid are skipped.")
     add_arguments(p)
     p.set_defaults(func=_run)
 

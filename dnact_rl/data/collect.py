@@ -190,14 +190,6 @@ def keyframe_targets(steps: dict[str, np.ndarray], velocity_threshold: float = 0
     return samples, kfs, targets
 
 
-def intermediate_frames(samples: Sequence[int], keyframes: Sequence[int], every: int) -> list[tuple[int, int]]:
-    """``(frame, sample j)`` of PerAct's demo augmentation: every ``every``-th frame strictly between
-    sample ``j``'s observation frame and keyframe ``j`` (where its target is reached); ``every = 0`` → none."""
-    if every <= 0:
-        return []
-    return [(f, j) for j, (s, k) in enumerate(zip(samples, keyframes)) for f in range(int(s) + every, int(k), every)]
-
-
 def _render_rows(sim: Any, run: ExpertRun, cfg: Any, frames: Sequence[int], index: Sequence[int]) -> dict[str, np.ndarray]:
     """Observation rows (``write_episode``'s stored keys but ``action``) of the recorded ``frames``;
     ``index[i]`` is the keyframe sample row ``i`` belongs to (its proprio keyframe index)."""
@@ -221,26 +213,18 @@ def _render_rows(sim: Any, run: ExpertRun, cfg: Any, frames: Sequence[int], inde
     return rows
 
 
-def build_episode(sim: Any, run: ExpertRun, cfg: Any, meta: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any] | None, float]:
-    """Render the sample frames of ``run`` and assemble ``write_episode``'s keyframes dict, and with
-    ``cfg.demos.intermediate_every > 0`` its ``intermediate`` rows (:func:`intermediate_frames`, each with
-    the target of the sample it follows).
+def build_episode(sim: Any, run: ExpertRun, cfg: Any, meta: dict[str, Any]) -> tuple[dict[str, Any], float]:
+    """Render the sample frames of ``run`` and assemble ``write_episode``'s keyframes dict.
 
-    Returns ``(keyframes, intermediate or None, render_seconds)``; ``sim`` is left at the last rendered state.
+    Returns ``(keyframes, render_seconds)``; ``sim`` is left at the last rendered state.
     """
     samples, kfs, targets = keyframe_targets(run.steps, cfg.demos.velocity_threshold, cfg.demos.stopped_buffer, cfg.demos.target_pose)
     t0 = time.perf_counter()
     keyframes = _render_rows(sim, run, cfg, samples, range(len(samples)))
     keyframes[keys.ACTION] = targets
-    intermediate = None
-    extra = intermediate_frames(samples, kfs, int(cfg.demos.intermediate_every))
-    if extra:
-        frames, index = zip(*extra)
-        intermediate = _render_rows(sim, run, cfg, frames, index)
-        intermediate[keys.ACTION] = targets[np.asarray(index)]
     render_s = time.perf_counter() - t0
     meta["keyframe_frames"] = [int(k) for k in kfs]
-    return keyframes, intermediate, render_s
+    return keyframes, render_s
 
 
 # ----------------------------------------------------------------------------- candidate targets
@@ -363,10 +347,10 @@ def collect_demos(cfg: Any, out_dir: str | Path, tasks: Sequence[str] | None = N
                         "target_pose": cfg.demos.target_pose,
                         "num_expert_keyframes": int(len(run.expert_actions)),
                     }
-                    keyframes, intermediate, render_s = build_episode(sim, run, cfg, meta)
+                    keyframes, render_s = build_episode(sim, run, cfg, meta)
                     stats.render_seconds += render_s
                     candidates = expert_candidates(sim, run.steps["state"][keyframes["frame"]], spec.num_variations)
-                    store.write_episode(eid, meta, run.steps, keyframes, intermediate=intermediate,
+                    store.write_episode(eid, meta, run.steps, keyframes,
                                         extra={"expert_actions": run.expert_actions, CANDIDATES_EXTRA: candidates})
                     stats.collected += 1
                     stats.keyframe_samples += int(keyframes[keys.ACTION].shape[0])

@@ -90,7 +90,6 @@ def build_keyframe_dataset(
     out_dir: str | Path | None = None,
     progress: bool = False,
     skip_corrupt: bool = False,
-    intermediate: bool = False,
 ) -> TensorDict:
     """One row per keyframe sample of the store at ``store_dir`` (keys in the module docstring).
 
@@ -105,9 +104,6 @@ def build_keyframe_dataset(
             than memory) instead of keeping it in RAM.
         skip_corrupt: leave out (with a warning) episodes whose file is corrupt instead of
             raising the store's ``DemoStoreError``.
-        intermediate: also add the episodes' stored frames between keyframe samples
-            (``demos.intermediate_every``), after each episode's keyframe rows, each with the targets of
-            the sample it follows; their points are seeded by the episode id and the frame.
     """
     from storage.demo_store import DemoStore, DemoStoreError
 
@@ -145,8 +141,7 @@ def build_keyframe_dataset(
                          f"{getattr(emb, 'shape', type(emb).__name__)}")
     emb = emb.detach().to(torch.float32).cpu()
     lang = {t: emb[i] for i, t in enumerate(instructions)}
-    total = sum(int(h["meta"]["num_keyframe_samples"]) + (int(h["meta"].get("num_intermediate_samples", 0)) if intermediate else 0)
-                for h in headers.values())
+    total = sum(int(h["meta"]["num_keyframe_samples"]) for h in headers.values())
 
     n_points = int(cfg.pointnext.num_points)
     above_fraction, above_height = float(cfg.pointnext.above_table_fraction), float(cfg.pointnext.above_height)
@@ -165,9 +160,6 @@ def build_keyframe_dataset(
         ep = store.load_episode(eid, bounds=bounds, action_seq_len=T, num_bins=num_bins)
         kf = ep.keyframes
         seeds = [point_seed(eid, int(j), seed) for j in kf[keys.KEYFRAME_INDEX]]
-        if intermediate and ep.intermediate is not None:
-            seeds += [point_seed(f"{eid}@{int(f)}", int(j), seed) for f, j in zip(ep.intermediate["frame"], ep.intermediate[keys.KEYFRAME_INDEX])]
-            kf = torch.cat([kf, ep.intermediate.select(*kf.keys())])
         K = kf.batch_size[0]
         pts, cols = [], []
         for j in range(K):

@@ -203,8 +203,7 @@ def _outcome(traj: TensorDictBase, spec: EpisodeSpec, wall_s: float) -> EpisodeO
 
 #: Rollouts in one process run one at a time: each episode reseeds the process-wide torch RNG
 #: (``SeededPolicy``) and steps SAPIEN, so episodes of two threads interleaving would no longer be a
-#: function of their seeds (measured: the same checkpoint scored 1/10 vs 2/10 on a task with the
-#: pipeline's thread-pool fan-out vs sequentially). Processes (Prefect's process runner, Dask, Ray)
+#: function of their seeds (docs/experiments.md). Processes (Prefect's process runner, Dask, Ray)
 #: still evaluate in parallel.
 _ROLLOUT_LOCK = threading.Lock()
 

@@ -16,7 +16,7 @@ building a simulator is the costly part, or ``eval.unit_episodes`` episodes of i
 and short tasks share the workers evenly — that ``run_units`` executes (default:
 ``eval.workers`` spawned processes); a finished unit's JSON is reused while the config,
 policies and ``fingerprint`` stay the same. The pipeline's evaluate stage
-(``dnact_rl.pipeline.evaluate_stage``, which adds the stage manifest), ``dnact evaluate`` and
+(``dnact_rl.pipeline.evaluate_stage``; the stage runner adds its manifest), ``dnact evaluate`` and
 ``dnact compare`` all evaluate through here.
 
 Output folder: ``{final,best,generalization}/results.{md,csv,json}``, ``success_<kind>.png``,

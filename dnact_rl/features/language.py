@@ -1,7 +1,7 @@
 """Sentence embeddings of the language instructions (the policy's ``LANG_EMB``).
 
 Two encoders behind one callable, :class:`SentenceEncoder` —
-``encoder(texts: list[str]) → (B, language_dim)`` float32, L2-normalised, with a small
+``encoder(texts: list[str]) → (B, language_embed_dim)`` float32, L2-normalised, with a small
 in-memory LRU memo (instructions repeat across every step of an episode):
 
 * ``minilm`` (offline default): ``sentence-transformers/all-MiniLM-L6-v2`` as shipped in the
@@ -144,9 +144,9 @@ def load_clip_text(path: str | Path | None = None, memo_size: int = 1024) -> Sen
 
 
 def make_language_encoder(cfg: Any) -> SentenceEncoder:
-    """``cfg.language_encoder`` (``FeatureConfig`` or ``DNActConfig``) → ``Callable[[list[str]], Tensor (B, language_dim)]``.
+    """``cfg.language_encoder`` (``FeatureConfig`` or ``DNActConfig``) → ``Callable[[list[str]], Tensor (B, language_embed_dim)]``.
 
-    Raises if the encoder's output size differs from ``cfg.language_dim``.
+    Raises if the encoder's output size differs from ``cfg.language_embed_dim``.
     """
     fc = feature_section(cfg)
     if fc.language_encoder == "minilm":
@@ -157,7 +157,7 @@ def make_language_encoder(cfg: Any) -> SentenceEncoder:
         from dnact_rl.config import LANGUAGE_ENCODERS
 
         raise ValueError(f"unknown language encoder {fc.language_encoder!r}; available: {list(LANGUAGE_ENCODERS)}")
-    if enc.dim != fc.language_dim:
-        raise ValueError(f"features.language_dim={fc.language_dim} does not match the {fc.language_encoder} encoder's "
-                         f"output size {enc.dim}; set features.language_dim={enc.dim}")
+    if enc.dim != fc.language_embed_dim:
+        raise ValueError(f"features.language_embed_dim={fc.language_embed_dim} does not match the {fc.language_encoder} encoder's "
+                         f"output size {enc.dim}; set features.language_embed_dim={enc.dim}")
     return enc

@@ -28,7 +28,8 @@ class FusionDecoder(nn.Module):
         cfg: :class:`~dnact_rl.config.FusionConfig`.
         semantic_dim: D_s of v_s (0 = learning from scratch, no v_s input).
         point_dim: D_p of v_p.
-        language_in_dim: size L of the language embedding (``cfg.features.language_dim``).
+        language_embed_dim: size L of the language embedding (``cfg.features.language_embed_dim``), projected to
+            ``cfg.language_proj_dim``.
         proprio_in_dim: P (18, see :mod:`dnact_rl.keys`).
 
     Forward:
@@ -36,14 +37,14 @@ class FusionDecoder(nn.Module):
         semantic_features (..., N, D_s) | None → v_f (..., fused_dim)``.
     """
 
-    def __init__(self, cfg: FusionConfig, semantic_dim: int, point_dim: int, language_in_dim: int, proprio_in_dim: int) -> None:
+    def __init__(self, cfg: FusionConfig, semantic_dim: int, point_dim: int, language_embed_dim: int, proprio_in_dim: int) -> None:
         super().__init__()
         self.cfg = cfg
         self.semantic_dim, self.point_dim = semantic_dim, point_dim
-        self.language_in_dim, self.proprio_in_dim = language_in_dim, proprio_in_dim
-        self.language_proj = nn.Linear(language_in_dim, cfg.language_dim)
+        self.language_embed_dim, self.proprio_in_dim = language_embed_dim, proprio_in_dim
+        self.language_proj = nn.Linear(language_embed_dim, cfg.language_proj_dim)
         self.proprio_proj = nn.Linear(proprio_in_dim, cfg.proprio_dim)
-        in_dim = semantic_dim + point_dim + cfg.language_dim + cfg.proprio_dim
+        in_dim = semantic_dim + point_dim + cfg.language_proj_dim + cfg.proprio_dim
         self.input_dim = in_dim
         self.sa = nn.ModuleList()
         for m, w, r in zip(cfg.sa_points, cfg.sa_widths, cfg.sa_radius):
@@ -65,8 +66,8 @@ class FusionDecoder(nn.Module):
                 raise ValueError(f"this fusion decoder expects semantic_features of shape {(*lead, N, self.semantic_dim)}, got None")
             if semantic_features.shape != (*lead, N, self.semantic_dim):
                 raise ValueError(f"expected semantic_features of shape {(*lead, N, self.semantic_dim)}, got {tuple(semantic_features.shape)}")
-        if lang_emb.shape != (*lead, self.language_in_dim):
-            raise ValueError(f"expected lang_emb of shape {(*lead, self.language_in_dim)}, got {tuple(lang_emb.shape)}")
+        if lang_emb.shape != (*lead, self.language_embed_dim):
+            raise ValueError(f"expected lang_emb of shape {(*lead, self.language_embed_dim)}, got {tuple(lang_emb.shape)}")
         if proprio.shape != (*lead, self.proprio_in_dim):
             raise ValueError(f"expected proprio of shape {(*lead, self.proprio_in_dim)}, got {tuple(proprio.shape)}")
         xyz = xyz.reshape(-1, N, 3)

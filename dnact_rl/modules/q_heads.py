@@ -13,7 +13,7 @@ Two translation heads (``policy.translation``):
   softmax-weighted mean of ``point + offset``. The same L1 loss trains it. A global regressor
   has to learn the map from a pooled feature to metres from few scenes; voting reads the
   coordinates off the points themselves and is exact under translation of the scene (the tiny
-  preset uses it; the paper preset keeps ``"mlp"``; README gives the measured difference).
+  preset uses it; the paper preset keeps ``"mlp"``; docs/paper-vs-code.md gives the reason).
 
 Language that selects (departures from the paper, flags the tiny preset turns on):
 
@@ -116,25 +116,25 @@ class PointVoteTranslationHead(nn.Module):
     → (translation (..., 3), pooled (..., H), logits (..., N))``.
 
     Per point i: ``h_i = W_p f_i + W_f v_f``, with a language code ``h_i ← h_i ⊙ (1 + γ(l)) + β(l)``
-    (FiLM, ``language_dim > 0``; γ, β start at zero); an MLP of ``ReLU(h_i)`` gives a score s_i
+    (FiLM, ``film_dim > 0``; γ, β start at zero); an MLP of ``ReLU(h_i)`` gives a score s_i
     and an offset ``o_i = max_offset · tanh(·)`` (metres); the translation is
     ``Σ_i softmax(s)_i (x_i + o_i)``, so it stays within ``max_offset`` of the points' hull.
     ``pooled = Σ_i softmax(s)_i ReLU(h_i)`` is the vote-weighted point feature; ``logits`` are the s_i.
     """
 
-    def __init__(self, in_dim: int, point_dim: int, hidden_dim: int, max_offset: float, language_dim: int = 0) -> None:
+    def __init__(self, in_dim: int, point_dim: int, hidden_dim: int, max_offset: float, film_dim: int = 0) -> None:
         super().__init__()
         if point_dim <= 0:
             raise ValueError(f"point-vote translation needs per-point features (point_dim > 0), got {point_dim}")
         if max_offset <= 0:
             raise ValueError(f"max_offset must be > 0, got {max_offset}")
-        self.point_dim, self.max_offset, self.language_dim = point_dim, float(max_offset), int(language_dim)
+        self.point_dim, self.max_offset, self.film_dim = point_dim, float(max_offset), int(film_dim)
         self.hidden_dim = hidden_dim
         self.point_proj = nn.Linear(point_dim, hidden_dim)
         self.fused_proj = nn.Linear(in_dim, hidden_dim)
         self.film = None
-        if self.language_dim:
-            self.film = nn.Linear(self.language_dim, 2 * hidden_dim)
+        if self.film_dim:
+            self.film = nn.Linear(self.film_dim, 2 * hidden_dim)
             nn.init.zeros_(self.film.weight)
             nn.init.zeros_(self.film.bias)
         self.mlp = nn.Sequential(nn.ReLU(inplace=False), nn.Linear(hidden_dim, hidden_dim), nn.ReLU(inplace=True),
@@ -150,8 +150,8 @@ class PointVoteTranslationHead(nn.Module):
         if self.film is None:
             h = self.point_proj(features) + self.fused_proj(fused).unsqueeze(-2)
         else:
-            if lang is None or lang.shape != (*lead, self.language_dim):
-                raise ValueError(f"expected a language code of shape {(*lead, self.language_dim)} for FiLM, "
+            if lang is None or lang.shape != (*lead, self.film_dim):
+                raise ValueError(f"expected a language code of shape {(*lead, self.film_dim)} for FiLM, "
                                  f"got {None if lang is None else tuple(lang.shape)}")
             h = self._film_hidden(features, fused, lang.to(fused.dtype))
         xyz = xyz.to(fused.dtype)
@@ -200,29 +200,29 @@ class PolicyMLP(nn.Module):
             points and their features: colour, v_p, and v_s when ``semantic_dim > 0``).
         point_dim, semantic_dim: D_p and D_s for ``"point_vote"``.
         vote_offset: largest offset (m) a point may propose.
-        language_dim: L of the instruction code that FiLM-modulates the vote (0 = none).
+        film_dim: L of the instruction code that FiLM-modulates the vote (0 = none).
         pooled_heads: the rotation / open / collision MLP also reads the vote-pooled point feature.
     """
 
     def __init__(self, in_dim: int, hidden_dim: int, rotation_bins: int, bounds: Sequence[Sequence[float]],
                  translation: str = "mlp", point_dim: int = 0, semantic_dim: int = 0, vote_offset: float = 0.1,
-                 language_dim: int = 0, pooled_heads: bool = False) -> None:
+                 film_dim: int = 0, pooled_heads: bool = False) -> None:
         super().__init__()
         if translation not in ("mlp", "point_vote"):
             raise ValueError(f"translation must be 'mlp' or 'point_vote', got {translation!r}")
-        if translation == "mlp" and (language_dim or pooled_heads):
+        if translation == "mlp" and (film_dim or pooled_heads):
             raise ValueError("language FiLM and pooled heads need translation='point_vote' (they act on the vote)")
         self.in_dim, self.mode, self.semantic_dim = in_dim, translation, semantic_dim
-        self.language_dim, self.pooled_heads = int(language_dim), bool(pooled_heads)
+        self.film_dim, self.pooled_heads = int(film_dim), bool(pooled_heads)
         if translation == "mlp":
             self.translation = TranslationHead(in_dim, hidden_dim, bounds)
         else:
-            self.translation = PointVoteTranslationHead(in_dim, 3 + point_dim + semantic_dim, hidden_dim, vote_offset, language_dim)
+            self.translation = PointVoteTranslationHead(in_dim, 3 + point_dim + semantic_dim, hidden_dim, vote_offset, film_dim)
         self.discrete = DiscreteActionHead(in_dim + (hidden_dim if pooled_heads else 0), hidden_dim, rotation_bins)
 
     def forward(self, fused: Tensor, xyz: Tensor | None = None, point_rgb: Tensor | None = None,
                 point_features: Tensor | None = None, semantic_features: Tensor | None = None,
-                lang: Tensor | None = None) -> tuple[Tensor, ...]:
+                lang: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor] | tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
         if fused.shape[-1] != self.in_dim:
             raise ValueError(f"expected fused_feature of shape (..., {self.in_dim}), got {tuple(fused.shape)}")
         if self.mode == "mlp":

@@ -23,7 +23,6 @@ from dnact_rl.pretrain.checkpoints import _stats_state, load_feature_stats, save
 from dnact_rl.pretrain.rendering import evaluate_rendering, save_views_png
 from dnact_rl.pretrain.scenes import SceneViews, _StoreScenes, feature_statistics, ray_batch, split_holdout
 from dnact_rl.tracking import MetricLogger
-from dnact_rl.train.loop import scheduled_lr
 from storage.atomic import atomic_write_text
 from storage.checkpoints import CheckpointError, latest_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 
@@ -98,6 +97,8 @@ def pretrain_on_scenes(cfg: DNActConfig, train_scenes: Sequence[SceneViews], hol
         loss_fn.encoder.load_state_dict(state["encoder"])
         loss_fn.field.load_state_dict(state["field"])
         optimizer.load_state_dict(state["optimizer"])
+        for group in optimizer.param_groups:
+            group["lr"] = p.lr  # the config's (constant) learning rate, not the saved one
         set_rng_state(state["rng"])
         gen.set_state(state["generator"])
         start, history, before = int(meta["step"]), list(meta["history"]), dict(meta["before"])
@@ -130,8 +131,6 @@ def pretrain_on_scenes(cfg: DNActConfig, train_scenes: Sequence[SceneViews], hol
     window: list[dict[str, float]] = []
     for step in range(start + 1, p.iterations + 1):
         t0 = time.perf_counter()
-        for group in optimizer.param_groups:
-            group["lr"] = scheduled_lr(p, step)
         scene = train_scenes[int(torch.randint(len(train_scenes), (1,), generator=gen))]
         td = ray_batch(scene, cfg, cfg.render.ray_batch, gen).to(device)
         out = loss_fn(td)
@@ -209,20 +208,21 @@ def open_feature_cache(feature_dir: str | Path, cfg: DNActConfig) -> Any:
     return FeatureCache.for_config(feature_dir, cfg)
 
 
-def pretrain_encoder(cfg: DNActConfig, demo_dir: str | Path, feature_dir: str | Path, out_dir: str | Path,
-                     logger: MetricLogger | None = None, progress: bool = True, resume: bool = True,
+def pretrain_encoder(cfg: DNActConfig, demo_dir: str | Path | Sequence[str | Path], feature_dir: str | Path,
+                     out_dir: str | Path, logger: MetricLogger | None = None, progress: bool = True, resume: bool = True,
                      device: str | torch.device | None = None) -> PretrainResult:
-    """Pretrain the 3D encoder on the keyframes of ``demo_dir`` supervised by the 2D features in ``feature_dir``.
+    """Pretrain the 3D encoder on the keyframes of ``demo_dir`` (a demo store, or several read as one:
+    :class:`storage.demo_store.DemoStores`) supervised by the 2D features in ``feature_dir``.
 
     Uses the episodes of :func:`pretrain_tasks` (``cfg.pretrain.tasks``; empty = the
-    training tasks ``cfg.demos.tasks``; both empty = every episode in the store); holds out
+    training tasks ``cfg.demos.tasks``; both empty = every episode in the stores); holds out
     ``cfg.pretrain.holdout_fraction`` of the episodes. See :mod:`dnact_rl.pretrain` for the
     outputs under ``out_dir``.
     """
     from dnact_rl import keys
-    from storage.demo_store import DemoStore
+    from storage.demo_store import open_demo_stores
 
-    store = DemoStore(demo_dir)
+    store = open_demo_stores(demo_dir)
     cache = open_feature_cache(feature_dir, cfg)
     tasks = set(pretrain_tasks(cfg))
     items: list[tuple[str, int]] = []
@@ -233,12 +233,13 @@ def pretrain_encoder(cfg: DNActConfig, demo_dir: str | Path, feature_dir: str | 
         _, tensors = store.load_raw(episode_id, verify=False)  # only to count keyframes; verified when loaded
         items.extend((episode_id, k) for k in range(int(tensors[f"keyframes.{keys.ACTION}"].shape[0])))
     if not items:
-        raise ValueError(f"no keyframes in demo store {demo_dir} for tasks {sorted(tasks) or 'all'}")
+        raise ValueError(f"no keyframes in demo store(s) {demo_dir} for tasks {sorted(tasks) or 'all'}")
     tr, ho = split_holdout([it[0] for it in items], cfg.pretrain.holdout_fraction, cfg.pretrain.seed)
     train_items, held_items = [items[i] for i in tr], [items[i] for i in ho]
     train = _StoreScenes(store, cache, train_items)
     holdout = _StoreScenes(store, cache, held_items)
-    source = {"demo_dir": str(demo_dir), "feature_dir": str(feature_dir), "tasks": sorted(tasks),
+    demo_dirs = [str(demo_dir)] if isinstance(demo_dir, (str, Path)) else [str(d) for d in demo_dir]
+    source = {"demo_dir": demo_dirs[0] if len(demo_dirs) == 1 else demo_dirs, "feature_dir": str(feature_dir), "tasks": sorted(tasks),
               "train_keyframes": len(train_items), "holdout_keyframes": len(held_items),
               "holdout_episodes": sorted({it[0] for it in held_items})}
     return pretrain_on_scenes(cfg, train, holdout, out_dir, logger=logger, progress=progress, resume=resume, source=source,

@@ -82,7 +82,7 @@ def _save(out_dir: Path, step: int, cfg: DNActConfig, model: DNActModel, optimiz
 
     state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "rng": rng, "step": step,
              "encoder": encoder.state_dict() if encoder is not None else None}
-    meta = {"kind": "dnact-policy", "step": step, "config": cfg.to_dict(), "language_dim": model.language_dim,
+    meta = {"kind": "dnact-policy", "step": step, "config": cfg.to_dict(), "language_embed_dim": model.language_embed_dim,
             "semantic_dim": model.semantic_dim, "world_size": len(rng), "metrics": metrics}
     return save_checkpoint(_checkpoint_dir(out_dir) / f"step_{step:06d}", state, meta)
 
@@ -138,7 +138,8 @@ def load_model(checkpoint: str | Path) -> tuple[DNActModel, nn.Module | None, DN
         raise CheckpointError(f"{checkpoint} is not a DNAct policy checkpoint (kind={meta.get('kind')!r})")
     cfg = DNActConfig.from_dict(meta["config"])
     semantic_dim = meta.get("semantic_dim") or None
-    model = DNActModel(cfg, language_dim=meta["language_dim"], semantic_dim=semantic_dim)
+    embed_dim = meta["language_embed_dim"] if "language_embed_dim" in meta else meta["language_dim"]  # the old name
+    model = DNActModel(cfg, language_embed_dim=embed_dim, semantic_dim=semantic_dim)
     model.load_state_dict(state["model"])
     model.eval()
     encoder = None

@@ -51,12 +51,10 @@ def compute_semantic_features(dataset: TensorDictBase, encoder: nn.Module, cfg: 
 # ----------------------------------------------------------------------------- point pool
 def training_dataset(store_dir: str | Path, cfg: DNActConfig, language_encoder: Any, **kwargs: Any) -> TensorDict:
     """The keyframe dataset ``train_policy`` expects: ``train.point_pool × pointnext.num_points`` points
-    per keyframe (see :func:`subsample_points`) and the store's intermediate samples; ``kwargs`` go to
-    ``build_keyframe_dataset``."""
+    per keyframe (see :func:`subsample_points`); ``kwargs`` go to ``build_keyframe_dataset``."""
     from dnact_rl.data.replay import build_keyframe_dataset
 
     pooled = cfg.replace(**{"pointnext.num_points": cfg.pointnext.num_points * cfg.train.point_pool})
-    kwargs.setdefault("intermediate", True)  # PerAct's demo augmentation, where the store has it (demos.intermediate_every)
     return build_keyframe_dataset(store_dir, pooled, language_encoder, **kwargs)
 
 
@@ -79,8 +77,7 @@ def subsample_points(batch: TensorDictBase, num_points: int) -> TensorDictBase:
 
 
 # ----------------------------------------------------------------------------- augmentation
-def augment_batch(batch: TensorDictBase, cfg: DNActConfig, max_tries: int = 10,
-                  keep_semantic_features: bool = False) -> TensorDictBase:
+def augment_batch(batch: TensorDictBase, cfg: DNActConfig, max_tries: int = 10) -> TensorDictBase:
     """SE(3) augmentation: a random translation (±``train.augment_translation`` m per axis) and yaw
     (±``train.augment_yaw_deg``) about the vertical axis through the workspace centre.
 
@@ -88,9 +85,9 @@ def augment_batch(batch: TensorDictBase, cfg: DNActConfig, max_tries: int = 10,
     the TCP pose in ``PROPRIO``, ``TARGET_TRANS``, ``TARGET_ROT`` and ``ACTION_SEQ``.
     Perturbations that would move the target outside the workspace are redrawn (up to
     ``max_tries``; a sample that never fits is left unchanged). Draws from the global RNG,
-    so checkpointed RNG states make resumed runs exact. ``SEMANTIC_FEATURES`` are dropped
-    (recomputed on the moved scene by the network) unless ``keep_semantic_features``, which
-    keeps each point's cached v_s attached to the moved point (``train.augment_recompute=False``).
+    so checkpointed RNG states make resumed runs exact. ``SEMANTIC_FEATURES`` are dropped: stale after
+    the move, they are recomputed on the moved scene (by the network, or for :func:`augmented_copies`
+    before the v_s cache).
     """
     from dnact_rl.data.actions import denormalize_action, normalize_action
     from dnact_rl.data.rotation import bins_to_quaternion, quaternion_to_bins
@@ -144,8 +141,7 @@ def augment_batch(batch: TensorDictBase, cfg: DNActConfig, max_tries: int = 10,
         seq = denormalize_action(td[K.ACTION_SEQ].float(), cfg.env.bounds)
         seq = torch.cat([move(seq[..., :3]), turn(seq[..., 3:7]), seq[..., 7:]], dim=-1)
         td[K.ACTION_SEQ] = normalize_action(seq, cfg.env.bounds).to(td[K.ACTION_SEQ].dtype)
-    if not keep_semantic_features:
-        td.pop(K.SEMANTIC_FEATURES, None)  # stale after moving the scene: recomputed by the network
+    td.pop(K.SEMANTIC_FEATURES, None)
     return td
 
 

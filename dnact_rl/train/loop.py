@@ -91,18 +91,13 @@ def check_encoder(encoder: nn.Module, cfg: DNActConfig) -> None:
 
 
 def learning_rate(cfg: DNActConfig, step: int) -> float:
-    """The learning rate of training step ``step`` (1-based): :func:`scheduled_lr` of ``cfg.train``."""
-    return scheduled_lr(cfg.train, step)
-
-
-def scheduled_lr(section: Any, step: int) -> float:
-    """The learning rate of step ``step`` (1-based) of a config section with ``lr, lr_schedule, lr_min_ratio,
-    iterations`` (``train``, ``pretrain``): ``lr``, or its cosine decay to ``lr_min_ratio × lr`` at the last
-    iteration. A function of the step alone, so resumed runs match."""
-    if section.lr_schedule == "constant":
-        return section.lr
-    frac = min(max(step - 1, 0) / max(section.iterations - 1, 1), 1.0)
-    return section.lr * (section.lr_min_ratio + (1.0 - section.lr_min_ratio) * 0.5 * (1.0 + math.cos(math.pi * frac)))
+    """The learning rate of training step ``step`` (1-based): ``train.lr``, or its cosine decay to
+    ``train.lr_min_ratio × train.lr`` at the last iteration. A function of the step alone, so resumed runs match."""
+    t = cfg.train
+    if t.lr_schedule == "constant":
+        return t.lr
+    frac = min(max(step - 1, 0) / max(t.iterations - 1, 1), 1.0)
+    return t.lr * (t.lr_min_ratio + (1.0 - t.lr_min_ratio) * 0.5 * (1.0 + math.cos(math.pi * frac)))
 
 
 # ----------------------------------------------------------------------------- training
@@ -160,7 +155,7 @@ def _train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path
     device = torch.device(f"cuda:{info.local_rank}" if torch.cuda.is_available() else "cpu")
     use_vs = cfg.variant.use_pretrained_encoder
     augment = cfg.train.augment
-    recompute = augment and cfg.train.augment_recompute and use_vs  # v_s through the encoder every step
+    recompute = augment and use_vs  # v_s through the encoder on every augmented batch
     if use_vs and encoder is None:
         if recompute or K.SEMANTIC_FEATURES not in dataset.keys():
             raise ValueError("train_policy: variant.use_pretrained_encoder=True needs the frozen 3D encoder "
@@ -181,7 +176,7 @@ def _train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path
         log.info("v_s cache for %d keyframe samples in %.1f s", dataset.shape[0], time.perf_counter() - t0)
 
     torch.manual_seed(cfg.train.seed)  # identical initial weights on every rank
-    model = DNActModel(cfg, language_dim=dataset[K.LANG_EMB].shape[-1],
+    model = DNActModel(cfg, language_embed_dim=dataset[K.LANG_EMB].shape[-1],
                        semantic_dim=getattr(encoder, "out_channels", None) if encoder is not None else
                        (dataset[K.SEMANTIC_FEATURES].shape[-1] if use_vs else None))
     if model.instruction_whitening is not None:  # statistics of this dataset's instructions (a resume restores the saved ones)
@@ -243,7 +238,7 @@ def _train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path
         t0 = time.perf_counter()
         batch = subsample_points(buffer.sample(), cfg.pointnext.num_points)
         if augment:
-            batch = augment_batch(batch, cfg, keep_semantic_features=not recompute)
+            batch = augment_batch(batch, cfg)
         batch = batch.to(device)
         lr = learning_rate(cfg, step)
         for group in optimizer.param_groups:

@@ -45,11 +45,7 @@ class TurnTapEnv(DNActTaskEnv):
     handle_spacing = 0.13  # distance of each handle from the tap's centre (m)
     stem_height = 0.09  # height of the handle joints above the table
     bar_half = (0.045, 0.009, 0.012)
-    # The expert grasps the bar this far above its centre. At the centre the Panda's fingertips (9.5 mm below the TCP)
-    # cleared the stem under the bar by 2.4 mm, so a grasp 3 mm low left them beside the stem and the turn's IK goal
-    # was rejected as a collision with the tap's base (the expert with grasp and turn moved 3 mm down: 0 / 8 turned).
-    # 8 mm up, the pads still hold 13 mm of the bar's 24 mm height and the turn tolerates grasps 6 mm low to 8 mm
-    # high (8 / 8 each) — the precision a policy's keyframe can have (README "What still fails").
+    # the expert grasps the bar this far above its centre, where the fingertips clear the stem under it (docs/experiments.md)
     grasp_above_centre = 0.008
 
     @classmethod
@@ -125,9 +121,6 @@ class TurnTapEnv(DNActTaskEnv):
         p, _ = self.actor_pose(handle)
         p = p + np.array([0.0, 0.0, self.grasp_above_centre])
         yield keyframe(p, top_down_quat(grasp_yaw), 0, 1)
-        # always a quarter turn counter-clockwise (seen from above), as RLBench's expert turns each handle one way:
-        # choosing the direction by the sign of the grasp yaw (nearest to rest) made the third keyframe flip by
-        # 180° at tap yaw 0 — a discontinuity to learn from ~12 demos per handle. (It did not change the tiny
-        # run's test success: its failures are the turn's IK after an off-axis grasp, README "What still fails".)
+        # always a quarter turn counter-clockwise (seen from above), as RLBench's expert: no 180° flip at tap yaw 0
         turn = np.pi / 2
         yield keyframe(p, top_down_quat(grasp_yaw + turn, symmetry=2 * np.pi), 0, 1)

@@ -133,21 +133,3 @@ def test_demo_of_every_task_replays_to_success(tmp_path, task):
         assert sim.success()
     finally:
         sim.close()
-
-
-def test_intermediate_samples_are_the_recorded_frames_between_keyframes(tmp_path):
-    from dnact_rl.data.collect import collect_demos, intermediate_frames
-    from storage.demo_store import DemoStore
-
-    cfg = make_config("smoke", **{"demos.demos_per_task": 1, "demos.intermediate_every": 10})
-    collect_demos(cfg, tmp_path, tasks=[FAST_TASK], progress=False)
-    store = DemoStore(tmp_path)
-    ep = store.load_episode(store.episode_ids()[0])
-    samples, kfs = ep.keyframes["frame"].tolist(), ep.meta["keyframe_frames"]
-    want = intermediate_frames(samples, kfs, 10)
-    assert want and ep.intermediate is not None
-    assert list(zip(ep.intermediate["frame"].tolist(), ep.intermediate[keys.KEYFRAME_INDEX].tolist())) == want
-    assert torch.equal(ep.intermediate[keys.TARGET_TRANS], ep.keyframes[keys.TARGET_TRANS][ep.intermediate[keys.KEYFRAME_INDEX]])
-    # the arm moves between the sample and its keyframe: intermediate observations differ from the sample's
-    first = ep.intermediate[keys.KEYFRAME_INDEX] == 0
-    assert not np.array_equal(ep.intermediate[keys.RGB][first][0].numpy(), ep.keyframes[keys.RGB][0].numpy())

@@ -160,28 +160,3 @@ def test_bad_inputs_are_named(store_dir, tmp_path):
         build_keyframe_dataset(store_dir, _cfg(), lambda texts: torch.zeros(3))
     with pytest.raises(FileNotFoundError, match="not a saved replay buffer"):
         load_replay_buffer(tmp_path, _cfg())
-
-
-def test_intermediate_samples_join_the_dataset_only_when_asked(tmp_path):
-    store = DemoStore(tmp_path / "demos")
-    ep = synthetic_episode("Synthetic-A-v0", seed=0, task_id=0, num_keyframes=3)
-    kf = ep["keyframes"]
-    mid = {k: v[[0, 1]].copy() for k, v in kf.items()}  # two frames, following samples 0 and 1
-    mid["frame"] = mid["frame"] + 3
-    store.write_episode(**ep, intermediate=mid)
-    cfg = _cfg()
-    plain = build_keyframe_dataset(tmp_path / "demos", cfg, hash_encoder, tasks=[])
-    both = build_keyframe_dataset(tmp_path / "demos", cfg, hash_encoder, tasks=[], intermediate=True)
-    assert plain.shape[0] == 3 and both.shape[0] == 5
-    assert torch.equal(both[:3][keys.POINTS], plain[keys.POINTS])  # keyframe rows unchanged
-    assert torch.equal(both[3:][keys.TARGET_TRANS], plain[:2][keys.TARGET_TRANS])  # targets of the sample followed
-    assert both[3:][keys.KEYFRAME_INDEX].tolist() == [0, 1]
-    assert not torch.equal(both[3][keys.POINTS], plain[0][keys.POINTS])  # same image, points seeded by the frame
-
-
-def test_intermediate_frames_lie_strictly_between_each_sample_and_its_keyframe():
-    from dnact_rl.data.collect import intermediate_frames
-
-    got = intermediate_frames([0, 12, 30], [12, 30, 41], every=5)
-    assert got == [(5, 0), (10, 0), (17, 1), (22, 1), (27, 1), (35, 2), (40, 2)]
-    assert intermediate_frames([0, 12], [12, 30], every=0) == []

@@ -1,4 +1,5 @@
-"""Motion planner: kinematics agree with the simulator, RRT-Connect avoids obstacles, the collision flag, failures."""
+"""Motion planner: kinematics agree with the simulator, RRT-Connect avoids obstacles, the collision flag, failures,
+and a plan's validity rules live in its PlanContext alone."""
 from __future__ import annotations
 
 import math
@@ -11,7 +12,7 @@ from dnact_rl.config import EnvConfig
 from dnact_rl.geometry import top_down_quat
 from envs.base import DNActTaskEnv, keyframe
 from dnact_rl.geometry import rotation_angle, slerp
-from envs.planner import ARM_DOF, trapezoidal_samples
+from envs.planner import ARM_DOF, NEAR_START, PlanContext, trapezoidal_samples
 from envs.spec import TaskSpec
 
 DOWN = top_down_quat(0.0)
@@ -189,6 +190,43 @@ def test_planned_configurations_are_inside_joint_limits(sim):
     assert plan.path.shape[1] == ARM_DOF
     assert np.all(plan.path >= sim.planner.lower - 1e-6) and np.all(plan.path <= sim.planner.upper + 1e-6)
     np.testing.assert_allclose(plan.path[0], sim.robot_state()["qpos"][:ARM_DOF], atol=1e-5)
+
+
+@pytest.mark.sim
+def test_validity_is_decided_by_the_plan_context_alone(sim):
+    sim.reset(seed=0)
+    planner = sim.planner
+    planner.sync()
+    planner._activate(set())  # no obstacles: the hand may go into the box
+    bx, by, bz = PlannerSceneEnv.box_center
+    inside, err = planner.inverse_kinematics(np.array([bx, by + 0.04, bz + 0.01, *DOWN]), sim.robot_state()["qpos"])
+    assert inside is not None, err  # a finger inside the box
+    planner._activate({"box"})
+    counting = PlanContext()
+    assert not planner.is_valid(inside) and not planner.is_valid(inside, counting)  # the default allows no contact
+    assert counting.checks == 1
+    touched = frozenset({"box"})
+    assert planner.is_valid(inside, PlanContext(start=inside.copy(), near_start=touched))  # touched at the start, near it
+    away = inside.copy()
+    away[0] += 2 * NEAR_START
+    assert not planner.is_valid(inside, PlanContext(start=away, near_start=touched))  # touched at the start, far from it
+    assert not planner.is_valid(inside, PlanContext(start=inside.copy(), near_start=frozenset({"wall"})))
+
+
+@pytest.mark.sim
+def test_a_plan_does_not_depend_on_the_plans_before_it(sim):
+    sim.reset(seed=0)
+    bx, by, _ = PlannerSceneEnv.box_center
+    r = sim.execute_keyframe(keyframe([bx, by + 0.15, 0.035], DOWN, 1, 0))
+    assert r.reached, r.error
+    goal = np.array([bx, by - 0.15, 0.035, *DOWN])
+    first = sim.planner.plan(goal, ignore_collisions=True)  # planning reads the scene, never moves it
+    for target, ignore in (([0.1, 0.25, 0.3], False), ([bx, by, 0.04], True), ([1.3, 0.0, 0.3], False)):
+        sim.planner.plan(np.array([*target, *DOWN]), ignore_collisions=ignore)  # other plans, one failing
+    again = sim.planner.plan(goal, ignore_collisions=True)
+    assert first.ok and first.method == "linear", first.error
+    assert (again.ok, again.method, again.ignored, again.held) == (first.ok, first.method, first.ignored, first.held)
+    assert again.path.tobytes() == first.path.tobytes() and again.collision_checks == first.collision_checks
 
 
 class PegSceneEnv(PlannerSceneEnv):

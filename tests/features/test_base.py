@@ -94,7 +94,7 @@ def test_the_paper_presets_models_are_checked_before_any_work(tmp_path):
     for preset in ("tiny", "paper-tasks"):
         require_feature_models(make_config(preset))
     paper = make_config("paper")
-    assert (paper.features.extractor, paper.features.language_encoder, paper.features.language_dim) == ("stable-diffusion", "clip", 512)
+    assert (paper.features.extractor, paper.features.language_encoder, paper.features.language_embed_dim) == ("stable-diffusion", "clip", 512)
     with pytest.raises(FeatureModelUnavailable, match="stable-diffusion feature extractor.*features.model_path"):
         require_feature_models(paper)
     with pytest.raises(FeatureModelUnavailable, match="clip language encoder.*features.language_model_path.*language_encoder=minilm"):

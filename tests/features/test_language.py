@@ -53,9 +53,9 @@ def test_memo_is_bounded(bert_tokenizer):
     assert enc.memo_len() == 3
 
 
-def test_language_dim_mismatch_is_reported():
-    with pytest.raises(ValueError, match="features.language_dim=64 .* output size 384"):
-        make_language_encoder(make_config("tiny", **{"features.language_dim": 64}))
+def test_language_embed_dim_mismatch_is_reported():
+    with pytest.raises(ValueError, match="features.language_embed_dim=64 .* output size 384"):
+        make_language_encoder(make_config("tiny", **{"features.language_embed_dim": 64}))
 
 
 def test_clip_text_encoder_code_path(bert_tokenizer):
@@ -75,7 +75,7 @@ def test_clip_text_encoder_code_path(bert_tokenizer):
 
 def test_clip_text_encoder_unavailable_names_the_field():
     cfg = make_config("tiny", **{"features.language_encoder": "clip", "features.language_model_path": "no-such-org/clip-text",
-                                 "features.language_dim": 512})
+                                 "features.language_embed_dim": 512})
     with pytest.raises(FeatureModelUnavailable, match=r"no-such-org/clip-text.*features\.language_model_path="):
         make_language_encoder(cfg)
 

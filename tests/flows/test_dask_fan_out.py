@@ -80,8 +80,6 @@ def test_collect_and_evaluate_fan_out_on_a_dask_cluster_match_the_sequential_run
     from distributed import Client, get_task_stream
 
     from dnact_rl import pipeline
-    from dnact_rl.evaluation import eval_unit
-    from dnact_rl.runtime import run_units_locally
     from flows._runner import task_runner_for
     from flows.collect_demos import collect_demos_flow
     from flows.evaluate import evaluate_flow
@@ -93,10 +91,12 @@ def test_collect_and_evaluate_fan_out_on_a_dask_cluster_match_the_sequential_run
 
     # the sequential run: every unit in this process
     seq = tmp_path / "sequential"
-    seq_demos = pipeline.collect_stage(cfg, seq)
-    train_dir = pipeline.train_stage(cfg, tmp_path / "train", seq_demos, None, progress=False)
+    in_process = pipeline.LocalExecutor(workers=1)
+    seq_demos = pipeline.run_stages(cfg, seq, targets=("collect",), executor=in_process).folders["collect"]
+    train_dir = pipeline.run_stages(cfg, tmp_path / "train", targets=("train",), given={"collect": seq_demos},
+                                    executor=in_process).folders["train"][0]
     assert len(pipeline.train_checkpoints(train_dir)) == 2
-    seq_eval = pipeline.evaluate_stage(cfg, seq, {0: str(train_dir)}, run_units=run_units_locally(eval_unit))
+    seq_eval = pipeline.run_stages(cfg, seq, given={"train": {0: train_dir}}, executor=in_process).folders["evaluate"]
 
     # the same stages as Prefect flows whose mapped units run on the two Dask workers
     fanned = tmp_path / "dask"

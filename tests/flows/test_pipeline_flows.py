@@ -34,8 +34,16 @@ def first_run(harness, tmp_path_factory):
     return cfg, workdir, out
 
 
-def _created(cfg, workdir, name="dnact"):
-    return {s: read_manifest(stage_dir(workdir, cfg, s, name if s in ("train", "evaluate") else None)).created for s in STAGES}
+def _created(cfg, workdir):
+    return {s.name: read_manifest(stage_dir(workdir, cfg, s.name)).created for s in STAGES if s.applies(cfg)}
+
+
+def _copy(workdir, to):
+    """The run folder copied elsewhere (file times not kept), without its MLflow store."""
+    import shutil
+
+    shutil.copytree(workdir, to, copy_function=shutil.copy, ignore=shutil.ignore_patterns("mlflow.db*", "mlartifacts"))
+    return to
 
 
 def _train_dir(out):
@@ -106,14 +114,11 @@ def test_second_run_skips_every_cached_stage(first_run):
 def test_a_moved_workdir_is_reused_without_rerunning_a_stage(first_run, tmp_path):
     """Manifests record paths relative to their stage folder: a copy of the workdir elsewhere (file times not
     kept) is recognised by a rerun there, and its evaluation record points into the copy."""
-    import shutil
-
     from dnact_rl.evaluation import Evaluation
     from flows.dnact_pipeline import run_pipeline
 
     cfg, workdir, _ = first_run
-    moved = tmp_path / "elsewhere" / "run"
-    shutil.copytree(workdir, moved, copy_function=shutil.copy, ignore=shutil.ignore_patterns("mlflow.db*", "mlartifacts"))
+    moved = _copy(workdir, tmp_path / "elsewhere" / "run")
     before = _created(cfg, moved)
     out = run_pipeline(cfg, moved)
     assert _created(cfg, moved) == before
@@ -121,6 +126,49 @@ def test_a_moved_workdir_is_reused_without_rerunning_a_stage(first_run, tmp_path
     ev = Evaluation.load(out["results_dir"])
     assert all(str(moved) in p for p in [*ev.final_checkpoints.values(), *ev.best_checkpoints.values()])
     assert not any(str(workdir) in p for p in ev.final_checkpoints)
+
+
+def test_a_moved_main_job_workdir_is_reused_by_compare_without_rerunning_a_stage(first_run, tmp_path):
+    """`dnact compare` walks the same stages with the same runner: DNAct in a copy of the main job's folder is done."""
+    from dnact_rl.compare import compare_methods
+
+    cfg, workdir, out = first_run
+    moved = _copy(workdir, tmp_path / "moved")
+    before = _created(cfg, moved)
+    res = compare_methods(cfg, "dnact", moved, tasks=[TASK], logger_factory=lambda c, w: None)
+    assert res.stages_ran == [] and res.methods["dnact"].reused
+    assert _created(cfg, moved) == before
+    assert res.methods["dnact"].evaluate_dir == moved / Path(out["results_dir"]).relative_to(workdir)
+    assert res.methods["dnact"].final.overall().mean == json.loads(
+        (Path(out["results_dir"]) / "final" / "results.json").read_text())["results"]["dnact"]["summary"]["overall"]["mean"]
+
+
+def test_compare_and_the_flows_register_the_same_checkpoint_of_a_method(first_run, tmp_path):
+    """The evaluate stage registers the best policy on validation as ``<model>@champion``, whichever executor runs it:
+    compare, re-running only the evaluate stage of a copy of the main job's folder, registers what the flow did."""
+    from dnact_rl.compare import compare_methods
+    from dnact_rl.evaluation import Evaluation
+    from dnact_rl.pipeline import MANIFEST
+    from dnact_rl.tracking import MLflowTracker
+    from storage.atomic import sha256_file
+
+    cfg, workdir, out = first_run
+    moved = _copy(workdir, tmp_path / "moved")
+    evaluate_dir = moved / Path(out["results_dir"]).relative_to(workdir)
+    (evaluate_dir / MANIFEST).unlink()
+    res = compare_methods(cfg, "dnact", moved, tasks=[TASK])
+    assert [s for s, _ in res.stages_ran] == ["evaluate"]
+
+    def champion(tracker, dst):
+        ck = tracker.model_checkpoint(f"models:/{cfg.tracking.model_name}@{'champion'}", dst)
+        return sha256_file(ck / "tensors.safetensors")
+
+    by_flow = champion(MLflowTracker(workdir=workdir, tracking_uri=out["tracking_uri"], experiment=cfg.tracking.experiment),
+                       tmp_path / "flow-model")
+    by_compare = champion(MLflowTracker.from_config(cfg, moved), tmp_path / "compare-model")
+    ev = Evaluation.load(evaluate_dir)
+    best = Path(ev.best_checkpoints[str(moved / Path(_train_dir(out)).relative_to(workdir))])
+    assert by_flow == by_compare == sha256_file(best / "tensors.safetensors")
 
 
 def test_changed_training_config_reruns_train_and_evaluate_only(first_run):
@@ -134,16 +182,15 @@ def test_changed_training_config_reruns_train_and_evaluate_only(first_run):
     for s in ("collect", "features", "pretrain"):
         assert after[s] == before[s], s
     assert stage_key(changed, "train") != stage_key(cfg, "train")
-    assert manifest_valid(stage_dir(workdir, changed, "train", "dnact"), stage_key(changed, "train"))
-    assert manifest_valid(stage_dir(workdir, changed, "evaluate", "dnact"), stage_key(changed, "evaluate"))
+    assert manifest_valid(stage_dir(workdir, changed, "train"), stage_key(changed, "train"))
+    assert manifest_valid(stage_dir(workdir, changed, "evaluate"), stage_key(changed, "evaluate"))
     # the earlier run's outputs are kept, not overwritten
-    assert manifest_valid(stage_dir(workdir, cfg, "train", "dnact"), stage_key(cfg, "train"))
+    assert manifest_valid(stage_dir(workdir, cfg, "train"), stage_key(cfg, "train"))
 
 
-def test_stage_tasks_run_through_fn(first_run):
-    from flows.collect_demos import collect_task_demos
-    from flows.evaluate import evaluate_unit
-    from flows.extract_features import features_stage_task
+def test_stage_tasks_run_through_fn(first_run, tmp_path):
+    from dnact_rl.pipeline import plan_stages
+    from flows.stages import collect_task_demos, evaluate_unit, stage_task
 
     cfg, workdir, out = first_run
     store = Path(out["demos"]) / "store"
@@ -152,9 +199,12 @@ def test_stage_tasks_run_through_fn(first_run):
     from storage.demo_store import DemoStore
 
     assert len(DemoStore(store).episode_ids(TASK)) == cfg.demos.demos_per_task
-    path = features_stage_task.fn(config_json=cfg.to_json(), workdir=str(workdir), stage="features",
-                                  key=stage_key(cfg, "features"), demos_dir=out["demos"])
-    assert path == out["features"]
+    # one stage call, as the flows hand it to Prefect: the features of the main job's demos, in another folder
+    (call,) = plan_stages(cfg, tmp_path, targets=("features",), given={"collect": out["demos"]}).pending
+    path = stage_task.fn(call.run_name, call.to_dict())
+    assert path == str(call.folder) and manifest_valid(path, stage_key(cfg, "features"))
+    assert read_manifest(path).upstream == {out["demos"]: read_manifest(out["features"]).upstream[out["demos"]]}
+    assert read_manifest(path).outputs["cache"]["bytes"] == read_manifest(out["features"]).outputs["cache"]["bytes"]
     unit_json = next((Path(out["results_dir"]) / "units").glob("test-*.json"))
     unit = {"config_json": cfg.to_json(), "checkpoint": str(read_manifest(_train_dir(out)).path("checkpoint")), "task": TASK,
             "split": "test", "seeds": [0], "out": str(unit_json)}

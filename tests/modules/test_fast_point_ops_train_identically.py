@@ -151,16 +151,16 @@ def test_square_distances_are_the_reference_formula_bit_for_bit():
     assert torch.equal(pn._square_distances(a, b), ref)
 
 
-@pytest.mark.parametrize("language_dim", [0, 6])
-def test_point_vote_outputs_and_gradients_match_the_reference(language_dim, monkeypatch):
+@pytest.mark.parametrize("film_dim", [0, 6])
+def test_point_vote_outputs_and_gradients_match_the_reference(film_dim, monkeypatch):
     torch.manual_seed(0)
-    head = PointVoteTranslationHead(16, 8, 32, 0.05, language_dim)
+    head = PointVoteTranslationHead(16, 8, 32, 0.05, film_dim)
     if head.film is not None:  # FiLM starts at zero: give it a non-trivial γ, β
         torch.nn.init.normal_(head.film.weight, std=0.3)
         torch.nn.init.normal_(head.film.bias, std=0.3)
     g = torch.Generator().manual_seed(4)
     inputs = (torch.randn(2, 3, 16, generator=g), torch.rand(2, 3, 40, 3, generator=g), torch.randn(2, 3, 40, 8, generator=g),
-              torch.randn(2, 3, language_dim, generator=g) if language_dim else None)
+              torch.randn(2, 3, film_dim, generator=g) if film_dim else None)
 
     def run(dtype):
         head.to(dtype).zero_grad()
@@ -253,7 +253,7 @@ def _fixed_batch(cfg, B: int, seed: int = 0):
     return TensorDict({
         K.POINTS: centre + 0.3 * (torch.rand(B, n, 3, generator=g) - 0.5), K.POINT_RGB: torch.rand(B, n, 3, generator=g),
         K.SEMANTIC_FEATURES: torch.randn(B, n, cfg.encoder.out_channels, generator=g),
-        K.PROPRIO: torch.randn(B, 18, generator=g), K.LANG_EMB: torch.randn(B, cfg.features.language_dim, generator=g),
+        K.PROPRIO: torch.randn(B, 18, generator=g), K.LANG_EMB: torch.randn(B, cfg.features.language_embed_dim, generator=g),
         K.TARGET_TRANS: centre + 0.1 * torch.randn(B, 3, generator=g), K.TARGET_ROT: torch.randint(0, 72, (B, 3), generator=g),
         K.TARGET_OPEN: torch.randint(0, 2, (B,), generator=g), K.TARGET_COLLISION: torch.randint(0, 2, (B,), generator=g),
         K.ACTION_SEQ: torch.rand(B, T, 9, generator=g) * 2 - 1,

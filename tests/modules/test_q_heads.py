@@ -134,7 +134,7 @@ def test_instruction_whitening_rejects_wrong_shapes():
 
 
 def _film_head() -> PolicyMLP:
-    return PolicyMLP(16, 32, 72, BOUNDS, translation="point_vote", point_dim=8, vote_offset=0.05, language_dim=6, pooled_heads=True)
+    return PolicyMLP(16, 32, 72, BOUNDS, translation="point_vote", point_dim=8, vote_offset=0.05, film_dim=6, pooled_heads=True)
 
 
 def test_language_film_starts_neutral_and_then_lets_the_instruction_move_the_vote():
@@ -165,4 +165,4 @@ def test_language_film_needs_the_instruction_and_the_vote():
     with pytest.raises(ValueError, match="language code of shape"):
         _film_head()(torch.randn(2, 16), torch.rand(2, 10, 3), torch.rand(2, 10, 3), torch.randn(2, 10, 8))
     with pytest.raises(ValueError, match="need translation='point_vote'"):
-        PolicyMLP(16, 32, 72, BOUNDS, language_dim=6)
+        PolicyMLP(16, 32, 72, BOUNDS, film_dim=6)

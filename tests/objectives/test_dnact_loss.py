@@ -28,7 +28,7 @@ def _batch(cfg, *shape, with_obs=False, seed=0):
         K.POINTS: centre + 0.3 * (torch.rand(*shape, n, 3, generator=g) - 0.5),
         K.POINT_RGB: torch.rand(*shape, n, 3, generator=g),
         K.SEMANTIC_FEATURES: torch.randn(*shape, n, cfg.encoder.out_channels, generator=g),
-        K.LANG_EMB: torch.randn(*shape, cfg.features.language_dim, generator=g),
+        K.LANG_EMB: torch.randn(*shape, cfg.features.language_embed_dim, generator=g),
         K.PROPRIO: torch.randn(*shape, 18, generator=g),
         K.TARGET_TRANS: lo + (hi - lo) * torch.rand(*shape, 3, generator=g),
         K.TARGET_ROT: torch.randint(0, 72, (*shape, 3), generator=g),

@@ -160,41 +160,25 @@ def test_demos_info_cli_reports_counts_and_corrupt_files(tmp_path, capsys):
     assert f"CORRUPT Synthetic-A-v0/seed000001: episode file {bad}" in capsys.readouterr().out
 
 
-def _with_intermediate(ep: dict, follows: list[int]) -> dict:
-    """``ep`` plus intermediate rows (random observations) following the keyframe samples ``follows``."""
-    rng = np.random.default_rng(7)
-    kf, E = ep["keyframes"], len(follows)
-    rows = {k: np.repeat(v[:1], E, axis=0).copy() for k, v in kf.items()}
-    rows[keys.RGB] = rng.integers(0, 256, rows[keys.RGB].shape, dtype=np.uint8)
-    rows[keys.KEYFRAME_INDEX] = np.asarray(follows, np.int64)
-    rows[keys.ACTION] = kf[keys.ACTION][follows]
-    rows["frame"] = kf["frame"][follows] + 2
-    return {**ep, "intermediate": rows}
+def test_an_older_episode_holding_intermediate_rows_still_loads(tmp_path):
+    """Stores written while PerAct's demo augmentation existed hold ``intermediate.<key>`` rows: they load, without them."""
+    from safetensors.torch import save_file
 
+    from storage.demo_store import _META_KEY, _sha256
 
-def test_intermediate_rows_round_trip_with_the_targets_of_the_sample_they_follow(tmp_path):
     store = DemoStore(tmp_path)
-    ep = _with_intermediate(synthetic_episode(num_keyframes=3), [0, 0, 2])
-    store.write_episode(**ep)
-    assert store.read_header(ep["episode_id"])["meta"]["num_intermediate_samples"] == 3
+    ep = synthetic_episode(num_keyframes=3)
+    path = store.write_episode(**ep)
+    doc, tensors = store.load_raw(ep["episode_id"])
+    for k in (keys.RGB, keys.KEYFRAME_INDEX, keys.ACTION):
+        tensors[f"intermediate.{k}"] = tensors[f"keyframes.{k}"][[0, 2]].clone()
+    doc["meta"]["num_intermediate_samples"] = 2
+    doc["checksums"] = {k: _sha256(t) for k, t in tensors.items()}
+    save_file(tensors, str(path), metadata={_META_KEY: json.dumps(doc)})
+    assert store.verify() == {}
     got = store.load_episode(ep["episode_id"])
-    mid, kf = got.intermediate, got.keyframes
-    assert mid.batch_size == torch.Size([3]) and set(kf.keys()) <= set(mid.keys())
-    assert np.array_equal(mid[keys.RGB].numpy(), ep["intermediate"][keys.RGB])
-    for k in keys.TARGET_KEYS + (keys.TASK_ID, keys.VARIATION, keys.KEYFRAME_INDEX):
-        assert torch.equal(mid[k], kf[k][torch.tensor([0, 0, 2])]), k
-    assert mid[keys.POINT_MAP].shape == (3, 2, 16, 16, 3)
-    plain = synthetic_episode(seed=1)
-    store.write_episode(**plain)
-    assert store.load_episode(plain["episode_id"]).intermediate is None
-
-
-def test_intermediate_rows_naming_a_missing_sample_are_rejected(tmp_path):
-    ep = _with_intermediate(synthetic_episode(num_keyframes=3), [0, 2])
-    ep["intermediate"][keys.KEYFRAME_INDEX] = np.asarray([0, 3], np.int64)
-    with pytest.raises(ValueError, match=r"intermediate.keyframe_index must lie in \[0, 3\)"):
-        DemoStore(tmp_path).write_episode(**ep)
-    assert DemoStore(tmp_path).episode_ids() == []  # nothing half-written
+    assert got.keyframes.batch_size == torch.Size([3])
+    assert np.array_equal(got.keyframes[keys.RGB].numpy(), ep["keyframes"][keys.RGB])
 
 
 def test_a_full_disk_is_an_os_error_naming_the_episode_and_the_store_stays_as_it_was(tmp_path, full_disk):

@@ -209,3 +209,27 @@ def test_build_feature_cache_reads_the_demo_store(tmp_path):
     build_feature_cache(tmp_path / "demos", tmp_path / "features", cfg, progress=False)
     second = FeatureCache.for_config(root, cfg).manifest["last_build"]
     assert (second["computed"], second["reused"], second["images"]) == (0, 2, 0)
+
+
+def test_the_stores_pretraining_reads_are_cached_and_read_as_one(tmp_path):
+    """The training tasks' store and the pretraining-only tasks' store: one feature cache over both, each episode read
+    from the store that holds it; an episode id in both stores is an error naming them."""
+    from synthetic_demos import synthetic_episode
+
+    from dnact_rl import keys
+    from storage.demo_store import DemoStore, DemoStoreError, DemoStores
+    from storage.feature_cache import build_feature_cache
+
+    a, b = DemoStore(tmp_path / "a"), DemoStore(tmp_path / "b")
+    a.write_episode(**synthetic_episode(env_id="Synthetic-A-v0", seed=0, size=16))
+    b.write_episode(**synthetic_episode(env_id="Synthetic-B-v0", seed=0, task_id=1, size=16))
+    cfg = make_config("tiny", **{"features.input_size": 64, "features.feature_dim": 16})
+    root = build_feature_cache([tmp_path / "a", tmp_path / "b"], tmp_path / "features", cfg, progress=False)
+    both = DemoStores([tmp_path / "a", tmp_path / "b"])
+    assert FeatureCache.for_config(root, cfg).episode_ids() == sorted(both.episode_ids()) == sorted(a.episode_ids() + b.episode_ids())
+    eid = b.episode_ids()[0]
+    assert both.read_header(eid) == b.read_header(eid)
+    FeatureCache.for_config(root, cfg).assert_fresh(eid, both.load_episode(eid).keyframes[keys.RGB], both.load_episode(eid).meta["instruction"])
+    b.write_episode(**synthetic_episode(env_id="Synthetic-A-v0", seed=0, size=16))
+    with pytest.raises(DemoStoreError, match="is in both"):
+        DemoStores([tmp_path / "a", tmp_path / "b"])
