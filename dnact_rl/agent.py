@@ -190,7 +190,7 @@ class ActionDecoder(nn.Module):
     """Q outputs → keyframe action (x, y, z, qw, qx, qy, qz, open, ignore_collisions).
 
     Translation as predicted; rotation = argmax bin per Euler axis →
-    :func:`dnact_rl.data.rotation.bins_to_quaternion`; open and collision = argmax.
+    :func:`dnact_rl.rotation.bins_to_quaternion`; open and collision = argmax.
 
     Forward: ``q_trans (..., 3), q_rot (..., 3, R), q_open (..., 2), q_collision (..., 2) → action (..., 9)``.
     """
@@ -200,7 +200,7 @@ class ActionDecoder(nn.Module):
         self.rotation_bins = rotation_bins
 
     def forward(self, q_trans: Tensor, q_rot: Tensor, q_open: Tensor, q_collision: Tensor) -> Tensor:
-        from dnact_rl.data.rotation import bins_to_quaternion
+        from dnact_rl.rotation import bins_to_quaternion
 
         quat = bins_to_quaternion(q_rot.argmax(-1), self.rotation_bins).to(q_trans)
         return torch.cat([q_trans, quat, q_open.argmax(-1, keepdim=True).to(q_trans),
@@ -212,7 +212,7 @@ class DiffusionActionSampler(nn.Module):
 
     Starts from ``a^K_T ~ N(0, I)`` (private generator) and runs
     ``num_inference_steps`` DDPM steps with the noise predictor; the first action of the
-    denoised (normalised) sequence is mapped back by ``dnact_rl.data.actions.denormalize_action``
+    denoised (normalised) sequence is mapped back by ``dnact_rl.actions.denormalize_action``
     (``binarize=True``: canonical unit quaternion, open / collision thresholded at 0).
 
     Forward: ``fused_feature (..., D_f) → action (..., 9)``.
@@ -240,7 +240,7 @@ class DiffusionActionSampler(nn.Module):
         return x.reshape(*lead, self.horizon, ACTION_DIM)
 
     def forward(self, fused: Tensor) -> Tensor:
-        from dnact_rl.data.actions import denormalize_action
+        from dnact_rl.actions import denormalize_action
 
         first = self.sample_sequence(fused)[..., 0, :]
         return denormalize_action(first, self.bounds, binarize=True).to(fused)

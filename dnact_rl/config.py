@@ -27,7 +27,6 @@ from pathlib import Path
 from typing import Any, get_type_hints
 
 from dnact_rl.errors import DNActError
-from dnact_rl.features.registry import EXTRACTORS
 
 PRESETS = ("tiny", "paper-tasks", "paper", "smoke")
 #: The paper's ten RLBench tasks (Table 1, in its column order), as this suite's env ids.
@@ -35,8 +34,9 @@ PAPER_TASKS = (
     "DNAct-TurnTap-v0", "DNAct-DragStick-v0", "DNAct-OpenFridge-v0", "DNAct-PutInDrawer-v0", "DNAct-SweepToDustpan-v0",
     "DNAct-MeatOffGrill-v0", "DNAct-PhoneOnBase-v0", "DNAct-PlaceWine-v0", "DNAct-SlideBlock-v0", "DNAct-PutInSafe-v0",
 )
-#: Registered feature extractors (dnact_rl/features/registry.py), the choices of features.extractor.
-FEATURE_EXTRACTORS = tuple(EXTRACTORS)
+#: The feature extractors a config may name (the choices of features.extractor), the first the offline default;
+#: :mod:`dnact_rl.features.registry` binds each to its class and default model.
+FEATURE_EXTRACTORS = ("efficientnet", "stable-diffusion", "clip", "dinov2")
 LANGUAGE_ENCODERS = ("minilm", "clip")
 
 
@@ -208,7 +208,7 @@ class FeatureConfig(_Section):
     projection_seed: int = 0
 
     def __post_init__(self) -> None:
-        _check(self.extractor in EXTRACTORS, "features.extractor", f"must be one of {tuple(EXTRACTORS)}", self.extractor)
+        _check(self.extractor in FEATURE_EXTRACTORS, "features.extractor", f"must be one of {FEATURE_EXTRACTORS}", self.extractor)
         _check(self.language_encoder in LANGUAGE_ENCODERS, "features.language_encoder", f"must be one of {LANGUAGE_ENCODERS}", self.language_encoder)
         _positive(self, "feature_dim", "language_embed_dim", "batch_size")
         _check(all(isinstance(i, int) and not isinstance(i, bool) for i in self.layers), "features.layers", "must be a tuple of ints", self.layers)

@@ -52,10 +52,12 @@ HOLDOUT = "holdout"
 DIAGNOSE = "diagnose"
 #: registered-model alias of a method's newest best-on-validation policy: ``models:/dnact-policy@champion``
 CHAMPION = "champion"
+#: what a registered policy model loads its checkpoint with (stored in the model, so the package's stable path)
+POLICY_LOADER = "dnact_rl.train:load_policy"
 
 #: Modules whose code makes the stored demos, besides each collected task's own module (:func:`demo_code_hash`).
 DEMO_CODE = ("envs.base", "envs.simulator", "envs.planner", "envs.observation", "envs.cameras", "envs.tasks._builders",
-             "dnact_rl.data.collect", "dnact_rl.data.keyframes", "dnact_rl.data.actions")
+             "dnact_rl.data.collect", "dnact_rl.data.keyframes", "dnact_rl.actions")
 
 
 class StageError(DNActError, RuntimeError):
@@ -403,7 +405,7 @@ def pretrain_stores(call: StageCall) -> list[Path]:
 
 def features_stage(call: StageCall, ctx: StageContext) -> StageOutput:
     """2D features of every keyframe view of the stores pretraining reads (:func:`pretrain_stores`) into ``cache/``."""
-    from storage.feature_cache import build_feature_cache
+    from dnact_rl.features.cache import build_feature_cache
 
     cache = build_feature_cache(pretrain_stores(call), call.folder / "cache", call.cfg, progress=ctx.progress)
     return StageOutput({"cache": cache}, {"extractor": call.cfg.features.extractor})
@@ -568,7 +570,8 @@ def register_policy(call: StageCall, tracker: Any) -> str | None:
     demos_dir = upstream_folder(first, "collect")
     example = policy_input_example(demos_dir, call.cfg) if demos_dir is not None else None
     name = registered_model_name(call.cfg)
-    info = tracker.log_policy_model(ev.best_checkpoints[first], registered_model_name=name, input_example=example)
+    info = tracker.log_policy_model(ev.best_checkpoints[first], registered_model_name=name, loader=POLICY_LOADER,
+                                    input_example=example)
     version = getattr(info, "registered_model_version", None)
     if version is None:
         return None

@@ -26,11 +26,12 @@ MLflow layout written by :class:`MLflowTracker`
   :func:`ui_url`.
 * The trained policy as an MLflow **pyfunc** model (:meth:`MLflowTracker.log_policy_model`):
   the safetensors checkpoint folder is the model's artifact and
-  :class:`PolicyPythonModel` loads it with ``dnact_rl.train.load_policy`` and maps a dict
-  of observation arrays (batch first) to ``(B, 9)`` keyframe actions. Logged as MLflow
-  "models from code" (``dnact_rl/mlflow_policy_model.py``): no pickled object or torch
-  module, no ``pt2`` export (which would freeze the example's batch size); signature and
-  input example from a real observation. Registered under ``cfg.tracking.model_name``.
+  :class:`PolicyPythonModel` loads it with the loader the caller names (``"module:function"``,
+  stored in the model's ``model_config``; the pipeline names ``dnact_rl.train:load_policy``, which
+  sits above this module) and maps a dict of observation arrays (batch first) to ``(B, 9)``
+  keyframe actions. Logged as MLflow "models from code" (``dnact_rl/mlflow_policy_model.py``): no
+  pickled object or torch module, no ``pt2`` export (which would freeze the example's batch size);
+  signature and input example from a real observation. Registered under ``cfg.tracking.model_name``.
 """
 from __future__ import annotations
 
@@ -155,7 +156,8 @@ def _policy_python_model_class() -> type:
         ``predict(model_input)``: ``model_input`` maps observation keys (``dnact_rl.keys``:
         e.g. ``points``, ``point_rgb``, ``proprio``, ``lang_emb``, ``task_id`` ...) to arrays
         with a leading batch dimension ``B``; returns the ``(B, 9)`` float32 keyframe action.
-        ``loader`` (``"module:function"``) turns the checkpoint folder into ``(actor, cfg)``.
+        ``loader`` (``"module:function"``, from the model's ``model_config``) turns the checkpoint folder into
+        ``(actor, cfg)``.
         """
 
         # ``predict`` takes a dict of batch-first observation arrays, which MLflow's type-hint schemas cannot express
@@ -164,7 +166,7 @@ def _policy_python_model_class() -> type:
         # This is the switch MLflow's own ChatModel uses to opt out of type-hint validation.
         _skip_type_hint_validation = True
 
-        def __init__(self, loader: str = "dnact_rl.train:load_policy", action_key: str = "action") -> None:
+        def __init__(self, loader: str | None = None, action_key: str = "action") -> None:
             self.loader = loader
             self.action_key = action_key
             self._actor = None
@@ -172,6 +174,9 @@ def _policy_python_model_class() -> type:
         def load_context(self, context) -> None:
             config = dict(getattr(context, "model_config", None) or {})  # models from code: set by log_policy_model
             self.loader = config.get("loader", self.loader)
+            if not self.loader:
+                raise ValueError("the policy model names no checkpoint loader (model_config 'loader'); log it with "
+                                 "MLflowTracker.log_policy_model(..., loader=...)")
             self._actor = load_actor(context.artifacts["checkpoint"], self.loader)
 
         def predict(self, context, model_input, params=None):
@@ -190,7 +195,7 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-def load_actor(checkpoint: str | Path, loader: str = "dnact_rl.train:load_policy"):
+def load_actor(checkpoint: str | Path, loader: str):
     """Load ``(actor, cfg)`` with ``loader`` (``"module:function"``) and return the actor in eval mode."""
     mod_name, _, fn_name = loader.partition(":")
     if not fn_name:
@@ -470,9 +475,11 @@ class MLflowTracker:
                     os.environ[k] = v
 
     def log_policy_model(self, checkpoint: str | Path, name: str = "policy", registered_model_name: str | None = None,
-                         loader: str = "dnact_rl.train:load_policy", input_example: Mapping[str, Any] | None = None):
+                         *, loader: str, input_example: Mapping[str, Any] | None = None):
         """Log a policy checkpoint folder as a pyfunc model of the current run (and register it).
 
+        ``loader`` (``"module:function"``, e.g. the pipeline's ``dnact_rl.train:load_policy``) turns the folder into
+        ``(actor, cfg)``; the model stores it in its ``model_config`` and loads the checkpoint with it wherever it is served.
         Returns MLflow's ``ModelInfo`` (``model_uri``, ``registered_model_version``). With
         ``input_example`` (a dict of batch-first observation arrays) the model signature is
         inferred from it with a variable batch dimension.

@@ -3,7 +3,9 @@
 ``python -m flows.full_pipeline`` (or ``dnact pipeline``, the same options) runs the tiny preset
 with embedded defaults that need no setup: Prefect's temporary local server, MLflow on SQLite in
 the run folder, all data under one run folder (``runs/<preset>`` unless ``--workdir``). Stages
-whose outputs exist and are valid are skipped (see :mod:`dnact_rl.pipeline`).
+whose outputs exist and are valid are skipped (see :mod:`dnact_rl.pipeline`). :func:`register` adds
+``pipeline`` to ``dnact`` through the ``dnact_rl.commands`` entry point of pyproject.toml: the CLI sits
+below the flows and does not import them.
 
 Faults end it on one line and a non-zero exit, never a traceback: a project error, a full disk or a read-only
 folder, a second job on the same run folder (its writer lock, taken before Prefect starts, names the other
@@ -40,6 +42,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m flows.full_pipeline", description=__doc__.splitlines()[0])
     add_arguments(p)
     return p
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """``dnact pipeline`` (the ``dnact_rl.commands`` entry point): :func:`run` under the CLI's error handler."""
+    p = subparsers.add_parser("pipeline", help="run every pipeline stage, from demos to the evaluation (Prefect)",
+                              description="every stage of dnact_rl.pipeline.STAGES, from the demos to the evaluation, as "
+                                          "one Prefect flow; stages whose outputs exist and are valid are skipped.")
+    add_arguments(p)
+    p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -51,7 +51,7 @@ The point cloud is **derived on load** (``POINT_MAP``/``POINT_MASK`` from depth 
 extrinsics with :func:`envs.observation.depth_to_point_map` and :func:`envs.observation.crop_mask`
 — the same functions that make the live observation), as are the targets
 (``TARGET_TRANS/ROT/OPEN/COLLISION`` from ``action``) and ``ACTION_SEQ``
-(:func:`dnact_rl.data.actions.action_sequences` with the stored bounds and horizon). Storing
+(:func:`dnact_rl.actions.action_sequences` with the stored bounds and horizon). Storing
 only depth keeps a keyframe at ``7·C·H·W`` bytes instead of ``19·C·H·W``, and preprocessing
 choices (bins, horizon, bounds) can change without re-collecting.
 
@@ -73,8 +73,8 @@ import torch
 from tensordict import TensorDict
 
 from dnact_rl import keys
-from dnact_rl.data.actions import action_sequences, as_bounds
-from dnact_rl.data.rotation import quaternion_to_bins
+from dnact_rl.actions import action_sequences, as_bounds
+from dnact_rl.rotation import quaternion_to_bins
 from dnact_rl.errors import DNActError
 from storage.atomic import atomic_path, atomic_write_text, save_safetensors
 

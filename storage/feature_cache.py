@@ -14,13 +14,18 @@ Features are stored at the backbone's native resolution ``h×w`` after the fixed
 to ``D`` (see :mod:`dnact_rl.features.base`); :meth:`FeatureCache.load` upsamples them
 bilinearly to the image size, which equals upsampling first because both steps are linear.
 
+The cache knows an extractor only as an object (``name``, ``config_hash``, ``describe()``, ``forward_native``):
+the cache of a config is opened and built from demo stores by :mod:`dnact_rl.features.cache`
+(``open_feature_cache``, ``build_feature_cache``).
+
 Nothing stale is ever used silently:
 
 * opening a cache whose manifest names another extractor / config hash / format raises
-  :class:`FeatureCacheMismatch` (``build_feature_cache(..., rebuild=True)`` replaces it);
+  :class:`FeatureCacheMismatch` (:func:`dnact_rl.features.cache.build_feature_cache` with ``rebuild=True``
+  replaces it);
 * an episode whose demo checksum (sha256 of its keyframe RGB and instruction) changed, whose
   file is missing, has another size or sha256, or another shape is recomputed by
-  :func:`build_feature_cache`; :meth:`FeatureCache.load` raises on a missing/corrupt/mis-shaped
+  :func:`build_from_episodes`; :meth:`FeatureCache.load` raises on a missing/corrupt/mis-shaped
   file and :meth:`FeatureCache.assert_fresh` raises :class:`FeatureCacheStale` for changed demos.
 """
 from __future__ import annotations
@@ -29,7 +34,7 @@ import hashlib
 import json
 import logging
 import re
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -69,6 +74,22 @@ def demo_checksum(rgb: torch.Tensor | np.ndarray, instruction: str) -> str:
     h.update(np.ascontiguousarray(arr).tobytes())
     h.update(b"|" + instruction.encode())
     return h.hexdigest()[:32]
+
+
+def upsample_features(features: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Bilinear upsampling of ``(..., D, h, w)`` features to ``(..., D, H, W)`` (computed in float32, dtype kept).
+
+    What :meth:`FeatureCache.load` returns and what ``FeatureExtractor.forward`` computes
+    (:mod:`dnact_rl.features.base`), so cached and live features agree.
+    """
+    import torch.nn.functional as F
+
+    if tuple(features.shape[-2:]) == tuple(size):
+        return features
+    lead = features.shape[:-3]
+    x = features.reshape(-1, *features.shape[-3:]).to(torch.float32)
+    up = F.interpolate(x, size=tuple(size), mode="bilinear", align_corners=False)
+    return up.to(features.dtype).reshape(*lead, *up.shape[1:])
 
 
 def _episode_file(episode_id: str) -> str:
@@ -123,13 +144,6 @@ class FeatureCache:
                 f"requested; use another folder or rebuild it (build_feature_cache(..., rebuild=True) / "
                 f"`dnact extract-features --rebuild`)")
         self._manifest = data
-
-    @classmethod
-    def for_config(cls, root: str | Path, cfg: Any) -> "FeatureCache":
-        """Open the cache expected for ``cfg`` (``FeatureConfig`` or ``DNActConfig``), without loading any model."""
-        from dnact_rl.features.base import extractor_key
-
-        return cls(root, *extractor_key(cfg))
 
     # -- manifest -------------------------------------------------------------------------
     def _save_manifest(self) -> None:
@@ -262,8 +276,6 @@ class FeatureCache:
 
     def load(self, episode_id: str, keyframe: int, camera: int | str) -> torch.Tensor:
         """Features of one keyframe image, upsampled to the image size: ``(D, H, W)`` float16."""
-        from dnact_rl.features.base import upsample_features
-
         native = self.load_native(episode_id, keyframe, camera)
         return upsample_features(native, tuple(self.entry(episode_id)["image_size"]))
 
@@ -383,51 +395,3 @@ def build_from_episodes(episodes: Iterable[EpisodeImages], cache_dir: str | Path
     cache.set_build_info({"computed": len(stats.computed), "reused": len(stats.reused), "removed": len(stats.removed),
                           "images": stats.images, "seconds": round(stats.seconds, 3)})
     return cache, stats
-
-
-def _camera_names_of(meta: dict[str, Any], count: int, default: Sequence[str]) -> tuple[str, ...] | None:
-    for names in (meta.get("camera_names"), (meta.get("env_kwargs") or {}).get("camera_names"), default):
-        if names is not None and len(names) == count:
-            return tuple(str(n) for n in names)
-    return None
-
-
-def _demo_episodes(demo_dirs: str | Path | Sequence[str | Path],
-                   default_cameras: Sequence[str]) -> tuple[list[str], Iterator[EpisodeImages]]:
-    from dnact_rl import keys
-    from storage.demo_store import open_demo_stores
-
-    store = open_demo_stores(demo_dirs)
-    ids = list(store.episode_ids())
-
-    def gen() -> Iterator[EpisodeImages]:
-        for eid in ids:
-            ep = store.load_episode(eid)
-            rgb = torch.as_tensor(ep.keyframes[keys.RGB])
-            instruction = str(ep.meta.get("instruction", ""))
-            yield EpisodeImages(str(eid), rgb, instruction, _camera_names_of(ep.meta, rgb.shape[1], default_cameras))
-
-    return [str(i) for i in ids], gen()
-
-
-def build_feature_cache(demo_dir: str | Path | Sequence[str | Path], cache_dir: str | Path, cfg: Any, progress: bool = True,
-                        *, rebuild: bool = False, extractor: Any = None) -> Path:
-    """Compute (or reuse) the features of every keyframe image of the demo store ``demo_dir`` (or of several stores,
-    :class:`storage.demo_store.DemoStores`) into ``cache_dir``.
-
-    ``cfg`` is a ``DNActConfig`` (or a ``FeatureConfig``); ``extractor`` overrides
-    ``make_extractor(cfg)``. A cache of another extractor configuration in ``cache_dir``
-    raises :class:`FeatureCacheMismatch` unless ``rebuild=True``. Returns ``cache_dir``.
-    """
-    from dnact_rl.features.base import feature_section, make_extractor
-
-    fc = feature_section(cfg)
-    env = getattr(cfg, "env", None)
-    default_cameras = tuple(env.camera_names) if env is not None else ()
-    extractor = extractor if extractor is not None else make_extractor(fc)
-    ids, episodes = _demo_episodes(demo_dir, default_cameras)
-    cache, stats = build_from_episodes(episodes, cache_dir, extractor, batch_size=fc.batch_size, rebuild=rebuild,
-                                       progress=progress, total=len(ids), keep_only=ids)
-    log.info("feature cache %s: %d episodes computed (%d images, %.1fs), %d reused, %d removed", cache.root,
-             len(stats.computed), stats.images, stats.seconds, len(stats.reused), len(stats.removed))
-    return cache.root

@@ -9,7 +9,7 @@ from tensordict.nn import TensorDictSequential
 from dnact_rl import keys as K
 from dnact_rl.agent import ActionDecoder, DNActModel, make_actor, make_network
 from dnact_rl.config import make_config
-from dnact_rl.data.rotation import bins_to_quaternion
+from dnact_rl.rotation import bins_to_quaternion
 from dnact_rl.modules.voxel_unet3d import VoxelUNet3D
 from dnact_rl.train import parameter_counts
 

@@ -78,7 +78,7 @@ def test_methods_share_exactly_the_stages_their_configs_share():
     # training flags only: the pretrained encoder is shared, training is not
     assert k["no-diffusion"]["pretrain"] == k["dnact"]["pretrain"] and k["no-diffusion"]["train"] != k["dnact"]["train"]
     # an inference-time switch shares the trained weights too
-    assert k["diffusion-actions"]["train"] == k["dnact"]["train"]
+    assert k["actions-from-diffusion"]["train"] == k["dnact"]["train"]
     # another feature extractor: new features and encoder, same demos
     assert k["dinov2"]["features"] != k["dnact"]["features"] and k["dinov2"]["pretrain"] != k["dnact"]["pretrain"]
     # learning from scratch skips pretraining (and its features); task-agnostic pretrains on its own demos
@@ -113,33 +113,187 @@ def test_a_method_and_the_cli_flag_of_the_same_ablation_are_one_config():
         assert dict(METHODS[method].overrides) == ablation_overrides({flag: True})
         via_flag = pipeline_config("smoke", overrides=ablation_overrides({flag: True}))
         assert stage_key(cfg.replace(**METHODS[method].overrides), "train") == stage_key(via_flag, "train"), method
-    assert dict(METHODS["diffusion-actions"].inference_overrides) == ablation_overrides({"actions_from_diffusion": True})
+    assert dict(METHODS["actions-from-diffusion"].inference_overrides) == ablation_overrides({"actions_from_diffusion": True})
+
+
+def test_a_method_has_one_name_its_folders_model_flag_and_the_command_line_use():
+    """One definition per method: a method's name is the name its stage folders and registered model get
+    (pipeline.method_name), an ablation flag names the method of the same overrides, and `dnact compare --help`
+    lists exactly the methods there are."""
+    from dnact_rl.cli import build_parser
+    from dnact_rl.cli.compare import METHOD_NAMES
+    from dnact_rl.overrides import ABLATIONS
+    from dnact_rl.pipeline import method_name
+
+    cfg = make_config("smoke")
+    for name, spec in METHODS.items():
+        assert method_name(method_config(cfg, spec, tasks=SUITE[:1], suite=SUITE)[1]) == name
+    for a in ABLATIONS:
+        spec = METHODS[a.flag.lstrip("-")]
+        assert {**spec.overrides, **spec.inference_overrides} == {a.key: a.value}
+    assert METHOD_NAMES == tuple(METHODS)
+    import argparse
+
+    commands = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert f"({', '.join(METHODS)})" in commands.choices["compare"].description
+    with pytest.raises(CompareError, match="unknown method"):
+        resolve_methods("diffusion-actions")  # not a second name of actions-from-diffusion
+
+
+def test_the_units_of_a_base_config_are_its_training_seeds():
+    """A unit per training seed, training with train.seed = s and playing evaluation seed s; a preset that trains
+    one policy on its one seed is its own unit; one policy for several evaluation seeds is one unit."""
+    from dnact_rl.compare import seed_unit_config, unit_configs
+
+    paper = make_config("paper")  # eval.train_per_seed, seeds 0, 1, 2
+    units = unit_configs(paper)
+    assert list(units) == [0, 1, 2]
+    for s, u in units.items():
+        assert u.train.seed == s and u.eval.seeds == (s,) and not u.eval.train_per_seed
+    paper_tasks = make_config("paper-tasks")  # one policy, seed 0
+    assert unit_configs(paper_tasks) == {0: paper_tasks} and seed_unit_config(paper_tasks, 0) == paper_tasks
+    three = unit_configs(paper_tasks, [0, 1, 2])
+    assert list(three) == [0, 1, 2] and three[0] == paper_tasks and three[2].train.seed == 2
+    pooled = paper_tasks.replace(**{"eval.seeds": (0, 1)})  # one policy playing two evaluation seeds
+    assert unit_configs(pooled) == {0: pooled}
+    for bad in ([], [1, 1], [-1]):
+        with pytest.raises(CompareError, match="distinct ints"):
+            unit_configs(paper_tasks, bad)
+
+
+def test_compare_reuses_the_main_jobs_stages_and_new_seeds_share_everything_up_to_training():
+    """`dnact compare --preset paper-tasks` runs DNAct's unit of seed 0 with exactly the stages of the main job
+    (`dnact pipeline --preset paper-tasks`), whatever --train-seeds adds; another seed shares the demos, features
+    and encoder and trains and evaluates on its own."""
+    from dnact_rl import pipeline
+    from flows.dnact_pipeline import pipeline_config
+
+    cfg = make_config("paper-tasks")
+    main_job = pipeline.method_stage_keys(pipeline_config("paper-tasks"))
+    assert method_stage_keys(cfg, "dnact") == method_stage_keys(cfg, "dnact", seed=0) == main_job
+    one = method_stage_keys(cfg, "dnact", seed=1)
+    assert all(one[s] == main_job[s] for s in ("collect", "features", "pretrain"))
+    assert one["train"] != main_job["train"] and one["evaluate"] != main_job["evaluate"]
+    lfs = pipeline.method_stage_keys(pipeline_config("paper-tasks", lfs=True))
+    assert method_stage_keys(cfg, "lfs", seed=0) == lfs
+
+
+def _finished_evaluate_stage(workdir, cfg, method, seed, tasks, **info):
+    """The evaluate stage folder of (method, seed)'s unit of ``cfg`` with its manifest, as the stage runner leaves it."""
+    from dnact_rl.compare import seed_unit_config
+    from dnact_rl.pipeline import stage_calls, write_manifest
+
+    train_cfg, _ = method_config(seed_unit_config(cfg, seed), METHODS[method], tasks, SUITE)
+    call = stage_calls(train_cfg, workdir, inference_overrides=METHODS[method].inference_overrides)["evaluate"][0]
+    call.folder.mkdir(parents=True)
+    (call.folder / "evaluation.json").write_text("{}")
+    write_manifest(call.folder, "evaluate", call.key, {"evaluation": call.folder / "evaluation.json"},
+                   info={"train_dirs": {str(seed): "t"}, **info})
+    return call.folder
+
+
+def test_finished_units_are_the_valid_evaluate_stages_of_the_base_config_whatever_call_made_them(tmp_path):
+    from dnact_rl.compare import finished_units
+
+    cfg = make_config("smoke", **{"demos.tasks": SUITE[:1]})
+    tasks = list(SUITE[:1])
+    lfs0 = _finished_evaluate_stage(tmp_path, cfg, "lfs", 0, tasks)
+    dnact2 = _finished_evaluate_stage(tmp_path, cfg, "dnact", 2, tasks)  # a seed only an earlier call asked for
+    _finished_evaluate_stage(tmp_path, cfg.replace(**{"train.lr": 0.5}), "no-diffusion", 7, tasks)  # another config
+    changed = _finished_evaluate_stage(tmp_path, cfg, "actions-from-diffusion", 0, tasks)
+    (changed / "evaluation.json").write_text('{"edited": 1}')  # its output changed since: not finished
+    found = finished_units(cfg, tmp_path, tasks=tasks, suite=SUITE)
+    assert found == {"dnact": {2: dnact2}, "lfs": {0: lfs0}}
+    # the methods come in METHODS order, and a unit asked for but not made is not there
+    assert list(found) == ["dnact", "lfs"]
+    assert finished_units(cfg, tmp_path, tasks=tasks, seeds=[5], suite=SUITE) == found
+    # a config that pools several evaluation seeds into one policy has only its own unit
+    assert finished_units(cfg.replace(**{"eval.seeds": (0, 2)}), tmp_path, tasks=tasks, suite=SUITE) == {}
+
+
+def _result(seed_successes: dict[int, list[bool]], tasks=("A", "B"), split="test"):
+    from dnact_rl.evaluation import EvalResult
+    from dnact_rl.evaluation.results import EpisodeOutcome
+
+    episodes = [EpisodeOutcome(task=tasks[i % len(tasks)], variation=0, seed=s, episode=i // len(tasks),
+                               env_seed=10_000 + 1000 * s + i, success=ok, keyframes=3, planner_failures=0, truncated=False)
+                for s, outcomes in seed_successes.items() for i, ok in enumerate(outcomes)]
+    return EvalResult(split, tuple(tasks), tuple(seed_successes), episodes)
+
+
+def test_ablation_table_sets_ours_beside_the_papers_with_intervals_seeds_and_ratios():
+    from dnact_rl.compare import ablation_table
+    from dnact_rl.evaluation import EvalResult, wilson_interval
+
+    dnact = EvalResult.merge([_result({s: [True] * 16 + [False] * 4}) for s in (0, 1, 2)])  # 80 % on every seed
+    lfs = EvalResult.merge([_result({0: [True] * 14 + [False] * 6}), _result({1: [True] * 18 + [False] * 2}),
+                            _result({2: [True] * 16 + [False] * 4})])  # 70, 90, 80: mean 80, std 10
+    no_diffusion = _result({0: [True] * 2 + [False] * 18})  # 10 %, one seed
+    gen = {"dnact": _result({0: [True] * 5 + [False] * 15})}
+    md = ablation_table({"dnact": dnact, "lfs": lfs, "no-diffusion": no_diffusion}, gen)
+    rows = {line.split(" | ")[0].lstrip("| "): line.strip("| ").split(" | ") for line in md.splitlines() if line.startswith("| ")}
+    assert rows["Method"] == ["Method", "Paper %", "Ours % [95 % Wilson]", "Mean ± std over seeds", "Ratio to DNAct (paper)",
+                              "Generalization % [95 % Wilson]", "Note"]
+    (lo, hi), (g_lo, g_hi) = wilson_interval(48, 60), wilson_interval(5, 20)  # all 60 test episodes; 20 generalization
+    assert rows["DNAct"][1:] == ["59.6", f"80.0 [{100 * lo:.1f}, {100 * hi:.1f}]", "80.0 ± 0.0 (3 seeds)", "1.00 (1.00)",
+                                 f"25.0 [{100 * g_lo:.1f}, {100 * g_hi:.1f}]", "reference"]
+    assert rows["LfS"][1] == "33.2" and rows["LfS"][3] == "80.0 ± 10.0 (3 seeds)"
+    assert rows["LfS"][4] == f"1.00 ({33.2 / 59.6:.2f})"
+    assert rows["LfS"][5] == "–" and rows["LfS"][6] == "inside the intervals"
+    assert rows["w/o diffusion objective"][3] == "10.0 (1 seed)" and rows["w/o diffusion objective"][4].startswith("0.12 ")
+    assert rows["w/o diffusion objective"][6] == "below DNAct's interval"
+    # without our DNAct there is nothing to take a ratio to
+    alone = ablation_table({"lfs": lfs})
+    assert "| LfS | 33.2 |" in alone and alone.splitlines()[2].endswith(f"| – ({33.2 / 59.6:.2f}) | – | – |")
+
+
+def test_one_methods_seeds_merge_into_mean_and_std_over_seeds_and_one_interval_over_all_episodes():
+    from dnact_rl.compare import merge_evaluations
+    from dnact_rl.evaluation import Evaluation
+
+    def evaluation(seed, successes):
+        r = _result({seed: successes})
+        return Evaluation(final=r, best=r, generalization=None, seeds={f"train{seed}": [seed]},
+                          final_checkpoints={f"train{seed}": f"ck{seed}"}, best_checkpoints={f"train{seed}": f"ck{seed}"})
+
+    merged = merge_evaluations([evaluation(0, [True] * 3 + [False]), evaluation(1, [True, False, False, False])])
+    o = merged.final.overall()
+    assert o.n_seeds == 2 and o.mean == pytest.approx(0.5) and o.std == pytest.approx(0.3535534, rel=1e-6)
+    assert (o.successes, o.episodes) == (4, 8) and merged.seeds == {"train0": [0], "train1": [1]}
+    assert merged.best_checkpoints == {"train0": "ck0", "train1": "ck1"} and merged.generalization is None
 
 
 @pytest.mark.slow
 @pytest.mark.sim
 def test_comparison_at_the_smoke_preset_gives_one_run_per_method_with_matching_metrics(tmp_path):
     """collect → features → pretrain → train → evaluate for three methods (~2-3 min on 2 cores)."""
+    from dnact_rl.evaluation.report import HEADLINE
     from dnact_rl.tracking import MLflowTracker
 
-    cfg = make_config("smoke", **{"eval.generalization": False})
+    cfg = make_config("smoke", **{"eval.generalization": True})
     tasks = ["DNAct-SlideBlock-v0"]
-    res = compare_methods(cfg, "dnact,lfs,diffusion-actions", tmp_path, tasks=tasks)
-    assert set(res.methods) == {"dnact", "lfs", "diffusion-actions"}
+    res = compare_methods(cfg, "dnact,lfs,actions-from-diffusion", tmp_path, tasks=tasks)
+    assert set(res.methods) == {"dnact", "lfs", "actions-from-diffusion"}
     ran = [s for s, _ in res.stages_ran]
     assert ran.count("collect") == 1 and ran.count("pretrain") == 1 and ran.count("train") == 2  # shared stages ran once
-    for sub in ("final", "best"):
+    for sub in ("final", "best", "generalization"):
         for ext in ("md", "csv", "json"):
             assert (tmp_path / "eval" / "compare" / sub / f"results.{ext}").is_file()
     assert "| DNAct-SlideBlock-v0 |" in res.markdown and (tmp_path / "eval" / "compare" / "success_final.png").is_file()
+    assert res.markdown.startswith("### Ablations") and "| actions from diffusion | 14.2 |" in res.markdown
     for m in res.methods.values():
         assert len(m.final.episodes) == cfg.eval.episodes_per_task * len(cfg.eval.seeds)
 
+    # one experiment, one run per (method, seed), and every method's run has the same metric keys: the headline's
+    # and the per-task ones, so the UI's compare view lines them up
     tracker = MLflowTracker.from_config(cfg, tmp_path)
     runs = tracker.client.search_runs([tracker.experiment_id], filter_string="tags.`dnact.kind` = 'method'")
-    assert sorted(r.info.run_name for r in runs) == ["diffusion-actions", "dnact", "lfs"]
-    names = [{k for k in r.data.metrics if k.startswith(("success/", "best/success/"))} for r in runs]
-    assert names[0] == names[1] == names[2] and "success/mean" in names[0] and "success/DNAct-SlideBlock-v0" in names[0]
+    assert sorted(r.info.run_name for r in runs) == ["actions-from-diffusion/seed0", "dnact/seed0", "lfs/seed0"]
+    assert {r.data.tags["dnact.train_seed"] for r in runs} == {"0"}
+    keys = [set(r.data.metrics) for r in runs]
+    assert keys[0] == keys[1] == keys[2]
+    assert set(HEADLINE) | {"success/mean", "success/DNAct-SlideBlock-v0", "best/success/DNAct-SlideBlock-v0"} <= keys[0]
+    assert any(k.startswith("generalization/success/") for k in keys[0])
     assert all(r.data.tags["mlflow.parentRunId"] == res.mlflow_run_id for r in runs)
     # the headline: short metrics on each method's run, per method on the comparison's, charts at the top
     assert all(r.data.metrics["success_final"] == r.data.metrics["success/mean"] for r in runs)
@@ -192,6 +346,20 @@ def test_cli_compare_reports_unknown_methods(tmp_path, capsys):
 
     assert main(["compare", "--preset", "smoke", "--methods", "dnact,perfect", "--workdir", str(tmp_path), "--no-track"]) == 2
     assert "unknown method" in capsys.readouterr().err
+
+
+def test_cli_compare_takes_distinct_training_seeds_and_not_also_evaluation_seeds(tmp_path, capsys):
+    from dnact_rl.cli import build_parser, main
+
+    parser = build_parser()
+    assert parser.parse_args(["compare", "--train-seeds", "0,1,2"]).train_seeds == (0, 1, 2)
+    assert parser.parse_args(["compare"]).train_seeds is None
+    for bad in ("0,0", "a", "-1"):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["compare", "--train-seeds", bad])
+        assert "--train-seeds must be" in capsys.readouterr().err
+    rc = main(["compare", "--preset", "smoke", "--train-seeds", "0,1", "--seeds", "0", "--workdir", str(tmp_path), "--no-track"])
+    assert rc == 2 and "give --train-seeds or --seeds, not both" in capsys.readouterr().err
 
 
 @pytest.mark.slow
@@ -260,3 +428,94 @@ def test_a_rerun_of_compare_skips_finished_methods(compared):
     assert res.stages_ran and again.stages_ran == [] and again.methods["lfs"].reused and not res.methods["lfs"].reused
     assert _outcomes(again.methods["lfs"].final) == _outcomes(res.methods["lfs"].final)
     assert again.tables["final"]["md"].read_text() == table
+
+
+def _copy_workdir(workdir, to):
+    """A run folder copied elsewhere (manifests record relative paths: its finished stages stay finished)."""
+    import shutil
+
+    shutil.copytree(workdir, to, ignore=shutil.ignore_patterns("mlflow.db*", "mlartifacts", ".dnact.lock"))
+    return to
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_a_later_call_adds_its_methods_and_seeds_to_the_same_table_without_redoing_finished_units(compared, tmp_path):
+    """`compare --methods no-diffusion` after `compare --methods lfs` shows both rows and runs no LfS stage; then
+    `compare --methods lfs --train-seeds 0,1` runs only seed 1's train and evaluate stages, and LfS's row is both
+    seeds (mean ± std over seeds, the interval over every episode) beside no-diffusion's."""
+    from dnact_rl.evaluation import EvalResult
+
+    cfg, workdir, first = compared
+    workdir = _copy_workdir(workdir, tmp_path / "w")
+    lfs_keys = set(method_stage_keys(cfg, "lfs", tasks=[GEN_TASK]).values())
+    second = compare_methods(cfg, "no-diffusion", workdir, tasks=[GEN_TASK], logger_factory=lambda c, w: None)
+    assert list(second.methods) == ["lfs", "no-diffusion"] and second.methods["lfs"].reused
+    assert not lfs_keys & {k for _, k in second.stages_ran} and "collect" not in {s for s, _ in second.stages_ran}
+    ablation = second.tables["ablation"]["md"].read_text()
+    assert "| LfS | 33.2 |" in ablation and "| w/o diffusion objective | 51.8 |" in ablation
+    assert _outcomes(second.methods["lfs"].final) == _outcomes(first.methods["lfs"].final)
+
+    third = compare_methods(cfg, "lfs", workdir, tasks=[GEN_TASK], train_seeds=[0, 1], logger_factory=lambda c, w: None)
+    seed1 = method_stage_keys(cfg, "lfs", tasks=[GEN_TASK], seed=1)
+    assert third.stages_ran == [("train", seed1["train"]), ("evaluate", seed1["evaluate"])]
+    lfs = third.methods["lfs"]
+    assert lfs.seeds == [0, 1] and lfs.units[0].reused and not lfs.units[1].reused
+    assert lfs.final.overall().n_seeds == 2 and lfs.final.seeds == (0, 1)
+    merged = EvalResult.merge([u.evaluation.final for u in lfs.units.values()])
+    assert _outcomes(lfs.final) == _outcomes(merged) and len(lfs.final.episodes) == 2 * len(first.methods["lfs"].final.episodes)
+    assert set(third.methods) == {"lfs", "no-diffusion"}  # the union: no-diffusion's row stays
+    row = next(line for line in third.markdown.splitlines() if line.startswith("| LfS |"))
+    assert "(2 seeds)" in row and " ± " in row
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_an_interrupted_unit_resumes_its_training_from_the_last_checkpoint(compared, tmp_path, monkeypatch, caplog):
+    """A compare call killed after training's step-2 checkpoint: the next call trains steps 3 and 4 only, from that
+    checkpoint (left as it was), and ends with the weights of the uninterrupted run."""
+    import shutil
+
+    import torch
+
+    import dnact_rl.train.loop as loop
+    from storage.checkpoints import load_checkpoint
+
+    cfg, workdir, first = compared
+    (reference,) = first.methods["lfs"].train_dirs
+    workdir = _copy_workdir(workdir, tmp_path / "w")
+    keys = method_stage_keys(cfg, "lfs", tasks=[GEN_TASK])
+    train_dir = next((workdir / "train").glob(f"*-{keys['train']}"))
+    shutil.rmtree(train_dir)
+    shutil.rmtree(next((workdir / "evaluate").glob(f"*-{keys['evaluate']}")))
+
+    class Killed(Exception):
+        pass
+
+    real_step, steps = loop.train_step, []
+
+    def train_step(*args, **kwargs):
+        steps.append(len(steps) + 1)
+        if len(steps) == cfg.train.checkpoint_every + 1:
+            raise Killed("killed after the first checkpoint")
+        return real_step(*args, **kwargs)
+
+    monkeypatch.setattr(loop, "train_step", train_step)
+    with pytest.raises(Killed):
+        compare_methods(cfg, "lfs", workdir, tasks=[GEN_TASK], logger_factory=lambda c, w: None)
+    checkpoints = train_dir / "run" / "checkpoints"
+    assert [p.name for p in checkpoints.iterdir()] == ["step_000002"]
+    kept = {f.name: f.stat().st_mtime_ns for f in (checkpoints / "step_000002").iterdir()}
+
+    steps.clear()
+    with caplog.at_level("INFO", logger="dnact_rl.train.loop"):
+        again = compare_methods(cfg, "lfs", workdir, tasks=[GEN_TASK], logger_factory=lambda c, w: None)
+    assert f"resumed from {checkpoints / 'step_000002'} (step 2)" in caplog.text
+    assert len(steps) == cfg.train.iterations - 2  # steps 3 and 4 only
+    assert {f.name: f.stat().st_mtime_ns for f in (checkpoints / "step_000002").iterdir()} == kept
+    assert [s for s, _ in again.stages_ran] == ["train", "evaluate"]
+    a, _ = load_checkpoint(checkpoints / "step_000004")
+    b, _ = load_checkpoint(reference / "run" / "checkpoints" / "step_000004")
+    for k in b["model"]:
+        assert torch.allclose(a["model"][k], b["model"][k], atol=1e-6, rtol=0), k
+    assert _outcomes(again.methods["lfs"].final) == _outcomes(first.methods["lfs"].final)

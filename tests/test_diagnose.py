@@ -13,9 +13,9 @@ from tensordict import TensorDict
 
 from dnact_rl import keys as K
 from dnact_rl.config import ConfigError, make_config
-from dnact_rl.data.actions import action_sequences
+from dnact_rl.actions import action_sequences
 from dnact_rl.data.points import sample_points
-from dnact_rl.data.rotation import bins_to_quaternion, quaternion_to_bins
+from dnact_rl.rotation import bins_to_quaternion, quaternion_to_bins
 from dnact_rl.diagnose import (
     CANDIDATE_TRANS,
     bin_distance,

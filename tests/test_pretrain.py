@@ -172,7 +172,7 @@ def test_pretraining_reads_the_episodes_of_its_tasks_from_every_store(tmp_path, 
 
     from dnact_rl.pretrain import pretrain_encoder
     from storage.demo_store import DemoStore
-    from storage.feature_cache import build_feature_cache
+    from dnact_rl.features.cache import build_feature_cache
 
     stores = [tmp_path / "a", tmp_path / "b"]
     for i, (root, env_id) in enumerate(zip(stores, ("Synthetic-A-v0", "Synthetic-B-v0"))):
@@ -198,7 +198,7 @@ def test_pretraining_on_collected_demos_raises_psnr(tmp_path):
     from dnact_rl.data.collect import collect_demos
     from dnact_rl.pretrain import pretrain_encoder
     from envs import list_tasks
-    from storage.feature_cache import build_feature_cache
+    from dnact_rl.features.cache import build_feature_cache
 
     task = list_tasks()[0]
     cfg = make_config("tiny", **{"demos.tasks": (task,), "demos.demos_per_task": 2, "env.camera_names": ("front", "left_shoulder", "right_shoulder"),

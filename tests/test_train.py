@@ -16,9 +16,9 @@ from tensordict import TensorDict
 from dnact_rl import keys as K
 from dnact_rl.agent import DNActModel, SemanticFeatures, make_network
 from dnact_rl.config import make_config
-from dnact_rl.data.actions import action_sequences
+from dnact_rl.actions import action_sequences
 from dnact_rl.data.points import sample_points
-from dnact_rl.data.rotation import bins_to_quaternion, quaternion_to_bins
+from dnact_rl.rotation import bins_to_quaternion, quaternion_to_bins
 from dnact_rl.geometry import quaternion_angle
 from dnact_rl.modules.voxel_unet3d import VoxelUNet3D
 from dnact_rl.objectives.dnact_loss import DNActLoss
@@ -354,7 +354,7 @@ def test_augmentation_moves_scene_and_targets_rigidly():
     q1 = quaternion_angle(aug[K.PROPRIO][:, 3:7], bins_to_quaternion(aug[K.TARGET_ROT], 72))
     assert (q0 - q1).abs().max() < 5.0
     # the first step of the action sequence is the (moved) target
-    from dnact_rl.data.actions import denormalize_action
+    from dnact_rl.actions import denormalize_action
 
     first = denormalize_action(aug[K.ACTION_SEQ][:, 0], cfg.env.bounds)
     assert torch.allclose(first[:, :3], aug[K.TARGET_TRANS], atol=1e-5)

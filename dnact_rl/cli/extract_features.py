@@ -30,14 +30,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     from dnact_rl.features.pca import feature_pca_png
-    from storage.feature_cache import FeatureCache, build_feature_cache
+    from dnact_rl.features.cache import build_feature_cache, open_feature_cache
 
     cfg = make_command_config(args, {"features.extractor": args.extractor, "features.model_path": args.model_path,
                                      "features.feature_dim": args.feature_dim, "features.batch_size": args.batch_size})
     require_dir(args.demos, "demo")
     with writing(args.out):
         root = build_feature_cache(args.demos, args.out, cfg, progress=not args.no_progress, rebuild=args.rebuild)
-    cache = FeatureCache.for_config(root, cfg)
+    cache = open_feature_cache(root, cfg)
     info = cache.manifest.get("last_build", {})
     pngs = []
     if args.png > 0:

@@ -12,7 +12,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     q = subparsers.add_parser(
         "import-maniskill", help="import a ManiSkill trajectory file (.h5 + .json) into a demo store",
         description="Replay the recorded env states of a ManiSkill trajectory file with this suite's cameras, extract "
-                    "keyframes and store the successful episodes (see storage/maniskill_import.py).")
+                    "keyframes and store the successful episodes (see dnact_rl/data/maniskill_import.py).")
     q.add_argument("traj", type=Path, help="ManiSkill trajectory .h5 (its .json must lie beside it)")
     q.add_argument("--out", required=True, type=Path, help="demo store folder")
     add_config_flags(q)
@@ -24,7 +24,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _import(args: argparse.Namespace) -> int:
-    from storage.maniskill_import import import_maniskill_trajectories
+    from dnact_rl.data.maniskill_import import import_maniskill_trajectories
 
     cfg = make_command_config(args)
     with writing(args.out):

@@ -1,2 +1,2 @@
-"""Data: keyframes, rotation bins, actions, point sampling, voxelisation, demo collection, replay buffers."""
+"""Data: keyframes, point sampling, voxelisation, demo collection, ManiSkill imports, replay buffers."""
 from __future__ import annotations

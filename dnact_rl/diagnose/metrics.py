@@ -83,7 +83,7 @@ def keyframe_metrics(pred: torch.Tensor, data: TensorDict, num_bins: int, radius
     Returns:
         ``{name: (N,) float}``: ``trans_err_cm`` and the 0/1 scores of :data:`METRICS`.
     """
-    from dnact_rl.data.rotation import bins_to_quaternion, quaternion_to_bins
+    from dnact_rl.rotation import bins_to_quaternion, quaternion_to_bins
     from dnact_rl.geometry import quaternion_angle
 
     if pred.ndim != 2 or pred.shape[-1] != 9 or pred.shape[0] != data.shape[0]:

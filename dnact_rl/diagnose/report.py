@@ -75,7 +75,7 @@ def read_csv(path: str | Path) -> list[dict[str, Any]]:
 def plot_diagnosis(rows: Sequence[Mapping[str, Any]], path: str | Path, title: str | None = None) -> Path:
     """Bars per task × keyframe, one colour per split: selection accuracy (top), instruction-swap
     selection (middle) and mean translation error (bottom)."""
-    from dnact_rl.evaluation.report import pyplot, save_figure
+    from dnact_rl.plots import pyplot, save_figure
 
     plt = pyplot()
     cells = [r for r in rows if r["task"] != "all" and r["keyframe"] != "all"]

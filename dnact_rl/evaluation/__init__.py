@@ -13,7 +13,7 @@ and the reports are decided once. The package, by concern:
 * :mod:`~dnact_rl.evaluation.rollout` — the env factory and the TorchRL ``Collector`` rollouts
   (:func:`evaluate_policy`: one policy on one split);
 * :mod:`~dnact_rl.evaluation.selection` — the best checkpoint, chosen on validation episodes;
-* :mod:`~dnact_rl.evaluation.report` — tables, :func:`write_report` and every plot;
+* :mod:`~dnact_rl.evaluation.report` — tables, :func:`write_report` and the evaluation's pictures;
 * :mod:`~dnact_rl.evaluation.runner` — :func:`run`, its work units and :class:`Evaluation`.
 
 Protocol (paper: 25 episodes per task × 3 seeds, final and best checkpoints reported
@@ -27,7 +27,7 @@ import importlib
 from typing import Any
 
 #: Every public name, by the module that defines it; loaded on first use, so that importing one
-#: module of the package (``evaluation.report`` from ``train``) does not load the others.
+#: module of the package (``evaluation.report`` from ``compare``) does not load the others.
 _EXPORTS = {
     **dict.fromkeys(["OraclePolicy", "REFERENCE_POLICIES", "RandomKeyframePolicy", "SeededPolicy", "load_actor"], "policies"),
     **dict.fromkeys(["SPLITS", "assign_seeds", "check_seed_separation", "default_tasks", "episode_chunks", "episode_schedule", "generalization_tasks", "keyframe_budget", "seed_config", "train_seeds"], "protocol"),

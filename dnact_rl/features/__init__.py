@@ -4,10 +4,11 @@
 (``forward(images (B, H, W, 3) uint8, texts) → (B, feature_dim, H, W)``), the class named by
 ``cfg.extractor`` in :mod:`dnact_rl.features.registry`;
 ``dnact_rl.features.language.make_language_encoder(cfg)`` → sentence embeddings;
-``storage.feature_cache`` caches the features of a demo store.
+``dnact_rl.features.cache.build_feature_cache(demos, out, cfg)`` caches the features of demo stores
+(:mod:`storage.feature_cache`) and ``open_feature_cache(out, cfg)`` opens that cache.
 
-The names below load :mod:`dnact_rl.features.base` (and torch) on first use, so that
-``dnact_rl.config`` can read the registry without importing torch.
+The names below load :mod:`dnact_rl.features.base` (and torch) on first use, so that importing one
+module of the package (the stdlib-only registry, the language encoders) loads only it.
 """
 from __future__ import annotations
 

@@ -43,6 +43,7 @@ from torch import nn
 
 from dnact_rl.errors import DNActError
 from dnact_rl.features.registry import extractor_entry
+from storage.feature_cache import upsample_features
 
 #: Bumped whenever a change to the extractors changes the features they produce; part of
 #: every extractor's config hash, so caches built by older code are detected as stale.
@@ -297,16 +298,6 @@ class FeatureExtractor(nn.Module):
         h, w = images.shape[-3], images.shape[-2]
         native = self.forward_native(images, texts)
         return upsample_features(native, (h, w))
-
-
-def upsample_features(features: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """Bilinear upsampling of ``(..., D, h, w)`` features to ``(..., D, H, W)`` (computed in float32, dtype kept)."""
-    if tuple(features.shape[-2:]) == tuple(size):
-        return features
-    lead = features.shape[:-3]
-    x = features.reshape(-1, *features.shape[-3:]).to(torch.float32)
-    up = F.interpolate(x, size=tuple(size), mode="bilinear", align_corners=False)
-    return up.to(features.dtype).reshape(*lead, *up.shape[1:])
 
 
 def describe_extractor(name: str, model_id: str, layers: Sequence[int], input_size: int, feature_dim: int,

@@ -1,13 +1,14 @@
 """The feature-extractor registry: extractor name → class (by import path) and default model.
 
-Stdlib only, so that :mod:`dnact_rl.config` (``features.extractor`` validation,
-``FEATURE_EXTRACTORS``) and the CLI's ``--extractor`` / ``--features`` choices read it without
-importing torch or any backbone. :func:`dnact_rl.features.make_extractor` and
+The names are :data:`dnact_rl.config.FEATURE_EXTRACTORS` (what ``features.extractor`` may be and
+the CLI's ``--extractor`` / ``--features`` choices; the config sits below the extractors, so it
+holds the names and this module the rest), in the same order. Stdlib only: reading it imports no
+torch or backbone. :func:`dnact_rl.features.make_extractor` and
 :func:`dnact_rl.features.expected_description` look the class up here and call its
 ``from_config`` / ``expected_model_id`` (see :class:`dnact_rl.features.base.FeatureExtractor`).
 
-Adding an extractor is one entry below plus its module: a ``FeatureExtractor`` subclass whose
-``name`` is the entry's key.
+Adding an extractor is its name in ``FEATURE_EXTRACTORS``, one entry below and its module: a
+``FeatureExtractor`` subclass whose ``name`` is the entry's key.
 """
 from __future__ import annotations
 
@@ -38,7 +39,7 @@ class ExtractorEntry:
         return getattr(importlib.import_module(module), name)
 
 
-#: Every extractor, in the order the CLI lists them; the first is the offline default.
+#: Every extractor of ``config.FEATURE_EXTRACTORS``, in its order; the first is the offline default.
 EXTRACTORS: dict[str, ExtractorEntry] = {
     "efficientnet": ExtractorEntry("dnact_rl.features.efficientnet:EfficientNetExtractor"),
     "stable-diffusion": ExtractorEntry("dnact_rl.features.stable_diffusion:StableDiffusionExtractor",

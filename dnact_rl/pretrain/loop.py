@@ -15,10 +15,11 @@ import torch
 from torch import Tensor
 
 from dnact_rl.config import DNActConfig, ConfigError
-from dnact_rl.evaluation.report import pretrain_curves_chart
+from dnact_rl.features.cache import open_feature_cache
 from dnact_rl.modules.nerf import NeuralFeatureField
 from dnact_rl.modules.voxel_unet3d import VoxelUNet3D, count_parameters
 from dnact_rl.objectives.rendering_loss import RenderingLoss, total_loss
+from dnact_rl.plots import pretrain_curves_chart
 from dnact_rl.pretrain.checkpoints import _stats_state, load_feature_stats, save_encoder
 from dnact_rl.pretrain.rendering import evaluate_rendering, save_views_png
 from dnact_rl.pretrain.scenes import SceneViews, _StoreScenes, feature_statistics, ray_batch, split_holdout
@@ -199,13 +200,6 @@ def pretrain_on_scenes(cfg: DNActConfig, train_scenes: Sequence[SceneViews], hol
 def pretrain_tasks(cfg: DNActConfig) -> tuple[str, ...]:
     """Tasks whose demos pretrain the encoder: ``cfg.pretrain.tasks``, else ``cfg.demos.tasks`` (empty = all)."""
     return tuple(cfg.pretrain.tasks) or tuple(cfg.demos.tasks)
-
-
-def open_feature_cache(feature_dir: str | Path, cfg: DNActConfig) -> Any:
-    """The feature cache for ``cfg.features`` under ``feature_dir`` (storage.feature_cache)."""
-    from storage.feature_cache import FeatureCache
-
-    return FeatureCache.for_config(feature_dir, cfg)
 
 
 def pretrain_encoder(cfg: DNActConfig, demo_dir: str | Path | Sequence[str | Path], feature_dir: str | Path,

@@ -10,9 +10,9 @@ from tensordict import TensorDict
 from torch import Tensor
 
 from dnact_rl.config import DNActConfig
-from dnact_rl.evaluation.report import pyplot, save_figure
 from dnact_rl.modules.nerf import camera_rays, pixel_centers
 from dnact_rl.objectives.rendering_loss import RenderingLoss, psnr
+from dnact_rl.plots import pyplot, save_figure
 from dnact_rl.pretrain.scenes import SceneViews, ray_batch, scene_voxels
 
 

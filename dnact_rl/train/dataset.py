@@ -89,8 +89,8 @@ def augment_batch(batch: TensorDictBase, cfg: DNActConfig, max_tries: int = 10) 
     the move, they are recomputed on the moved scene (by the network, or for :func:`augmented_copies`
     before the v_s cache).
     """
-    from dnact_rl.data.actions import denormalize_action, normalize_action
-    from dnact_rl.data.rotation import bins_to_quaternion, quaternion_to_bins
+    from dnact_rl.actions import denormalize_action, normalize_action
+    from dnact_rl.rotation import bins_to_quaternion, quaternion_to_bins
     from dnact_rl.geometry import matrix_to_quaternion, quaternion_to_matrix
 
     td = batch.clone(False)

@@ -18,9 +18,9 @@ from torch import nn
 from dnact_rl import keys as K
 from dnact_rl.agent import DNActModel, SemanticFeatures, make_network
 from dnact_rl.config import DNActConfig
-from dnact_rl.evaluation.report import loss_curve_chart
 from dnact_rl.modules.pointnext import num_parameters
 from dnact_rl.objectives.dnact_loss import DNActLoss
+from dnact_rl.plots import loss_curve_chart
 from dnact_rl.tracking import MetricLogger
 from dnact_rl.train.checkpoints import (
     LOSS_HISTORY,

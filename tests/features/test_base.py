@@ -5,7 +5,7 @@ import torch
 
 from dnact_rl.config import FeatureConfig, make_config
 from dnact_rl.features import expected_description, extractor_key, make_extractor
-from dnact_rl.features.base import check_images, orthogonal_projection, resize_for_backbone, upsample_features
+from dnact_rl.features.base import check_images, orthogonal_projection, resize_for_backbone
 
 
 def test_orthogonal_projection_is_isometry_when_widening():
@@ -39,12 +39,6 @@ def test_resize_for_backbone_keeps_aspect_and_multiple():
     x = torch.rand(1, 3, 64, 96)
     y = resize_for_backbone(x, 224, 14)
     assert y.shape[-2] == 224 and y.shape[-1] % 14 == 0 and abs(y.shape[-1] / y.shape[-2] - 1.5) < 0.07
-
-
-def test_upsample_features_keeps_dtype_and_size():
-    f = torch.randn(2, 4, 8, 8, 8).half()
-    up = upsample_features(f, (32, 24))
-    assert up.shape == (2, 4, 8, 32, 24) and up.dtype == torch.float16
 
 
 def test_config_rejects_unknown_extractor():

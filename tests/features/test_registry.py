@@ -1,4 +1,4 @@
-"""The feature-extractor registry is the one list config, the CLI and make_extractor read."""
+"""The feature-extractor registry binds every name config and the CLI accept, and no other, to its class."""
 from __future__ import annotations
 
 import subprocess
@@ -56,8 +56,9 @@ class _MeanColour(FeatureExtractor):
         return torch.nn.functional.avg_pool2d(images, 4)
 
 
-def test_one_registry_entry_adds_an_extractor(monkeypatch):
+def test_a_config_name_and_one_registry_entry_add_an_extractor(monkeypatch):
     entry = registry.ExtractorEntry(f"{__name__}:_MeanColour", "toy/mean-colour")
+    monkeypatch.setattr(config, "FEATURE_EXTRACTORS", (*config.FEATURE_EXTRACTORS, "mean-colour"))
     monkeypatch.setitem(registry.EXTRACTORS, "mean-colour", entry)
     cfg = FeatureConfig(extractor="mean-colour", feature_dim=8)
     ex = make_extractor(cfg)

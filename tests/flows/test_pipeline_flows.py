@@ -138,7 +138,7 @@ def test_a_moved_main_job_workdir_is_reused_by_compare_without_rerunning_a_stage
     res = compare_methods(cfg, "dnact", moved, tasks=[TASK], logger_factory=lambda c, w: None)
     assert res.stages_ran == [] and res.methods["dnact"].reused
     assert _created(cfg, moved) == before
-    assert res.methods["dnact"].evaluate_dir == moved / Path(out["results_dir"]).relative_to(workdir)
+    assert res.methods["dnact"].evaluate_dirs == [moved / Path(out["results_dir"]).relative_to(workdir)]
     assert res.methods["dnact"].final.overall().mean == json.loads(
         (Path(out["results_dir"]) / "final" / "results.json").read_text())["results"]["dnact"]["summary"]["overall"]["mean"]
 

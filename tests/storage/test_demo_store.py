@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from dnact_rl import keys
-from dnact_rl.data.rotation import quaternion_to_bins
+from dnact_rl.rotation import quaternion_to_bins
 from storage.demo_store import DemoStore, DemoStoreError
 from synthetic_demos import BOUNDS, synthetic_episode
 

@@ -5,7 +5,6 @@ import json
 import pytest
 import torch
 
-from dnact_rl.config import make_config
 from dnact_rl.features.efficientnet import EfficientNetExtractor
 from storage.feature_cache import (
     EpisodeImages,
@@ -15,6 +14,7 @@ from storage.feature_cache import (
     FeatureCacheStale,
     build_from_episodes,
     demo_checksum,
+    upsample_features,
 )
 
 
@@ -111,16 +111,6 @@ def test_mismatched_config_hash_is_detected(tmp_path, extractor):
     assert len(list((tmp_path / "episodes").glob("*.safetensors"))) == 1
 
 
-def test_for_config_opens_the_cache_of_that_config(tmp_path):
-    cfg = make_config("tiny", **{"features.input_size": 64, "features.feature_dim": 16})
-    from dnact_rl.features import make_extractor
-
-    build_from_episodes(_episodes(1), tmp_path, make_extractor(cfg))
-    assert FeatureCache.for_config(tmp_path, cfg).episode_ids() == ["DNAct-Test-v0/seed000000"]
-    with pytest.raises(FeatureCacheMismatch):
-        FeatureCache.for_config(tmp_path, cfg.replace(**{"features.feature_dim": 32}))
-
-
 def test_corrupt_file_raises_on_load_and_is_rebuilt(tmp_path, extractor):
     eps = _episodes(1)
     cache, _ = build_from_episodes(eps, tmp_path, extractor)
@@ -183,53 +173,7 @@ def test_demo_checksum_covers_images_and_instruction():
     assert demo_checksum(rgb2, "a") != base
 
 
-def test_build_feature_cache_reads_the_demo_store(tmp_path):
-    """End to end through storage.demo_store.DemoStore: every keyframe × camera cached, reused on the second call."""
-    from synthetic_demos import synthetic_episode
-
-    from dnact_rl import keys
-    from storage.demo_store import DemoStore
-    from storage.feature_cache import build_feature_cache
-
-    store = DemoStore(tmp_path / "demos")
-    for seed in range(2):
-        store.write_episode(**synthetic_episode(seed=seed, num_keyframes=3, size=16))
-    cfg = make_config("tiny", **{"features.input_size": 64, "features.feature_dim": 16})
-    root = build_feature_cache(tmp_path / "demos", tmp_path / "features", cfg, progress=False)
-    cache = FeatureCache.for_config(root, cfg)
-    assert cache.episode_ids() == sorted(store.episode_ids())
-    eid = cache.episode_ids()[0]
-    ep = store.load_episode(eid)
-    rgb = ep.keyframes[keys.RGB]
-    cache.assert_fresh(eid, rgb, ep.meta["instruction"])
-    k, c = rgb.shape[:2]
-    assert cache.entry(eid)["shape"][:3] == [k, c, 16] and cache.entry(eid)["camera_names"] == ["front", "wrist"]
-    assert cache.load(eid, k - 1, "wrist").shape == (16, 16, 16)
-    assert cache.manifest["last_build"]["computed"] == 2
-    build_feature_cache(tmp_path / "demos", tmp_path / "features", cfg, progress=False)
-    second = FeatureCache.for_config(root, cfg).manifest["last_build"]
-    assert (second["computed"], second["reused"], second["images"]) == (0, 2, 0)
-
-
-def test_the_stores_pretraining_reads_are_cached_and_read_as_one(tmp_path):
-    """The training tasks' store and the pretraining-only tasks' store: one feature cache over both, each episode read
-    from the store that holds it; an episode id in both stores is an error naming them."""
-    from synthetic_demos import synthetic_episode
-
-    from dnact_rl import keys
-    from storage.demo_store import DemoStore, DemoStoreError, DemoStores
-    from storage.feature_cache import build_feature_cache
-
-    a, b = DemoStore(tmp_path / "a"), DemoStore(tmp_path / "b")
-    a.write_episode(**synthetic_episode(env_id="Synthetic-A-v0", seed=0, size=16))
-    b.write_episode(**synthetic_episode(env_id="Synthetic-B-v0", seed=0, task_id=1, size=16))
-    cfg = make_config("tiny", **{"features.input_size": 64, "features.feature_dim": 16})
-    root = build_feature_cache([tmp_path / "a", tmp_path / "b"], tmp_path / "features", cfg, progress=False)
-    both = DemoStores([tmp_path / "a", tmp_path / "b"])
-    assert FeatureCache.for_config(root, cfg).episode_ids() == sorted(both.episode_ids()) == sorted(a.episode_ids() + b.episode_ids())
-    eid = b.episode_ids()[0]
-    assert both.read_header(eid) == b.read_header(eid)
-    FeatureCache.for_config(root, cfg).assert_fresh(eid, both.load_episode(eid).keyframes[keys.RGB], both.load_episode(eid).meta["instruction"])
-    b.write_episode(**synthetic_episode(env_id="Synthetic-A-v0", seed=0, size=16))
-    with pytest.raises(DemoStoreError, match="is in both"):
-        DemoStores([tmp_path / "a", tmp_path / "b"])
+def test_upsample_features_keeps_dtype_and_size():
+    f = torch.randn(2, 4, 8, 8, 8).half()
+    up = upsample_features(f, (32, 24))
+    assert up.shape == (2, 4, 8, 32, 24) and up.dtype == torch.float16

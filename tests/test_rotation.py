@@ -8,7 +8,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from dnact_rl.data.rotation import bins_to_quaternion, quaternion_to_bins, quaternion_to_euler
+from dnact_rl.rotation import bins_to_quaternion, quaternion_to_bins, quaternion_to_euler
 from dnact_rl.geometry import canonical_quaternion, matrix_to_quaternion, quaternion_angle, quaternion_to_matrix
 
 
@@ -131,7 +131,7 @@ def test_near_gimbal_lock_noise_gives_one_label():
 
 
 def test_canonical_bins_leave_regular_triples_and_other_bin_counts():
-    from dnact_rl.data.rotation import canonical_bins
+    from dnact_rl.rotation import canonical_bins
 
     t = torch.tensor([[10, 30, 20], [5, 40, 70]])
     assert torch.equal(canonical_bins(t), t)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from dnact_rl.data.actions import action_sequences, denormalize_action, normalize_action
+from dnact_rl.actions import action_sequences, denormalize_action, normalize_action
 
 BOUNDS = ((-0.45, -0.5, -0.05), (0.55, 0.5, 0.95))
 

@@ -1,7 +1,7 @@
 """Rotation discretisation: unit quaternions (wxyz) ↔ 72 bins × 3 Euler axes (paper: 5° each).
 
 The paper's rotation target is ``a_rot ∈ R^{(360/5)×3}``: one 72-way classification per Euler
-axis. Conventions (tested in ``tests/data/test_rotation.py``):
+axis. Conventions (tested in ``tests/test_rotation.py``):
 
 * quaternions are **wxyz** (SAPIEN / ManiSkill order, see :mod:`dnact_rl.keys`); feeding xyzw
   silently rotates about the wrong axes — a bug that distorted published results (3D Diffuser

@@ -36,7 +36,7 @@ def pickcube_h5(tmp_path_factory):
 
 def test_maniskill_trajectory_imports(pickcube_h5, tmp_path):
     from storage.demo_store import DemoStore
-    from storage.maniskill_import import import_maniskill_trajectories
+    from dnact_rl.data.maniskill_import import import_maniskill_trajectories
 
     cfg = make_config("smoke")
     report = import_maniskill_trajectories(pickcube_h5, tmp_path / "demos", cfg, progress=False)
@@ -76,7 +76,7 @@ def test_maniskill_trajectory_imports(pickcube_h5, tmp_path):
 
 
 def test_bad_trajectory_files_are_named(tmp_path, pickcube_h5):
-    from storage.maniskill_import import ManiSkillImportError, import_maniskill_trajectories
+    from dnact_rl.data.maniskill_import import ManiSkillImportError, import_maniskill_trajectories
 
     cfg = make_config("smoke")
     with pytest.raises(ManiSkillImportError, match="not found"):
