@@ -188,6 +188,11 @@ def test_changed_training_config_reruns_train_and_evaluate_only(first_run):
     assert manifest_valid(stage_dir(workdir, cfg, "train"), stage_key(cfg, "train"))
 
 
+def _feature_files(cache: Path) -> dict[str, int]:
+    """``{relative path: bytes}`` of a feature cache's files other than its manifest."""
+    return {str(p.relative_to(cache)): p.stat().st_size for p in Path(cache).rglob("*") if p.is_file() and p.name != "manifest.json"}
+
+
 def test_stage_tasks_run_through_fn(first_run, tmp_path):
     from dnact_rl.pipeline import plan_stages
     from flows.stages import collect_task_demos, evaluate_unit, stage_task
@@ -204,7 +209,9 @@ def test_stage_tasks_run_through_fn(first_run, tmp_path):
     path = stage_task.fn(call.run_name, call.to_dict())
     assert path == str(call.folder) and manifest_valid(path, stage_key(cfg, "features"))
     assert read_manifest(path).upstream == {out["demos"]: read_manifest(out["features"]).upstream[out["demos"]]}
-    assert read_manifest(path).outputs["cache"]["bytes"] == read_manifest(out["features"]).outputs["cache"]["bytes"]
+    # the same cached features (the cache's manifest.json also records the build's wall time, so not its bytes)
+    made = _feature_files(read_manifest(path).path("cache"))
+    assert made and made == _feature_files(read_manifest(out["features"]).path("cache"))
     unit_json = next((Path(out["results_dir"]) / "units").glob("test-*.json"))
     unit = {"config_json": cfg.to_json(), "checkpoint": str(read_manifest(_train_dir(out)).path("checkpoint")), "task": TASK,
             "split": "test", "seeds": [0], "out": str(unit_json)}
