@@ -239,12 +239,13 @@ class DNActTaskEnv(BaseEnv):
 
     @staticmethod
     def set_actor_color(actor, color) -> None:
-        """Recolour every visual shape of an actor (colour name or RGBA)."""
+        """Recolour every visual shape of an actor or an articulation link (colour name or RGBA)."""
         import sapien
 
         rgba = color_rgba(color) if isinstance(color, str) else list(color)
         for obj in actor._objs:
-            body = obj.find_component_by_type(sapien.render.RenderBodyComponent)
+            entity = obj.entity if hasattr(obj, "entity") else obj  # a link's objects are components of an entity
+            body = entity.find_component_by_type(sapien.render.RenderBodyComponent)
             for shape in body.render_shapes:
                 for part in shape.get_parts() if hasattr(shape, "get_parts") else [shape]:
                     part.material.set_base_color(rgba)

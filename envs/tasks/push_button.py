@@ -14,18 +14,6 @@ from envs.spec import COLOR_NAMES, TaskSpec, color_rgba, distinct_colors
 from envs.tasks._builders import place_discs
 
 
-def _set_link_color(link, color: str) -> None:
-    """Recolour every visual shape of an articulation link (``DNActTaskEnv.set_actor_color`` does actors)."""
-    import sapien
-
-    rgba = color_rgba(color)
-    for obj in link._objs:
-        body = obj.entity.find_component_by_type(sapien.render.RenderBodyComponent)
-        for shape in body.render_shapes:
-            for part in shape.get_parts() if hasattr(shape, "get_parts") else [shape]:
-                part.material.set_base_color(rgba)
-
-
 @register_env("DNAct-PushButton-v0", max_episode_steps=2000)
 class PushButtonEnv(DNActTaskEnv):
     """
@@ -143,7 +131,7 @@ class PushButtonEnv(DNActTaskEnv):
             self.set_actor_pose(button, [x, y, 0.0], yaw_quat(rng.uniform(-self.max_yaw, self.max_yaw)))
             button.set_qpos(torch.zeros(1, 1))
             button.set_qvel(torch.zeros(1, 1))
-            _set_link_color(cap, c)
+            self.set_actor_color(cap, c)
 
     # ------------------------------------------------------------------ success and expert
     def press_depths(self) -> torch.Tensor:
