@@ -2,6 +2,9 @@
 
 Prints, in one run (all numbers measured here, medians over ``--repeats``):
 
+0. **the throughput levers** (issue 22): the cached training step and the full actor of the preset as it was
+   before them (:data:`LEVERS_OFF`) against the preset as it is now, built from the same seed and alternated in
+   this process. Goal: the new step ≥ 2× faster (CPU time), the new actor ≤ 15 ms.
 1. **train step** (sample-free: forward + backward + Adam on one batch of ``train.batch_size``)
    reading cached ``SEMANTIC_FEATURES`` vs recomputing them every step through the frozen
    3D encoder (voxelise the full observation, 3D UNet, trilinear sampling) — the
@@ -29,6 +32,7 @@ on a CPU shared with other jobs compare the ratios of one run, not absolute time
 
     python benchmarks/bench_policy.py --preset tiny
     python benchmarks/bench_policy.py --preset paper --batch-size 2 --repeats 2
+    python benchmarks/bench_policy.py --preset tiny --set policy.hidden_dim=64 --only-levers   # try a lever
 """
 from __future__ import annotations
 
@@ -55,8 +59,13 @@ from dnact_rl.data.points import sample_points  # noqa: E402
 from dnact_rl.modules import point_kernels  # noqa: E402
 from dnact_rl.modules.voxel_unet3d import VoxelUNet3D  # noqa: E402
 from dnact_rl.objectives.dnact_loss import DNActLoss  # noqa: E402
-from dnact_rl.runtime import retain_freed_memory  # noqa: E402
+from dnact_rl.runtime import autocast_dtype, retain_freed_memory  # noqa: E402
 from dnact_rl.train import make_optimizer, parameter_counts, train_policy, train_step  # noqa: E402
+
+
+#: the training-speed levers of issue 22 at the values that give the model and arithmetic from before them
+#: (``[0]`` compares the preset against itself with these)
+LEVERS_OFF = {"train.precision": "fp32"}
 
 
 def _sync() -> None:
@@ -162,6 +171,55 @@ def train_policy_steps_per_second(cfg, steps: int) -> tuple[float, dict]:
     return 1.0 / result.metrics["step_seconds"], {k: v for k, v in over.items() if not k.endswith(("_every", "iterations"))}
 
 
+def _parts(cfg, device: torch.device, seed: int = 0):
+    """Encoder, model, optimizer, cached-v_s loss and one cached batch of ``cfg`` (same seed → same inputs)."""
+    torch.manual_seed(seed)
+    encoder = VoxelUNet3D(cfg.encoder)
+    semantic = SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution).to(device)
+    model = DNActModel(cfg).to(device)
+    batch = synthetic_batch(cfg, cfg.train.batch_size).to(device)
+    with torch.no_grad():
+        cached = batch.exclude(K.POINT_MAP, K.POINT_MASK, K.RGB)
+        cached[K.SEMANTIC_FEATURES] = semantic(batch[K.POINT_MAP], batch[K.POINT_MASK], batch[K.RGB], batch[K.POINTS])
+    opt = make_optimizer(cfg, model.parameters())
+    autocast, _ = autocast_dtype(cfg.train.precision, device.type)
+    loss = DNActLoss(make_network(cfg, model), model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion, autocast=autocast)
+    return encoder, model, opt, loss, batch, cached
+
+
+def levers_ab(old_cfg, new_cfg, device: torch.device, repeats: int, rounds: int = 6) -> dict[str, tuple[float, float]]:
+    """Median cached train step and full actor (policy head) of ``old_cfg`` and ``new_cfg``, alternated over
+    ``rounds``: ``{"step": (old, new), "actor": (old, new)}`` in seconds of :data:`_clock`."""
+    runs = {}
+    for name, cfg in (("old", old_cfg), ("new", new_cfg)):
+        encoder, model, opt, loss, batch, cached = _parts(cfg, device)
+        actor = make_actor(cfg, encoder, model).eval()
+        obs = batch[0].select(K.POINT_MAP, K.POINT_MASK, K.RGB, K.PROPRIO, K.LANG_EMB)
+        runs[name] = (lambda lo=loss, o=opt, c=cached: train_step(lo, o, c),
+                      torch.no_grad()(lambda a=actor, ob=obs: a(ob.clone())))
+    times: dict[str, dict[str, list[float]]] = {"step": {"old": [], "new": []}, "actor": {"old": [], "new": []}}
+    for _ in range(rounds):
+        for name, (step, act) in runs.items():
+            times["step"][name].append(_median_time(step, repeats))
+            times["actor"][name].append(_median_time(act, repeats))
+    return {k: (statistics.median(v["old"]), statistics.median(v["new"])) for k, v in times.items()}
+
+
+def _overrides(pairs: list[str]) -> dict:
+    import ast
+
+    out = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep:
+            raise SystemExit(f"--set expects KEY=VALUE, got {pair!r}")
+        try:
+            out[key] = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            out[key] = text
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", default="tiny", choices=PRESETS)
@@ -170,6 +228,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's choice)")
     ap.add_argument("--device", default="cpu", help="cpu or cuda")
     ap.add_argument("--train-steps", type=int, default=30, help="steps of the train_policy run in [3] (0 = skip)")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="config overrides of the 'new' build (e.g. policy.hidden_dim=64), on top of the preset")
+    ap.add_argument("--only-levers", action="store_true", help="print [0] only")
     ap.add_argument("--cpu-time", action="store_true",
                     help="time [1] and [2] in this process's CPU seconds (time.process_time), not wall-clock: with "
                          "--threads 1 on a CPU other jobs share, the compute without the time spent preempted")
@@ -180,9 +241,21 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     over = {"train.batch_size": args.batch_size} if args.batch_size else {}
-    cfg = make_config(args.preset, **over)
+    cfg = make_config(args.preset, **over, **_overrides(args.set))
     device = torch.device(args.device)
     retained = retain_freed_memory()  # already set by `import dnact_rl`; idempotent, says whether it holds
+    old_cfg = cfg.replace(**LEVERS_OFF)
+    changed = {k: v for k, v in LEVERS_OFF.items() if old_cfg.to_dict()[k.split(".")[0]][k.split(".")[1]]
+               != cfg.to_dict()[k.split(".")[0]][k.split(".")[1]]}
+    ab = levers_ab(old_cfg, cfg, device, args.repeats)
+    (s_old, s_new), (a_old, a_new) = ab["step"], ab["actor"]
+    print(f"[0] throughput levers at {args.preset} ({torch.get_num_threads()} threads, {'CPU time' if args.cpu_time else 'wall-clock'}): "
+          f"old = the preset with {changed or 'no lever changed'}, new = {cfg.train.precision} arithmetic "
+          f"({autocast_dtype(cfg.train.precision, device.type)[1]})")
+    print(f"  cached train step   old {s_old * 1e3:8.1f} ms   new {s_new * 1e3:8.1f} ms   {s_old / s_new:5.2f} x   (goal >= 2x)")
+    print(f"  full actor          old {a_old * 1e3:8.1f} ms   new {a_new * 1e3:8.1f} ms   {a_old / a_new:5.2f} x   (goal: new <= 15 ms)")
+    if args.only_levers:
+        return 0
     torch.manual_seed(0)
     encoder = VoxelUNet3D(cfg.encoder)
     semantic = SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution).to(device)
@@ -198,8 +271,10 @@ def main(argv: list[str] | None = None) -> int:
         cached = batch.exclude(K.POINT_MAP, K.POINT_MASK, K.RGB)
         cached[K.SEMANTIC_FEATURES] = semantic(batch[K.POINT_MAP], batch[K.POINT_MASK], batch[K.RGB], batch[K.POINTS])
     opt = make_optimizer(cfg, model.parameters())
-    loss_cached = DNActLoss(make_network(cfg, model), model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion)
-    loss_recompute = DNActLoss(make_network(cfg, model, semantic), model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion)
+    autocast, _ = autocast_dtype(cfg.train.precision, device.type)
+    loss_cached = DNActLoss(make_network(cfg, model), model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion, autocast=autocast)
+    loss_recompute = DNActLoss(make_network(cfg, model, semantic), model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion,
+                               autocast=autocast)
     t_cached = _median_time(lambda: train_step(loss_cached, opt, cached), args.repeats)
     t_recompute = _median_time(lambda: train_step(loss_recompute, opt, batch), args.repeats)
     t_encoder = _median_time(lambda: semantic(batch[K.POINT_MAP], batch[K.POINT_MASK], batch[K.RGB], batch[K.POINTS]), args.repeats)

@@ -70,6 +70,9 @@ class _Section:
     _retired: dict[str, Any] = {}
     #: fields renamed, old name → new name: a saved config that has the old name loads it into the new one
     _renamed: dict[str, str] = {}
+    #: fields added after stages were first stored, with the value that does what the code did before them: at that
+    #: value a field is left out of :meth:`hash`, so stored stages keep their keys (and are reused, not redone)
+    _added: dict[str, Any] = {}
 
     def to_dict(self) -> dict[str, Any]:
         return json.loads(json.dumps(dataclasses.asdict(self)))
@@ -104,9 +107,20 @@ class _Section:
                 kwargs[k] = v
         return cls(**kwargs)
 
+    def hashed_dict(self) -> dict[str, Any]:
+        """:meth:`to_dict` without the fields of :attr:`_added` that hold their old-behaviour value: what cache keys hash."""
+        out = {}
+        for k, v in self.to_dict().items():
+            value = getattr(self, k)
+            if isinstance(value, _Section):
+                out[k] = value.hashed_dict()
+            elif not (k in self._added and v == self._added[k]):
+                out[k] = v
+        return out
+
     def hash(self) -> str:
-        """Stable 16-hex-digit hash of this section's values."""
-        blob = json.dumps(self.to_dict(), sort_keys=True).encode()
+        """Stable 16-hex-digit hash of this section's values (:meth:`hashed_dict`)."""
+        blob = json.dumps(self.hashed_dict(), sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 
 
@@ -443,6 +457,7 @@ class TrainConfig(_Section):
 
     _section = "train"
     _retired = {"augment_recompute": True}  # augmentation recomputes v_s on the moved scene
+    _added = {"precision": "fp32"}
     batch_size: int = 32
     lr: float = 5e-4
     lr_schedule: str = "constant"  # paper: no scheduler; "cosine" decays lr to lr_min_ratio × lr at the last step
@@ -464,9 +479,15 @@ class TrainConfig(_Section):
     buffer_storage: str = "memmap"  # "memmap" (LazyMemmapStorage) or "memory" (LazyTensorStorage)
     # torch intra-op threads while training (0 = torch's default, one per core); small models on few cores train faster on one
     threads: int = 0
+    # arithmetic of the trainable modules' forward: "fp32"; "bf16" (autocast: matmuls and convolutions in bfloat16,
+    # parameters, optimizer, losses, point coordinates and neighbour distances in float32); "auto" = bf16 where the
+    # device multiplies bfloat16 natively (CPU: avx512_bf16 or AMX; CUDA: compute capability >= 8), else fp32 —
+    # decided when training starts and logged (dnact_rl.runtime.autocast_dtype)
+    precision: str = "fp32"
 
     def __post_init__(self) -> None:
         _positive(self, "batch_size", "lr", "iterations", "checkpoint_every", "log_every")
+        _check(self.precision in ("fp32", "bf16", "auto"), "train.precision", "must be 'fp32', 'bf16' or 'auto'", self.precision)
         _check(isinstance(self.threads, int) and not isinstance(self.threads, bool) and self.threads >= 0,
                "train.threads", "must be an int >= 0 (0 = torch's default)", self.threads)
         _non_negative(self, "weight_decay", "augment_translation", "augment_yaw_deg", "lr_min_ratio")
@@ -583,7 +604,7 @@ class DNActConfig(_Section):
 
     def section_hash(self, *sections: str) -> str:
         """Hash of the named sections (e.g. ``("demos", "env")``): the cache key of a pipeline stage."""
-        blob = json.dumps({s: getattr(self, s).to_dict() if s != "preset" else self.preset for s in sections}, sort_keys=True)
+        blob = json.dumps({s: getattr(self, s).hashed_dict() if s != "preset" else self.preset for s in sections}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
     def replace(self, **overrides: Any) -> "DNActConfig":
@@ -640,8 +661,10 @@ def tiny_config() -> DNActConfig:
         policy=PolicyConfig(hidden_dim=128, translation="point_vote", instruction_whitening=True, language_film=True, pooled_heads=True),
         # the vote is told which points should win; 5° rotation bins smoothed over ±1 bin
         loss=LossConfig(vote_heatmap=1.0, rot_smoothing=1.0),
+        # bf16 matmuls where the CPU has them, one torch thread: 6.7 -> 8.7 steps/s in the main job, success within the
+        # intervals (docs/tiny-preset.md "Throughput, issue 22")
         train=TrainConfig(batch_size=16, lr=1e-3, lr_schedule="cosine", iterations=3000, checkpoint_every=1000, log_every=25, augment=False,
-                          point_pool=4, buffer_storage="memory"),
+                          point_pool=4, buffer_storage="memory", threads=1, precision="auto"),
         # one trained policy, the paper's 25 test episodes per task; units of 5 episodes keep both workers busy
         eval=EvalConfig(episodes_per_task=25, seeds=(0,), validation_episodes=2, train_per_seed=False, unit_episodes=5),
     )
@@ -663,8 +686,6 @@ def paper_tasks_config() -> DNActConfig:
         # two checkpoints chosen between on validation (the best one is tested too)
         "train.checkpoint_every": 8000,
         "train.log_every": 50,
-        # one torch thread trains faster on a 2-core VM (docs/paper-tasks.md "Throughput")
-        "train.threads": 1,
     })
 
 

@@ -332,3 +332,36 @@ def run_units_in_processes(fn: Callable[[dict[str, Any]], Any], workers: int, pr
 def default_workers() -> int:
     """One worker per CPU core, at most 4: the default fan-out of units on one machine."""
     return max(1, min(4, os.cpu_count() or 1))
+
+
+def native_bf16(device_type: str = "cpu") -> tuple[bool, str]:
+    """Whether ``device_type`` multiplies bfloat16 natively, and what says so: CPU ``avx512_bf16`` or AMX tiles
+    (oneDNN's bf16 matmul paths; elsewhere bf16 is emulated and slower than float32), CUDA compute capability ≥ 8."""
+    torch = sys.modules.get("torch") or __import__("torch")
+    if device_type == "cuda":
+        if not torch.cuda.is_available():
+            return False, "no CUDA device"
+        major, minor = torch.cuda.get_device_capability()
+        return major >= 8, f"CUDA compute capability {major}.{minor}"
+    if device_type != "cpu":
+        return False, f"device type {device_type!r}"
+    found = [name for name, probe in (("avx512_bf16", "_is_avx512_bf16_supported"), ("amx", "_is_amx_tile_supported"))
+             if getattr(torch.cpu, probe, lambda: False)()]
+    return bool(found), f"CPU with {' and '.join(found)}" if found else "CPU without avx512_bf16 or AMX"
+
+
+def autocast_dtype(precision: str, device_type: str = "cpu") -> tuple[Any, str]:
+    """``train.precision`` resolved for ``device_type``: ``(torch.bfloat16 or None for float32, why)``.
+
+    ``"fp32"`` → None; ``"bf16"`` → bfloat16 (even where it is emulated); ``"auto"`` → bfloat16 where
+    :func:`native_bf16` holds, else None. The reason is a short phrase for the log and the run's params.
+    """
+    if precision not in ("fp32", "bf16", "auto"):
+        raise ValueError(f"precision must be 'fp32', 'bf16' or 'auto', got {precision!r}")
+    if precision == "fp32":
+        return None, "fp32 (train.precision='fp32')"
+    native, why = native_bf16(device_type)
+    torch = sys.modules.get("torch") or __import__("torch")
+    if precision == "bf16":
+        return torch.bfloat16, f"bf16 autocast (train.precision='bf16'; {why})"
+    return (torch.bfloat16, f"bf16 autocast ({why})") if native else (None, f"fp32 ({why}: no native bf16)")

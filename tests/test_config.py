@@ -135,3 +135,17 @@ def test_the_three_language_sizes_have_three_names():
     assert model.fusion.language_proj.in_features == smoke.features.language_embed_dim
     assert model.fusion.language_proj.out_features == smoke.fusion.language_proj_dim
     assert model.heads.translation.film_dim == (smoke.features.language_embed_dim if smoke.policy.language_film else 0)
+
+
+def test_fields_added_later_keep_stored_stage_keys_at_their_old_value():
+    """A field in a section's ``_added`` at its old-behaviour value is left out of the hashes (stored stages keep their
+    keys and are reused); any other value changes them; the precision is validated."""
+    from dnact_rl.config import TrainConfig
+
+    cfg = make_config("paper")  # train.precision at its old-behaviour value "fp32"
+    assert "precision" not in cfg.train.hashed_dict() and "precision" in cfg.train.to_dict()  # saved, not hashed
+    moved = cfg.replace(**{"train.precision": "bf16"})
+    assert moved.section_hash("train") != cfg.section_hash("train") and moved.hash() != cfg.hash()
+    assert cfg.hashed_dict()["train"] == cfg.train.hashed_dict()  # nested sections filtered too
+    with pytest.raises(ConfigError, match="train.precision"):
+        TrainConfig(precision="fp16")

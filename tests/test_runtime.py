@@ -3,6 +3,7 @@ from __future__ import annotations
 import os
 
 import numpy as np
+import pytest
 
 from dnact_rl.runtime import configure_process_env, run_units_in_processes, vulkan_icd_files
 
@@ -207,3 +208,18 @@ def test_freed_activations_stay_mapped_so_steps_take_fewer_page_faults(monkeypat
     monkeypatch.setenv("DNACT_RETAIN_FREED_MEMORY", "1")
     monkeypatch.setenv("MALLOC_ARENA_MAX", "2")  # the user's own glibc settings win
     assert runtime.retain_freed_memory() is False
+
+
+def test_precision_resolves_to_an_autocast_dtype_with_a_reason():
+    import torch
+
+    from dnact_rl.runtime import autocast_dtype, native_bf16
+
+    assert autocast_dtype("fp32")[0] is None
+    assert autocast_dtype("bf16")[0] is torch.bfloat16
+    native, why = native_bf16("cpu")
+    dtype, reason = autocast_dtype("auto")
+    assert (dtype is torch.bfloat16) == native and why in reason
+    assert autocast_dtype("auto", "meta")[0] is None  # no native bf16 known there: float32
+    with pytest.raises(ValueError, match="precision"):
+        autocast_dtype("fp16")

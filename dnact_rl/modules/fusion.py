@@ -72,15 +72,19 @@ class FusionDecoder(nn.Module):
             raise ValueError(f"expected proprio of shape {(*lead, self.proprio_in_dim)}, got {tuple(proprio.shape)}")
         xyz = xyz.reshape(-1, N, 3)
         B = xyz.shape[0]
-        lang = self.language_proj(lang_emb.reshape(B, -1)).unsqueeze(1).expand(B, N, -1)
-        prop = self.proprio_proj(proprio.reshape(B, -1)).unsqueeze(1).expand(B, N, -1)
-        parts = [point_features.reshape(B, N, -1), lang, prop]
+        lang = self.language_proj(lang_emb.reshape(B, -1))
+        prop = self.proprio_proj(proprio.reshape(B, -1))
+        parts = [point_features.reshape(B, N, -1)]
         if self.semantic_dim:
             parts.insert(0, semantic_features.reshape(B, N, -1).to(point_features.dtype))
-        h = torch.cat(parts, dim=-1)
+        # the first set abstraction reads [v_s, v_p, lang, proprio] per point; lang and proprio are the same at every
+        # point, so they enter its first layer once per sample (SetAbstraction's ``constant``), not as N copies
+        h = torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]
+        constant = torch.cat([lang, prop], dim=-1)
         p = xyz
         for sa in self.sa:
-            p, h = sa(p, h)
+            p, h = sa(p, h, constant)
+            constant = None
         rel = p - p.mean(dim=1, keepdim=True)
         v_f = self.global_mlp(torch.cat([rel, h], dim=-1)).amax(dim=1)
         return v_f.reshape(*lead, -1)

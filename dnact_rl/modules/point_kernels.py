@@ -186,12 +186,53 @@ def smallest_k_rows(values: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray,
     return out_v, out_i, flagged
 
 
-def smallest_k_columns(values: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The ``k`` (< m) smallest of every column: values (B, m, n) → (values (B, n, k), indices (B, n, k) int64
-    into m, flagged (B, n) bool) — :func:`smallest_k_rows` of the contiguous transpose."""
+@_njit
+def _columns_kernel(values, k, out_v, out_i, flagged):  # pragma: no cover - compiled
+    """:func:`_rows_kernel` of every column of ``values (B, m, n)``, reading the rows in memory order: each column keeps
+    its own ascending buffer, filled by the first ``k + 1`` non-NaN values down the column, then an insertion only
+    below its threshold — the same buffers, so the same values, indices and flags, without a transposed copy."""
     B, m, n = values.shape
-    v, i, f = smallest_k_rows(np.ascontiguousarray(values.transpose(0, 2, 1)).reshape(B * n, m), k)
-    return v.reshape(B, n, k), i.reshape(B, n, k), f.reshape(B, n)
+    cap = k + 1
+    buf_v = np.empty((n, cap), dtype=values.dtype)
+    buf_i = np.empty((n, cap), dtype=np.int64)
+    count = np.empty(n, dtype=np.int64)
+    thr = np.empty(n, dtype=values.dtype)  # per column: +inf while filling, then its buffer's largest value
+    for b in range(B):
+        count[:] = 0
+        thr[:] = np.inf
+        for r in range(m):
+            row = values[b, r]
+            for j in range(n):
+                v = row[j]
+                # the hot test, one contiguous compare; NaN fails both; +inf enters only while filling
+                if v < thr[j] or (count[j] < cap and v == v):
+                    c = count[j]
+                    if c < cap:
+                        _place(buf_v[j], buf_i[j], c, v, r)
+                        count[j] = c + 1
+                        if c + 1 == cap:
+                            thr[j] = buf_v[j, cap - 1]
+                    else:
+                        _place(buf_v[j], buf_i[j], cap - 1, v, r)
+                        thr[j] = buf_v[j, cap - 1]
+        for j in range(n):
+            c = count[j]
+            flagged[b, j] = c < cap or _has_tie(buf_v[j], c)
+            for t in range(min(k, c)):
+                out_v[b, j, t] = buf_v[j, t]
+                out_i[b, j, t] = buf_i[j, t]
+
+
+def smallest_k_columns(values: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The ``k`` (< m) smallest of every column: values (B, m, n) C-contiguous → (values (B, n, k), indices (B, n, k)
+    int64 into m, flagged (B, n) bool) — :func:`smallest_k_rows` of the transpose, computed down the columns in place."""
+    B, m, n = values.shape
+    values = np.ascontiguousarray(values)
+    out_v = np.zeros((B, n, k), dtype=values.dtype)
+    out_i = np.zeros((B, n, k), dtype=np.int64)
+    flagged = np.empty((B, n), dtype=np.bool_)
+    _columns_kernel(values, k, out_v, out_i, flagged)
+    return out_v, out_i, flagged
 
 
 __all__ = ["AVAILABLE", "fps", "smallest_k_rows", "smallest_k_columns", "ball_rows"]

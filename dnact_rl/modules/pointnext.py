@@ -127,8 +127,10 @@ def _square_distances(a: Tensor, b: Tensor) -> Tensor:
     checks it), which lets :class:`PointNeXt` reuse a matrix. In place after the first sum.
     """
     d = a.square().sum(-1, keepdim=True) + b.square().sum(-1).unsqueeze(1)
-    # one pass: baddbmm's ``d + (−2)·(a bᵀ)`` rounds as ``d − 2·(a bᵀ)`` (×2 is exact), two fewer passes over (B, M, N)
-    return torch.baddbmm(d, a, b.transpose(1, 2), alpha=-2.0).clamp_min_(0.0)
+    # one pass: baddbmm's ``d + (−2)·(a bᵀ)`` rounds as ``d − 2·(a bᵀ)`` (×2 is exact), two fewer passes over (B, M, N);
+    # never under autocast (train.precision="bf16"): neighbours are chosen from these in the inputs' precision
+    with torch.autocast(a.device.type, enabled=False):
+        return torch.baddbmm(d, a, b.transpose(1, 2), alpha=-2.0).clamp_min_(0.0)
 
 
 def distance_matrix(query: Tensor, xyz: Tensor) -> Tensor | None:
@@ -275,7 +277,9 @@ def _ball_query_compiled(xyz: Tensor, centres: Tensor, radius: float, k: int, sq
     out = []
     for d in _distance_chunks(xyz, centres, sq_dist):
         rows = d.detach().reshape(-1, N).contiguous()
-        if torch.isnan(rows).any():  # topk's handling of NaN, row by row: the reference ops
+        # any NaN ⟺ a NaN sum (the distances are >= 0: no inf − inf), one reduction instead of a mask and an any();
+        # then topk's handling of NaN, row by row: the reference ops
+        if torch.isnan(rows.sum()):
             out.append(_pad_outside(*rows.topk(k, dim=-1, largest=False, sorted=True), radius).view(B, -1, k))
             continue
         idx, flagged = point_kernels.ball_rows(rows.numpy(), r2, k)
@@ -303,6 +307,32 @@ def group(features: Tensor, idx: Tensor) -> Tensor:
     return features.reshape(B * N, C).index_select(0, flat).view(*idx.shape, C)
 
 
+class _NarrowLinear(torch.autograd.Function):
+    """``x (..., K) @ weight (C, K)ᵀ`` for a handful of input channels K (relative xyz: K = 3), with the weight
+    gradient computed as ``(xᵀ g)ᵀ``: the same sums, but BLAS is ~6× faster with the K-row operand first than
+    with ``gᵀ x`` (F.linear's backward, which reduces ``B·M·k`` rows into a K = 3 wide result at ~3 GFLOP/s).
+    The backward runs in float32 (it is small); the forward in the ambient autocast dtype, like ``F.linear``."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, weight: Tensor) -> Tensor:
+        ctx.save_for_backward(x, weight)
+        return x @ weight.t()
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor | None, Tensor | None]:
+        x, weight = ctx.saved_tensors
+        wide = torch.promote_types(weight.dtype, torch.float32)
+        g = grad.reshape(-1, grad.shape[-1]).to(wide)
+        grad_x = (g @ weight.to(wide)).reshape(x.shape).to(x.dtype) if ctx.needs_input_grad[0] else None
+        grad_w = (x.reshape(-1, x.shape[-1]).to(wide).t() @ g).t().to(weight.dtype) if ctx.needs_input_grad[1] else None
+        return grad_x, grad_w
+
+
+def narrow_linear(x: Tensor, weight: Tensor) -> Tensor:
+    """``F.linear(x, weight)`` without bias for few input channels: ``x (..., K), weight (C, K) → (..., C)`` (see :class:`_NarrowLinear`)."""
+    return _NarrowLinear.apply(x, weight)
+
+
 def mlp(dims: list[int] | tuple[int, ...], last_act: bool = True) -> nn.Sequential:
     """Linear → LayerNorm → ReLU for each consecutive pair of ``dims`` (the last without norm/act unless ``last_act``)."""
     layers: list[nn.Module] = []
@@ -320,7 +350,10 @@ class GroupedLinear(nn.Module):
     point (N rows) and then gathered, instead of once per (centroid, neighbour) pair (M·k
     rows) — the same function and parameter count as the plain layer, several times cheaper.
 
-    Forward: ``features (B, N, C_in), idx (B, M, k), rel (B, M, k, 3) → (B, M, k, C_out)``.
+    Forward: ``features (B, N, C_in), idx (B, M, k), rel (B, M, k, 3)[, constant (B, C_c)] → (B, M, k, C_out)``.
+    With ``constant``, the input is ``[features, constant]`` with ``constant`` the same for every point of a sample
+    (the fusion's language and proprio codes): ``features`` holds the first ``C_in − C_c`` channels and the constant
+    part of the layer is applied once per sample, not once per point (the same function, without the concat).
     """
 
     def __init__(self, in_dim: int, out_dim: int) -> None:
@@ -328,8 +361,19 @@ class GroupedLinear(nn.Module):
         self.feature = nn.Linear(in_dim, out_dim)
         self.offset = nn.Linear(3, out_dim, bias=False)
 
-    def forward(self, features: Tensor, idx: Tensor, rel: Tensor) -> Tensor:
-        return group(self.feature(features), idx) + self.offset(rel)
+    def forward(self, features: Tensor, idx: Tensor, rel: Tensor, constant: Tensor | None = None) -> Tensor:
+        if constant is None:
+            return group(self.feature(features), idx) + self._offset(rel)
+        n, w = features.shape[-1], self.feature.weight
+        if constant.shape != (features.shape[0], w.shape[1] - n):
+            raise ValueError(f"expected a per-sample constant of shape {(features.shape[0], w.shape[1] - n)} beside "
+                             f"{n} per-point channels, got {tuple(constant.shape)}")
+        per_sample = nn.functional.linear(constant, w[:, n:], self.feature.bias)  # (B, C_out)
+        return group(nn.functional.linear(features, w[:, :n]), idx) + (self._offset(rel) + per_sample[:, None, None, :])
+
+    def _offset(self, rel: Tensor) -> Tensor:
+        """``W_xyz·rel`` (B, M, k, 3) → (B, M, k, C_out): :func:`narrow_linear` (``self.offset``'s weight, its faster backward)."""
+        return narrow_linear(rel, self.offset.weight)
 
 
 def grouped_mlp(in_dim: int, out_dim: int, num_layers: int) -> tuple[GroupedLinear, nn.Sequential]:
@@ -374,15 +418,16 @@ class SetAbstraction(nn.Module):
         idx = ball_query(xyz, new_xyz, self.radius, self.num_neighbors, sq_dist)
         return new_xyz, idx, sq_dist
 
-    def aggregate(self, xyz: Tensor, features: Tensor, new_xyz: Tensor, idx: Tensor) -> Tensor:
-        """Shared MLP over each ball, max-pooled: xyz (B, N, 3), features (B, N, C_in), new_xyz (B, M, 3), idx (B, M, k) → (B, M, C_out)."""
+    def aggregate(self, xyz: Tensor, features: Tensor, new_xyz: Tensor, idx: Tensor, constant: Tensor | None = None) -> Tensor:
+        """Shared MLP over each ball, max-pooled: xyz (B, N, 3), features (B, N, C_in), new_xyz (B, M, 3), idx (B, M, k)
+        [, constant (B, C_c): the last C_c input channels, equal at every point (:class:`GroupedLinear`)] → (B, M, C_out)."""
         rel = _relative(xyz, idx, new_xyz, self.radius)
-        h = self.mlp(self.first(features, idx, rel))  # (B, M, k, C_out)
+        h = self.mlp(self.first(features, idx, rel, constant))  # (B, M, k, C_out)
         return h.max(dim=2).values
 
-    def forward(self, xyz: Tensor, features: Tensor) -> tuple[Tensor, Tensor]:
+    def forward(self, xyz: Tensor, features: Tensor, constant: Tensor | None = None) -> tuple[Tensor, Tensor]:
         new_xyz, idx, _ = self.sample(xyz)
-        return new_xyz, self.aggregate(xyz, features, new_xyz, idx)
+        return new_xyz, self.aggregate(xyz, features, new_xyz, idx, constant)
 
 
 class InvResMLP(nn.Module):

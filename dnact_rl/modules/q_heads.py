@@ -154,13 +154,15 @@ class PointVoteTranslationHead(nn.Module):
                 raise ValueError(f"expected a language code of shape {(*lead, self.film_dim)} for FiLM, "
                                  f"got {None if lang is None else tuple(lang.shape)}")
             h = self._film_hidden(features, fused, lang.to(fused.dtype))
-        xyz = xyz.to(fused.dtype)
+        xyz = xyz.to(torch.promote_types(fused.dtype, torch.float32))
         r = torch.relu(h)  # ReLU(h_i): read by the score / offset MLP (its first layer) and by the pooled feature
-        out = self.mlp[1:](r)
+        out = self.mlp[1:](r).to(xyz.dtype)  # scores and offsets at the coordinates' precision (float32 under autocast)
         weights = torch.softmax(out[..., 0], dim=-1).unsqueeze(-2)  # (..., 1, N)
         votes = xyz + self.max_offset * torch.tanh(out[..., 1:].contiguous())  # strided tanh: 5x slower on CPU
-        pooled = (weights @ r).squeeze(-2)  # Σ_i w_i ReLU(h_i) as one batched matmul, no (..., N, H) product
-        return (weights @ votes).squeeze(-2), pooled, out[..., 0]
+        pooled = (weights.to(r.dtype) @ r).squeeze(-2)  # Σ_i w_i ReLU(h_i) as one batched matmul, no (..., N, H) product
+        with torch.autocast(xyz.device.type, enabled=False):  # the translation itself never in bfloat16 (~2 mm at 0.5 m)
+            translation = (weights @ votes).squeeze(-2)
+        return translation, pooled, out[..., 0]
 
     def _film_hidden(self, features: Tensor, fused: Tensor, lang: Tensor) -> Tensor:
         """``h_i = (W_p f_i + b_p + W_f v_f) ⊙ (1 + γ) + β`` as one batched matmul-add: (1 + γ) folded into a

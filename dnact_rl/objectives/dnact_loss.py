@@ -60,6 +60,11 @@ def vote_heatmap_loss(logits: torch.Tensor, points: torch.Tensor, target: torch.
     return -(labels * torch.log_softmax(logits, dim=-1)).sum(-1).mean()
 
 
+def _full(x: torch.Tensor) -> torch.Tensor:
+    """An output of an autocast region in float32 (half-precision tensors cast up, others as they are)."""
+    return x.float() if x.dtype in (torch.bfloat16, torch.float16) else x
+
+
 class DNActLoss(LossModule):
     """BC loss on the Q heads plus the diffusion ε-prediction loss on the shared v_f.
 
@@ -72,6 +77,9 @@ class DNActLoss(LossModule):
     Keyword Args:
         weights: :class:`~dnact_rl.config.LossConfig` (default: the paper's weights).
         diffusion: :class:`~dnact_rl.config.DiffusionConfig` for the noise schedule.
+        autocast: ``torch.bfloat16`` runs the network and the noise predictor under autocast (``train.precision``,
+            resolved by :func:`dnact_rl.runtime.autocast_dtype`); the loss terms are computed from their outputs
+            cast back to float32. ``None`` (default): float32 throughout.
 
     Input keys (configurable with :meth:`set_keys`): the network's in_keys, ``target_trans``
     (..., 3), ``target_rot`` (..., 3) int, ``target_open`` (...) int, ``target_collision``
@@ -106,8 +114,12 @@ class DNActLoss(LossModule):
     tensor_keys: _AcceptedKeys
 
     def __init__(self, network: TensorDictModuleBase, noise_predictor: nn.Module | None = None, *,
-                 weights: LossConfig | None = None, diffusion: DiffusionConfig | None = None) -> None:
+                 weights: LossConfig | None = None, diffusion: DiffusionConfig | None = None,
+                 autocast: torch.dtype | None = None) -> None:
         super().__init__()
+        if autocast not in (None, torch.bfloat16, torch.float16):
+            raise ValueError(f"autocast must be None, torch.bfloat16 or torch.float16, got {autocast!r}")
+        self.autocast = autocast
         self._in_keys = None
         self.network = network
         self.noise_predictor = noise_predictor
@@ -165,9 +177,9 @@ class DNActLoss(LossModule):
         missing = [k for k in self.in_keys if k not in td.keys(include_nested=True)]
         if missing:
             raise KeyError(f"DNActLoss: the input tensordict lacks {missing}; it has {sorted(map(str, td.keys()))}")
-        td = self.network(td.copy())
-        q_trans, q_rot = td.get(tk.q_trans), td.get(tk.q_rot)
-        q_open, q_collision = td.get(tk.q_open), td.get(tk.q_collision)
+        with self._autocast(td):
+            td = self.network(td.copy())
+        q_trans, q_rot, q_open, q_collision = (_full(td.get(k)) for k in (tk.q_trans, tk.q_rot, tk.q_open, tk.q_collision))
         y_trans = td.get(tk.target_trans).to(q_trans.dtype)
         y_rot = td.get(tk.target_rot).long()
         if q_rot.shape[:-1] != y_rot.shape:
@@ -184,7 +196,7 @@ class DNActLoss(LossModule):
             logits = td.get(tk.vote_logits, None)
             if logits is None:
                 raise KeyError(f"DNActLoss: loss.vote_heatmap > 0 needs the point vote's {tk.vote_logits!r} (policy.translation='point_vote')")
-            out["loss_vote"] = w.vote_heatmap * vote_heatmap_loss(logits, td.get(tk.points), y_trans, w.vote_sigma)
+            out["loss_vote"] = w.vote_heatmap * vote_heatmap_loss(_full(logits), td.get(tk.points), y_trans, w.vote_sigma)
         if self.noise_predictor is not None:
             out["loss_diffusion"] = w.diffusion * self._diffusion_loss(td)
         return TensorDict(out, batch_size=[])
@@ -192,7 +204,7 @@ class DNActLoss(LossModule):
     def _diffusion_loss(self, td: TensorDictBase) -> torch.Tensor:
         tk = self.tensor_keys
         fused = td.get(tk.fused_feature)
-        actions = td.get(tk.action_seq).to(fused.dtype)
+        actions = td.get(tk.action_seq).to(torch.promote_types(fused.dtype, torch.float32))  # float32 under bf16 autocast
         B = actions.shape[0]
         noise = td.get(tk.diffusion_noise, None)
         if noise is None:
@@ -202,5 +214,11 @@ class DNActLoss(LossModule):
             timesteps = torch.randint(0, self.diffusion_cfg.num_train_timesteps, (B,), device=actions.device)
         timesteps = timesteps.long().reshape(B)
         noisy = self.add_noise(actions, noise, timesteps)
-        pred = self.noise_predictor(noisy, timesteps, fused)
-        return F.mse_loss(pred, noise)
+        with self._autocast(td):
+            pred = self.noise_predictor(noisy, timesteps, fused)
+        return F.mse_loss(_full(pred), noise)
+
+    def _autocast(self, td: TensorDictBase) -> torch.autocast:
+        """The autocast region of the forward passes (disabled without ``autocast``)."""
+        device = td.device.type if td.device is not None else "cpu"
+        return torch.autocast(device, dtype=self.autocast or torch.bfloat16, enabled=self.autocast is not None)

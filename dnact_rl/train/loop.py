@@ -21,6 +21,7 @@ from dnact_rl.config import DNActConfig
 from dnact_rl.modules.pointnext import num_parameters
 from dnact_rl.objectives.dnact_loss import DNActLoss
 from dnact_rl.plots import loss_curve_chart
+from dnact_rl.runtime import autocast_dtype
 from dnact_rl.tracking import MetricLogger
 from dnact_rl.train.checkpoints import (
     LOSS_HISTORY,
@@ -185,7 +186,9 @@ def _train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path
     if use_vs and encoder is not None:
         semantic = encoder if isinstance(encoder, SemanticFeatures) else SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution)
     network = make_network(cfg, model, semantic if recompute else None)
-    loss = DNActLoss(network, model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion).to(device)
+    precision, precision_why = autocast_dtype(cfg.train.precision, device.type)
+    log.info("training arithmetic: %s", precision_why)
+    loss = DNActLoss(network, model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion, autocast=precision).to(device)
     if semantic is not None:
         semantic.to(device)
     params = [p for p in model.parameters() if p.requires_grad]
@@ -218,7 +221,8 @@ def _train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path
 
     if logger is not None and info.rank == 0:
         logger.log_params({f"params/{k}": v for k, v in counts.items()} | {"world_size": info.world_size,
-                                                                          "torch_threads": torch.get_num_threads()})
+                                                                          "torch_threads": torch.get_num_threads(),
+                                                                          "train_arithmetic": precision_why})
     log.info("parameters: %s", ", ".join(f"{k}={v:,}" for k, v in counts.items()))
 
     iterations = cfg.train.iterations

@@ -56,8 +56,10 @@ def _ref_grouped(first, rest, features, xyz, centres, idx, radius):
     return rest(_ref_group(first.feature(features), idx) + first.offset(rel)).amax(dim=2)
 
 
-def _ref_set_abstraction(sa, xyz, features):
+def _ref_set_abstraction(sa, xyz, features, constant=None):
     N = xyz.shape[1]
+    if constant is not None:  # the per-sample channels as N copies, concatenated (the fusion's way before ``constant``)
+        features = torch.cat([features, constant.unsqueeze(1).expand(-1, N, -1)], dim=-1)
     m = min(sa.num_centroids if sa.num_centroids is not None else max(1, N // sa.stride), N)
     new_xyz = _ref_group(xyz, _ref_fps(xyz, m).unsqueeze(-1)).squeeze(2)
     idx = _ref_ball(xyz, new_xyz, sa.radius, sa.num_neighbors)
@@ -238,7 +240,10 @@ def test_fusion_outputs_and_gradients_match_the_reference(monkeypatch):
     _use_reference(monkeypatch)
     ref_out, _ = run(torch.float32)
     ref_out64, ref_grads64 = run(torch.float64)
-    assert torch.equal(out, ref_out) and torch.equal(out64, ref_out64)
+    # the language / proprio channels enter the first layer once per sample instead of as N concatenated copies:
+    # the same neighbours and function, summed in another order (float32 within rounding, float64 to 1e-12)
+    torch.testing.assert_close(out, ref_out, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out64, ref_out64, rtol=1e-12, atol=1e-12)
     for a, b in zip(grads64, ref_grads64):
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)
 

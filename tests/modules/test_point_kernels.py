@@ -36,11 +36,21 @@ def test_rows_kernel_agrees_with_topk_where_it_does_not_flag(grid, k):
         assert (smallest[1:] == smallest[:-1]).any()
 
 
-def test_columns_kernel_is_the_rows_kernel_of_the_transpose():
-    d = _distances()
-    v, i, f = pk.smallest_k_columns(d.numpy(), 3)
-    tv, ti, tf = pk.smallest_k_rows(np.ascontiguousarray(d.transpose(1, 2).numpy()).reshape(-1, d.shape[1]), 3)
-    assert np.array_equal(v.reshape(-1, 3), tv) and np.array_equal(i.reshape(-1, 3), ti) and np.array_equal(f.reshape(-1), tf)
+@pytest.mark.parametrize("grid", [False, True])
+@pytest.mark.parametrize("k", [1, 3, 8])
+def test_columns_kernel_is_the_rows_kernel_of_the_transpose(grid, k):
+    """Down the columns in memory order (no transposed copy): the same flags, and the same values and indices
+    wherever a column is not flagged (flagged ones are redone by topk) — ties and NaN included."""
+    d = _distances(grid=grid).clone()
+    d[0, 5, :7] = float("nan")
+    d[1, :, 3] = float("nan")  # a whole column of NaN: too few values, flagged
+    v, i, f = pk.smallest_k_columns(d.numpy(), k)
+    tv, ti, tf = pk.smallest_k_rows(np.ascontiguousarray(d.transpose(1, 2).numpy()).reshape(-1, d.shape[1]), k)
+    f, keep = f.reshape(-1), ~tf
+    assert np.array_equal(f, tf) and f[d.shape[2] + 3]
+    assert np.array_equal(v.reshape(-1, k)[keep], tv[keep]) and np.array_equal(i.reshape(-1, k)[keep], ti[keep])
+    if grid and k == 8:
+        assert f.any()
 
 
 def test_nan_is_never_among_the_smallest_and_too_few_values_are_flagged():

@@ -166,3 +166,16 @@ def test_language_film_needs_the_instruction_and_the_vote():
         _film_head()(torch.randn(2, 16), torch.rand(2, 10, 3), torch.rand(2, 10, 3), torch.randn(2, 10, 8))
     with pytest.raises(ValueError, match="need translation='point_vote'"):
         PolicyMLP(16, 32, 72, BOUNDS, film_dim=6)
+
+
+def test_point_vote_translation_stays_float32_under_bf16_autocast():
+    """Scores, offsets and the voted translation are float32 under autocast (only the hidden matmuls are bfloat16),
+    and they stay close to the float32 forward."""
+    torch.manual_seed(0)
+    head = PolicyMLP(16, 32, 72, BOUNDS, translation="point_vote", point_dim=8, vote_offset=0.05, pooled_heads=True)
+    args = (torch.randn(3, 16), torch.rand(3, 60, 3), torch.rand(3, 60, 3), torch.randn(3, 60, 8))
+    full = head(*args)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        half = head(*args)
+    assert half[0].dtype == torch.float32 and half[4].dtype == torch.float32
+    assert torch.allclose(half[0], full[0], atol=5e-3)  # metres: the points stay float32, only the offsets round

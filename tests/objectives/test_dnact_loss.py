@@ -210,3 +210,23 @@ def test_vote_heatmap_term_appears_with_its_weight():
     half = _loss(cfg.replace(**{"loss.vote_heatmap": 1.0}))[0]  # same seed → same weights and noise
     assert torch.allclose(half(batch)["loss_vote"] * 2, out["loss_vote"])
     assert "loss_vote" not in _loss(_cfg(**{"loss.vote_heatmap": 0.0}))[0](batch).keys()
+
+
+def test_bf16_autocast_gives_float32_losses_close_to_float32_and_float32_gradients():
+    cfg = _cfg()
+    torch.manual_seed(0)
+    model = DNActModel(cfg)
+    batch = _batch(cfg, 4)
+    full = DNActLoss(make_network(cfg, model), model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion)
+    half = DNActLoss(make_network(cfg, model), model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion,
+                     autocast=torch.bfloat16)
+    a, b = full(batch.clone()), half(batch.clone())
+    assert set(b.keys()) == set(a.keys()) == LOSSES
+    for k in LOSSES:
+        assert b[k].dtype == torch.float32 and torch.isfinite(b[k])
+        assert torch.allclose(b[k], a[k], rtol=0.05, atol=0.02), (k, float(a[k]), float(b[k]))
+    sum(b[k] for k in LOSSES).backward()
+    grads = [p.grad for p in model.parameters() if p.requires_grad]
+    assert all(g is not None and g.dtype == torch.float32 and torch.isfinite(g).all() for g in grads)
+    with pytest.raises(ValueError, match="autocast"):
+        DNActLoss(make_network(cfg, model), model.noise_predictor, autocast=torch.float64)
