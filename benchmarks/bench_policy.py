@@ -21,6 +21,10 @@ Prints, in one run (all numbers measured here, medians over ``--repeats``):
    cached v_s; line [1] gives the recompute cost. Beside it, the data path alone (replay-buffer sample + point-pool
    draw of one batch) on the clock of [1] and [2].
 
+4. with ``--workdir`` (a main job's run folder): **the train stage on its real keyframes** — ``train_policy`` of the
+   preset with the levers off (:data:`LEVERS_OFF`, and the threads of the preset before them) and as shipped,
+   ``--train-steps`` steps each, alternated three times in this process: the main job's steps/s, old and new, in one run.
+
 [1] also prints the cached step with the compiled point kernels against the torch / NumPy index ops they
 replaced (``dnact_rl.modules.point_kernels``; alternated in this process) and the minor page faults of a cached step (``dnact_rl.runtime.retain_freed_memory``
 keeps them near zero on glibc; ``DNACT_RETAIN_FREED_MEMORY=0`` shows glibc's default).
@@ -66,6 +70,8 @@ from dnact_rl.train import make_optimizer, parameter_counts, train_policy, train
 #: the training-speed levers of issue 22 at the values that give the model and arithmetic from before them
 #: (``[0]`` compares the preset against itself with these)
 LEVERS_OFF = {"train.precision": "fp32"}
+#: ``train.threads`` of the tiny preset before issue 22 (torch's default: one per core), for [4]
+THREADS_BEFORE = {"tiny": 0}
 
 
 def _sync() -> None:
@@ -220,6 +226,30 @@ def _overrides(pairs: list[str]) -> dict:
     return out
 
 
+def real_train_rates(cfg, old_cfg, workdir: str, steps: int, rounds: int = 3) -> tuple[list[float], list[float]]:
+    """Steps/s of ``train_policy`` on the keyframes of the main job in ``workdir`` (its collect and pretrain stages
+    for ``cfg``), ``old_cfg`` and ``cfg`` alternated ``rounds`` times: ``(old rates, new rates)``."""
+    from dnact_rl.features.language import make_language_encoder
+    from dnact_rl.pipeline import stage_dir
+    from dnact_rl.pretrain import load_encoder
+    from dnact_rl.train import training_dataset
+
+    over = {"train.iterations": steps, "train.log_every": steps, "train.checkpoint_every": steps}
+    store = stage_dir(workdir, cfg, "collect") / "store"
+    encoder_dir = stage_dir(workdir, cfg, "pretrain") / "run" / "encoder"
+    if not store.is_dir() or not encoder_dir.is_dir():
+        raise SystemExit(f"--workdir {workdir}: no collect / pretrain stage of preset {cfg.preset} there ({store}, {encoder_dir})")
+    encoder = load_encoder(encoder_dir)
+    dataset = training_dataset(store, cfg, make_language_encoder(cfg.features), progress=False)
+    rates: dict[str, list[float]] = {"old": [], "new": []}
+    for _ in range(rounds):
+        for name, c in (("old", old_cfg), ("new", cfg)):
+            with tempfile.TemporaryDirectory() as out:
+                result = train_policy(c.replace(**over), dataset.clone(), out, encoder=encoder, progress=False)
+            rates[name].append(1.0 / result.metrics["step_seconds"])
+    return rates["old"], rates["new"]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", default="tiny", choices=PRESETS)
@@ -230,7 +260,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--train-steps", type=int, default=30, help="steps of the train_policy run in [3] (0 = skip)")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="config overrides of the 'new' build (e.g. policy.hidden_dim=64), on top of the preset")
-    ap.add_argument("--only-levers", action="store_true", help="print [0] only")
+    ap.add_argument("--only-levers", action="store_true", help="print [0] (and [4]) only")
+    ap.add_argument("--workdir", default=None, help="a main job's run folder: [4] trains on its keyframes, old vs new")
     ap.add_argument("--cpu-time", action="store_true",
                     help="time [1] and [2] in this process's CPU seconds (time.process_time), not wall-clock: with "
                          "--threads 1 on a CPU other jobs share, the compute without the time spent preempted")
@@ -254,6 +285,13 @@ def main(argv: list[str] | None = None) -> int:
           f"({autocast_dtype(cfg.train.precision, device.type)[1]})")
     print(f"  cached train step   old {s_old * 1e3:8.1f} ms   new {s_new * 1e3:8.1f} ms   {s_old / s_new:5.2f} x   (goal >= 2x)")
     print(f"  full actor          old {a_old * 1e3:8.1f} ms   new {a_new * 1e3:8.1f} ms   {a_old / a_new:5.2f} x   (goal: new <= 15 ms)")
+    if args.workdir:
+        old_real = old_cfg.replace(**({"train.threads": THREADS_BEFORE[args.preset]} if args.preset in THREADS_BEFORE else {}))
+        old_r, new_r = real_train_rates(cfg, old_real, args.workdir, max(args.train_steps, 50))
+        print(f"[4] train stage on {args.workdir}'s keyframes ({max(args.train_steps, 50)} steps each, alternated, wall-clock): "
+              f"old (train.threads={old_real.train.threads}, {old_real.train.precision}) "
+              f"{' / '.join(f'{r:.2f}' for r in old_r)} steps/s, new (train.threads={cfg.train.threads}, {cfg.train.precision}) "
+              f"{' / '.join(f'{r:.2f}' for r in new_r)}: {statistics.median(new_r) / statistics.median(old_r):.2f} x (goal >= 2x)")
     if args.only_levers:
         return 0
     torch.manual_seed(0)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import logging
 import os
 import sys
 from collections.abc import Callable, Iterator
@@ -106,6 +107,12 @@ def run(args: argparse.Namespace, prog: str = "dnact") -> int:
     func: Callable[[argparse.Namespace], int | None] = args.func
     name = f"{prog} {args.command}" if getattr(args, "command", None) else prog
     quiet = bool(getattr(args, "json", False))
+    # TorchRL logs every replay-buffer storage it initialises at INFO on stderr; a command's stderr is for its
+    # progress and its one-line errors. TorchRL reads RL_LOGGING_LEVEL when it is first imported (RL_LOGGING_LEVEL=INFO
+    # in the environment brings the messages back); if it is imported already, its logger is set here
+    level = os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+    if "torchrl" in sys.modules:
+        logging.getLogger("torchrl").setLevel(level)
     try:
         with _stdout_to_stderr() if quiet else contextlib.nullcontext():
             rc = int(func(args) or 0)
