@@ -102,19 +102,30 @@ def _stdout_to_stderr() -> Iterator[None]:
             os.close(saved)
 
 
+@contextlib.contextmanager
+def _torchrl_quiet() -> Iterator[None]:
+    """TorchRL logs every replay-buffer storage it initialises at INFO on stderr; a command's stderr is for its progress
+    and its one-line errors. TorchRL reads ``RL_LOGGING_LEVEL`` when it is first imported (inside the command), so it
+    is set to WARNING for the command unless the environment has it (``RL_LOGGING_LEVEL=INFO`` brings the lines back),
+    and restored after; a TorchRL imported already gets the level on its logger."""
+    had = "RL_LOGGING_LEVEL" in os.environ
+    level = os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+    if "torchrl" in sys.modules:
+        logging.getLogger("torchrl").setLevel(level)
+    try:
+        yield
+    finally:
+        if not had:
+            os.environ.pop("RL_LOGGING_LEVEL", None)
+
+
 def run(args: argparse.Namespace, prog: str = "dnact") -> int:
     """Run ``args.func(args)``; project errors and unreadable files → one line on stderr, exit 1 (usage: 2)."""
     func: Callable[[argparse.Namespace], int | None] = args.func
     name = f"{prog} {args.command}" if getattr(args, "command", None) else prog
     quiet = bool(getattr(args, "json", False))
-    # TorchRL logs every replay-buffer storage it initialises at INFO on stderr; a command's stderr is for its
-    # progress and its one-line errors. TorchRL reads RL_LOGGING_LEVEL when it is first imported (RL_LOGGING_LEVEL=INFO
-    # in the environment brings the messages back); if it is imported already, its logger is set here
-    level = os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
-    if "torchrl" in sys.modules:
-        logging.getLogger("torchrl").setLevel(level)
     try:
-        with _stdout_to_stderr() if quiet else contextlib.nullcontext():
+        with _stdout_to_stderr() if quiet else contextlib.nullcontext(), _torchrl_quiet():
             rc = int(func(args) or 0)
     except DNActError as e:
         sys.stderr.write(f"{name}: {one_line(e)}\n")
