@@ -178,7 +178,8 @@ def train_policy_steps_per_second(cfg, steps: int) -> tuple[float, dict]:
 
 
 def _parts(cfg, device: torch.device, seed: int = 0):
-    """Encoder, model, optimizer, cached-v_s loss and one cached batch of ``cfg`` (same seed → same inputs)."""
+    """Encoder, model, optimizer, cached-v_s loss, one observation batch and its cached-v_s copy of ``cfg`` (same seed →
+    same inputs)."""
     torch.manual_seed(seed)
     encoder = VoxelUNet3D(cfg.encoder)
     semantic = SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution).to(device)
@@ -294,25 +295,16 @@ def main(argv: list[str] | None = None) -> int:
               f"{' / '.join(f'{r:.2f}' for r in new_r)}: {statistics.median(new_r) / statistics.median(old_r):.2f} x (goal >= 2x)")
     if args.only_levers:
         return 0
-    torch.manual_seed(0)
-    encoder = VoxelUNet3D(cfg.encoder)
+    encoder, model, opt, loss_cached, batch, cached = _parts(cfg, device)
     semantic = SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution).to(device)
-    model = DNActModel(cfg).to(device)
     counts = parameter_counts(cfg, model, encoder)
     B = cfg.train.batch_size
     print(f"preset {args.preset}: batch {B}, {cfg.pointnext.num_points} points, {len(cfg.env.camera_names)} cameras "
           f"{cfg.env.image_size}px, voxels {cfg.voxel.resolution}^3, {counts['total'] / 1e6:.2f}M parameters, "
           f"{torch.get_num_threads()} threads, device {device}")
 
-    batch = synthetic_batch(cfg, B).to(device)
-    with torch.no_grad():
-        cached = batch.exclude(K.POINT_MAP, K.POINT_MASK, K.RGB)
-        cached[K.SEMANTIC_FEATURES] = semantic(batch[K.POINT_MAP], batch[K.POINT_MASK], batch[K.RGB], batch[K.POINTS])
-    opt = make_optimizer(cfg, model.parameters())
-    autocast, _ = autocast_dtype(cfg.train.precision, device.type)
-    loss_cached = DNActLoss(make_network(cfg, model), model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion, autocast=autocast)
     loss_recompute = DNActLoss(make_network(cfg, model, semantic), model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion,
-                               autocast=autocast)
+                               autocast=loss_cached.autocast)
     t_cached = _median_time(lambda: train_step(loss_cached, opt, cached), args.repeats)
     t_recompute = _median_time(lambda: train_step(loss_recompute, opt, batch), args.repeats)
     t_encoder = _median_time(lambda: semantic(batch[K.POINT_MAP], batch[K.POINT_MASK], batch[K.RGB], batch[K.POINTS]), args.repeats)
