@@ -337,7 +337,7 @@ def default_workers() -> int:
 def native_bf16(device_type: str = "cpu") -> tuple[bool, str]:
     """Whether ``device_type`` multiplies bfloat16 natively, and what says so: CPU ``avx512_bf16`` or AMX tiles
     (oneDNN's bf16 matmul paths; elsewhere bf16 is emulated and slower than float32), CUDA compute capability ≥ 8."""
-    torch = sys.modules.get("torch") or __import__("torch")
+    import torch
     if device_type == "cuda":
         if not torch.cuda.is_available():
             return False, "no CUDA device"
@@ -360,8 +360,9 @@ def autocast_dtype(precision: str, device_type: str = "cpu") -> tuple[Any, str]:
         raise ValueError(f"precision must be 'fp32', 'bf16' or 'auto', got {precision!r}")
     if precision == "fp32":
         return None, "fp32 (train.precision='fp32')"
+    import torch
+
     native, why = native_bf16(device_type)
-    torch = sys.modules.get("torch") or __import__("torch")
     if precision == "bf16":
         return torch.bfloat16, f"bf16 autocast (train.precision='bf16'; {why})"
     return (torch.bfloat16, f"bf16 autocast ({why})") if native else (None, f"fp32 ({why}: no native bf16)")
