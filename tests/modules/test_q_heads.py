@@ -179,3 +179,105 @@ def test_point_vote_translation_stays_float32_under_bf16_autocast():
         half = head(*args)
     assert half[0].dtype == torch.float32 and half[4].dtype == torch.float32
     assert torch.allclose(half[0], full[0], atol=5e-3)  # metres: the points stay float32, only the offsets round
+
+
+# ----------------------------------------------------------------------------- carry frame
+def _carry_head(seed: int = 0, carry_frame: bool = True, pooled_heads: bool = False) -> PolicyMLP:
+    torch.manual_seed(seed)
+    return PolicyMLP(16, 32, 72, BOUNDS, translation="point_vote", point_dim=8, vote_offset=0.05, pooled_heads=pooled_heads,
+                     carry_frame=carry_frame)
+
+
+def _carry_args(*lead: int, seed: int = 1) -> tuple[torch.Tensor, ...]:
+    from dnact_rl.geometry import canonical_quaternion
+
+    g = torch.Generator().manual_seed(seed)
+    proprio = torch.randn(*lead, 18, generator=g)
+    proprio[..., 3:7] = canonical_quaternion(proprio[..., 3:7])
+    return (torch.randn(*lead, 16, generator=g), torch.rand(*lead, 40, 3, generator=g), torch.rand(*lead, 40, 3, generator=g),
+            torch.randn(*lead, 40, 8, generator=g), None, None, proprio)
+
+
+def test_carry_frame_off_builds_the_same_head_as_before_the_flag():
+    """Off, the head has the parameters, initial values and outputs of a head built without the argument."""
+    torch.manual_seed(0)
+    ref = PolicyMLP(16, 32, 72, BOUNDS, translation="point_vote", point_dim=8, vote_offset=0.05)
+    off = _carry_head(carry_frame=False)
+    assert {k: v.shape for k, v in off.state_dict().items()} == {k: v.shape for k, v in ref.state_dict().items()}
+    assert all(torch.equal(off.state_dict()[k], v) for k, v in ref.state_dict().items())
+    args = _carry_args(3)[:4]
+    assert len(off(*args)) == 5 and all(torch.equal(a, b) for a, b in zip(off(*args), ref(*args)))
+
+
+def test_carry_frame_adds_four_vote_outputs_and_one_logit_and_keeps_the_first_vote():
+    """On, the last vote layer has 4 more outputs and the shared MLP one more; with those rows cut off the weights
+    are a flag-off head's, and its vote logits and rotation / open / collision logits are the same."""
+    on, off = _carry_head(), _carry_head(carry_frame=False)
+    sd_on, sd_off = on.state_dict(), off.state_dict()
+    assert set(sd_on) == set(sd_off)
+    grown = {k for k in sd_on if sd_on[k].shape != sd_off[k].shape}
+    assert grown == {"translation.mlp.3.weight", "translation.mlp.3.bias", "discrete.mlp.6.weight", "discrete.mlp.6.bias"}
+    assert sd_on["translation.mlp.3.weight"].shape[0] == 8 and sd_on["discrete.mlp.6.weight"].shape[0] == 3 * 72 + 5
+    off.load_state_dict({k: v[: sd_off[k].shape[0]] if k in grown else v for k, v in sd_on.items()})
+    args = _carry_args(2, 3)
+    out_on, out_off = on(*args), off(*args[:4])
+    assert len(out_on) == 9
+    q_trans, q_rot, q_open, q_col, logits, vote, tip_now, tip_logits, carry_logit = out_on
+    assert torch.equal(vote, out_off[0]) and all(torch.equal(a, b) for a, b in zip(out_on[1:5], out_off[1:5]))
+    assert q_trans.shape == vote.shape == tip_now.shape == (2, 3, 3)
+    assert tip_logits.shape == logits.shape == (2, 3, 40) and carry_logit.shape == (2, 3)
+
+
+def test_carry_frame_q_trans_is_the_composed_tcp_target_where_the_carry_logit_is_positive():
+    from dnact_rl.geometry import carried_tcp_position
+    from dnact_rl.rotation import bins_to_quaternion
+
+    head = _carry_head()
+    args = _carry_args(6)
+    with torch.no_grad():
+        head.discrete.mlp[-1].bias[-1] = 0.0
+        head.discrete.mlp[-1].weight[-1] = 0.0
+        head.discrete.mlp[-1].weight[-1, 0] = 1.0  # carry logit = the first hidden unit (a ReLU: >= 0 → some carried)
+    q_trans, q_rot, *_, vote, tip_now, _, carry_logit = head(*args)
+    proprio = args[-1]
+    composed = carried_tcp_position(vote, tip_now, proprio[:, :3], proprio[:, 3:7], bins_to_quaternion(q_rot.argmax(-1), 72))
+    carried = carry_logit > 0
+    assert carried.any() and (~carried).any()
+    assert torch.allclose(q_trans[carried], composed[carried], atol=1e-6)
+    assert torch.equal(q_trans[~carried], vote[~carried])
+    # the tip now is as far from the TCP as the composed target from the tip's target: a rigid carry
+    lever = (tip_now - proprio[:, :3]).norm(dim=-1)
+    assert torch.allclose((vote - q_trans)[carried].norm(dim=-1), lever[carried], atol=1e-5)
+
+
+def test_carry_frame_gradients_reach_the_tip_now_vote_and_the_carry_logit():
+    head = _carry_head()
+    *_, vote, tip_now, tip_logits, carry_logit = head(*_carry_args(4))
+    last = head.translation.mlp[-1]
+    (tip_now.sum() + tip_logits.sum()).backward()
+    assert last.weight.grad[4:].abs().sum() > 0 and last.weight.grad[:4].abs().sum() == 0  # only the second vote's rows
+    head.zero_grad(set_to_none=True)
+    *_, carry_logit = head(*_carry_args(4))
+    carry_logit.sum().backward()
+    grad = head.discrete.mlp[-1].weight.grad
+    assert grad[-1].abs().sum() > 0 and grad[:-1].abs().sum() == 0
+
+
+def test_carry_frame_geometry_stays_float32_under_bf16_autocast():
+    torch.manual_seed(0)
+    head = _carry_head(pooled_heads=True)
+    args = _carry_args(3)
+    full = head(*args)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        half = head(*args)
+    for i in (0, 5, 6):  # q_trans, the tip-target vote, the tip-now vote
+        assert half[i].dtype == torch.float32
+        assert torch.allclose(half[i], full[i], atol=2e-2)
+
+
+def test_carry_frame_needs_the_tcp_pose_and_the_vote():
+    head = _carry_head()
+    with pytest.raises(ValueError, match="carry frame needs proprio"):
+        head(*_carry_args(2)[:4])
+    with pytest.raises(ValueError, match="need translation='point_vote'"):
+        PolicyMLP(16, 32, 72, BOUNDS, carry_frame=True)

@@ -230,3 +230,93 @@ def test_bf16_autocast_gives_float32_losses_close_to_float32_and_float32_gradien
     assert all(g is not None and g.dtype == torch.float32 and torch.isfinite(g).all() for g in grads)
     with pytest.raises(ValueError, match="autocast"):
         DNActLoss(make_network(cfg, model), model.noise_predictor, autocast=torch.float64)
+
+
+# ----------------------------------------------------------------------------- carry frame
+def _carry(cfg, batch, carried):
+    """The batch with carry annotations: the given CARRIED flags, a tip 20 cm from the TCP, and where nothing is
+    carried TIP_NOW = the TCP, TIP_TARGET = TARGET_TRANS (what the annotations store there)."""
+    from dnact_rl.geometry import canonical_quaternion
+
+    g = torch.Generator().manual_seed(5)
+    B = batch.batch_size[0]
+    carried = torch.as_tensor(carried, dtype=torch.bool)
+    prop = batch[K.PROPRIO].clone()
+    prop[:, 3:7] = canonical_quaternion(prop[:, 3:7])
+    batch[K.PROPRIO] = prop
+    tip_now = prop[:, :3] + 0.2 * torch.nn.functional.normalize(torch.randn(B, 3, generator=g), dim=-1)
+    tip_target = batch[K.TARGET_TRANS] + 0.2 * torch.nn.functional.normalize(torch.randn(B, 3, generator=g), dim=-1)
+    batch[K.CARRIED] = carried
+    batch[K.TIP_NOW] = torch.where(carried.unsqueeze(-1), tip_now, prop[:, :3])
+    batch[K.TIP_TARGET] = torch.where(carried.unsqueeze(-1), tip_target, batch[K.TARGET_TRANS])
+    return batch
+
+
+def _carry_loss(cfg):
+    torch.manual_seed(0)
+    model = DNActModel(cfg)
+    net = make_network(cfg, model)
+    return DNActLoss(net, model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion, carry_frame=True), model, net
+
+
+def test_carry_frame_adds_tip_and_carry_terms_only_when_on():
+    cfg = _cfg(**{"policy.carry_frame": True, "loss.vote_heatmap": 1.0})
+    loss, model, _ = _carry_loss(cfg)
+    assert set(loss.out_keys) == LOSSES | {"loss_vote", "loss_tip", "loss_carry"}
+    assert {K.CARRIED, K.TIP_NOW, K.TIP_TARGET, K.PROPRIO} <= set(loss.in_keys)
+    out = loss(_carry(cfg, _batch(cfg, 5), [True, False, True, False, False]))
+    assert set(out.keys()) == set(loss.out_keys)
+    for k in out.keys():
+        assert out[k].shape == () and torch.isfinite(out[k]) and out[k] > 0, k
+    sum(out.values()).backward()
+    tip_rows = model.heads.translation.mlp[-1].weight.grad[4:]
+    assert tip_rows.abs().sum() > 0 and model.heads.discrete.mlp[-1].weight.grad[-1].abs().sum() > 0
+    off = _loss(_cfg(**{"loss.vote_heatmap": 1.0}))[0]
+    assert "loss_tip" not in off.out_keys and K.CARRIED not in off.in_keys
+    with pytest.raises(KeyError, match="carried"):
+        loss(_batch(cfg, 3))
+
+
+def test_carry_frame_losses_are_finite_and_tip_is_zero_in_a_batch_with_nothing_carried():
+    cfg = _cfg(**{"policy.carry_frame": True, "loss.vote_heatmap": 1.0})
+    loss, model, _ = _carry_loss(cfg)
+    out = loss(_carry(cfg, _batch(cfg, 4), [False] * 4))
+    assert out["loss_tip"].detach() == 0.0
+    assert all(torch.isfinite(out[k]) for k in out.keys())
+    sum(out.values()).backward()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_carry_frame_translation_loss_teacher_forces_the_ground_truth_rotation_and_carry():
+    """loss_trans is the L1 of the composition from the raw votes with the ground-truth rotation bins where the
+    sample is carried and of the vote itself elsewhere; the vote's heatmap is centred on TIP_TARGET, the tip-now
+    terms count carried samples only."""
+    from dnact_rl.geometry import carried_tcp_position
+    from dnact_rl.objectives.dnact_loss import vote_heatmap_loss
+    from dnact_rl.rotation import bins_to_quaternion
+
+    cfg = _cfg(**{"policy.carry_frame": True, "loss.vote_heatmap": 1.0})
+    loss, _, net = _carry_loss(cfg)
+    carried = torch.tensor([True, False, True, False])
+    batch = _carry(cfg, _batch(cfg, 4), carried)
+    out = loss(batch.clone())
+    with torch.no_grad():
+        td = net(batch.clone())
+    prop, y = batch[K.PROPRIO], batch[K.TARGET_TRANS]
+    composed = carried_tcp_position(td[K.VOTE_TRANS], td[K.TIP_NOW_PRED], prop[:, :3], prop[:, 3:7],
+                                    bins_to_quaternion(batch[K.TARGET_ROT], 72))
+    pred = torch.where(carried.unsqueeze(-1), composed, td[K.VOTE_TRANS])
+    w = cfg.loss
+    assert torch.allclose(out["loss_trans"], w.trans * (pred - y).abs().mean(), rtol=1e-5)
+    assert torch.allclose(out["loss_vote"], w.vote_heatmap * vote_heatmap_loss(td[K.VOTE_LOGITS], batch[K.POINTS], batch[K.TIP_TARGET],
+                                                                            w.vote_sigma), rtol=1e-5)
+    tip = w.trans * (td[K.TIP_NOW_PRED] - batch[K.TIP_NOW]).abs().mean(-1) + w.vote_heatmap * vote_heatmap_loss(
+        td[K.TIP_NOW_LOGITS], batch[K.POINTS], batch[K.TIP_NOW], w.vote_sigma, reduction="none")
+    assert torch.allclose(out["loss_tip"], tip[carried].mean(), rtol=1e-5)
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(td[K.CARRY_LOGIT], carried.float())
+    assert torch.allclose(out["loss_carry"], w.carry * bce, rtol=1e-5)
+    # where nothing is carried the translation loss is the vote's plain L1, as without the carry frame
+    none = _carry(cfg, _batch(cfg, 4), [False] * 4)
+    with torch.no_grad():
+        vote = net(none.clone())[K.VOTE_TRANS]
+    assert torch.allclose(loss(none)["loss_trans"], w.trans * (vote - none[K.TARGET_TRANS]).abs().mean(), rtol=1e-5)
