@@ -111,16 +111,7 @@ def synthetic_batch(cfg, batch: int, seed: int = 0) -> TensorDict:
         K.TARGET_TRANS: lo + (hi - lo) * torch.rand(batch, 3, generator=g), K.TARGET_ROT: torch.randint(0, 72, (batch, 3), generator=g),
         K.TARGET_OPEN: torch.randint(0, 2, (batch,), generator=g), K.TARGET_COLLISION: torch.randint(0, 2, (batch,), generator=g),
         K.ACTION_SEQ: torch.rand(batch, T, 9, generator=g) * 2 - 1,
-    } | synthetic_carry(cfg, batch, g), batch_size=[batch])
-
-
-def synthetic_carry(cfg, n: int, g: torch.Generator) -> dict:
-    """Carry annotations (``policy.carry_frame`` only; nothing otherwise, so the other draws stay as they were)."""
-    if not cfg.policy.carry_frame:
-        return {}
-    lo, hi = torch.tensor(cfg.env.bounds)
-    return {K.CARRIED: torch.rand(n, generator=g) > 0.5, K.TIP_NOW: lo + (hi - lo) * torch.rand(n, 3, generator=g),
-            K.TIP_TARGET: lo + (hi - lo) * torch.rand(n, 3, generator=g)}
+    }, batch_size=[batch])
 
 
 def synthetic_dataset(cfg, tasks: int = 3, per_task: int = 8, seed: int = 0) -> TensorDict:
@@ -140,7 +131,7 @@ def synthetic_dataset(cfg, tasks: int = 3, per_task: int = 8, seed: int = 0) -> 
         K.TARGET_TRANS: centre + 0.1 * (torch.rand(n, 3, generator=g) - 0.5), K.TARGET_ROT: torch.randint(18, 54, (n, 3), generator=g),
         K.TARGET_OPEN: torch.randint(0, 2, (n,), generator=g), K.TARGET_COLLISION: torch.randint(0, 2, (n,), generator=g),
         K.ACTION_SEQ: torch.rand(n, T, 9, generator=g) * 2 - 1,
-    } | synthetic_carry(cfg, n, g), batch_size=[n])
+    }, batch_size=[n])
 
 
 def page_faults(fn, repeats: int) -> float:
@@ -199,8 +190,7 @@ def _parts(cfg, device: torch.device, seed: int = 0):
         cached[K.SEMANTIC_FEATURES] = semantic(batch[K.POINT_MAP], batch[K.POINT_MASK], batch[K.RGB], batch[K.POINTS])
     opt = make_optimizer(cfg, model.parameters())
     autocast, _ = autocast_dtype(cfg.train.precision, device.type)
-    loss = DNActLoss(make_network(cfg, model), model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion, autocast=autocast,
-                     carry_frame=cfg.policy.carry_frame)
+    loss = DNActLoss(make_network(cfg, model), model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion, autocast=autocast)
     return encoder, model, opt, loss, batch, cached
 
 
@@ -314,7 +304,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{torch.get_num_threads()} threads, device {device}")
 
     loss_recompute = DNActLoss(make_network(cfg, model, semantic), model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion,
-                               autocast=loss_cached.autocast, carry_frame=loss_cached.carry_frame)
+                               autocast=loss_cached.autocast)
     t_cached = _median_time(lambda: train_step(loss_cached, opt, cached), args.repeats)
     t_recompute = _median_time(lambda: train_step(loss_recompute, opt, batch), args.repeats)
     t_encoder = _median_time(lambda: semantic(batch[K.POINT_MAP], batch[K.POINT_MASK], batch[K.RGB], batch[K.POINTS]), args.repeats)

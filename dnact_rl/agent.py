@@ -4,8 +4,7 @@ Two compositions of the same parts (:class:`DNActModel` holds the trainable ones
 
 * the **training network** (:func:`make_network`) reads replay-buffer batches —
   ``POINTS, POINT_RGB, SEMANTIC_FEATURES`` (cached v_s), ``LANG_EMB, PROPRIO`` — and writes
-  ``POINT_FEATURES`` (v_p), ``FUSED_FEATURE`` (v_f) and the Q outputs (with ``policy.carry_frame`` also
-  ``VOTE_TRANS, TIP_NOW_PRED, TIP_NOW_LOGITS, CARRY_LOGIT``, the parts ``Q_TRANS`` is composed from);
+  ``POINT_FEATURES`` (v_p), ``FUSED_FEATURE`` (v_f) and the Q outputs;
 * the **actor** (:func:`make_actor`) maps an environment observation (``POINT_MAP,
   POINT_MASK, RGB, PROPRIO, LANG_EMB``) to a keyframe ``ACTION``: it samples the points
   (``POINTS, POINT_RGB``), recomputes v_s through the frozen 3D encoder
@@ -172,7 +171,7 @@ class DNActModel(nn.Module):
                                translation=cfg.policy.translation, point_dim=cfg.pointnext.width,
                                semantic_dim=semantic_dim, vote_offset=cfg.policy.vote_offset,
                                film_dim=self.language_embed_dim if cfg.policy.language_film else 0,
-                               pooled_heads=cfg.policy.pooled_heads, carry_frame=cfg.policy.carry_frame)
+                               pooled_heads=cfg.policy.pooled_heads)
         self.noise_predictor = ConditionalUnet1D(ACTION_DIM, cfg.fusion.fused_dim, cfg.diffusion) if cfg.variant.use_diffusion else None
         horizon = cfg.demos.action_seq_len
         if self.noise_predictor is not None and horizon % self.noise_predictor.horizon_multiple:
@@ -266,8 +265,6 @@ def make_network(cfg: DNActConfig, model: DNActModel, encoder: nn.Module | None 
         fusion_in.append(K.SEMANTIC_FEATURES)
     parts.append(TensorDictModule(model.fusion, in_keys=fusion_in, out_keys=[K.FUSED_FEATURE]))
     q_keys = [K.Q_TRANS, K.Q_ROT, K.Q_OPEN, K.Q_COLLISION] + ([K.VOTE_LOGITS] if cfg.policy.translation == "point_vote" else [])
-    if cfg.policy.carry_frame:
-        q_keys += [K.VOTE_TRANS, K.TIP_NOW_PRED, K.TIP_NOW_LOGITS, K.CARRY_LOGIT]
     parts.append(TensorDictModule(model.heads, in_keys=head_in_keys(cfg), out_to_in_map=False,  # {td key: forward argument}
                                   out_keys=q_keys))
     return TensorDictSequential(*parts)
@@ -280,8 +277,7 @@ def instruction_key(cfg: DNActConfig) -> str:
 
 def head_in_keys(cfg: DNActConfig) -> dict[str, str]:
     """Keys the policy MLP reads, mapped to its ``forward`` arguments: v_f, plus for
-    ``policy.translation="point_vote"`` the points and their features (and the instruction for FiLM, the
-    proprioception for the carry frame's TCP pose)."""
+    ``policy.translation="point_vote"`` the points and their features (and the instruction for FiLM)."""
     keys = {K.FUSED_FEATURE: "fused"}
     if cfg.policy.translation == "mlp":
         return keys
@@ -290,8 +286,6 @@ def head_in_keys(cfg: DNActConfig) -> dict[str, str]:
         keys[K.SEMANTIC_FEATURES] = "semantic_features"
     if cfg.policy.language_film:
         keys[instruction_key(cfg)] = "lang"
-    if cfg.policy.carry_frame:
-        keys[K.PROPRIO] = "proprio"
     return keys
 
 

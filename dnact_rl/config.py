@@ -399,19 +399,14 @@ class PolicyConfig(_Section):
     instruction_whitening: bool = False  # LANG_EMB whitened over the distinct training instructions, for every consumer
     language_film: bool = False  # the instruction FiLM-modulates every point's feature in the point vote
     pooled_heads: bool = False  # rotation / open / collision also read the vote-pooled point feature
-    # departure (off at every preset): where the gripper carries an object, the vote predicts where the object's tip
-    # goes and a second vote where it is now; the TCP target is composed from them and the rotations
-    # (dnact_rl.modules.q_heads.PolicyMLP; annotations from the demos' sim states: dnact_rl.data.carry)
-    carry_frame: bool = False
     _retired = {"relational_vote": False, "scene_tokens": 0}
-    _added = {"carry_frame": False}
 
     def __post_init__(self) -> None:
         _positive(self, "hidden_dim", "rotation_bins", "vote_offset")
         _check(self.translation in ("mlp", "point_vote"), "policy.translation", "must be 'mlp' or 'point_vote'", self.translation)
-        for f in ("instruction_whitening", "language_film", "pooled_heads", "carry_frame"):
+        for f in ("instruction_whitening", "language_film", "pooled_heads"):
             _check(isinstance(getattr(self, f), bool), f"policy.{f}", "must be a bool", getattr(self, f))
-        for f in ("language_film", "pooled_heads", "carry_frame"):
+        for f in ("language_film", "pooled_heads"):
             _check(not getattr(self, f) or self.translation == "point_vote", f"policy.{f}",
                    f"needs policy.translation='point_vote' (it acts on the point vote; with 'mlp' set policy.{f}=false)",
                    getattr(self, f))
@@ -434,13 +429,9 @@ class LossConfig(_Section):
     # softmax over the points and softmax(-|x_i - target|^2 / (2 vote_sigma^2)) — which points should win
     vote_heatmap: float = 0.0
     vote_sigma: float = 0.03  # metres
-    # policy.carry_frame only: weight of the binary cross-entropy of the carry logit (the tip-now vote's terms
-    # reuse trans and vote_heatmap)
-    carry: float = 1.0
-    _added = {"carry": 1.0}
 
     def __post_init__(self) -> None:
-        _non_negative(self, "trans", "rot", "open", "collision", "diffusion", "rot_smoothing", "vote_heatmap", "carry")
+        _non_negative(self, "trans", "rot", "open", "collision", "diffusion", "rot_smoothing", "vote_heatmap")
         _positive(self, "vote_sigma")
 
 

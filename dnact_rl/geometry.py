@@ -29,7 +29,6 @@ __all__ = [
     "TOP_DOWN_QUAT",
     "axes_quat",
     "canonical_quaternion",
-    "carried_tcp_position",
     "carried_tcp_target",
     "local_to_world",
     "matrix_to_quaternion",
@@ -284,18 +283,6 @@ def matrix_to_quaternion(m: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndar
     best = diag.argmax(-1, keepdim=True)
     row = torch.take_along_dim(cand, best.unsqueeze(-1).expand(*best.shape[:-1], 1, 4), dim=-2).squeeze(-2)
     return _out(canonical_quaternion(row), is_np)
-
-
-def carried_tcp_position(tip_target: torch.Tensor, tip_now: torch.Tensor, tcp_now: torch.Tensor, q_now: torch.Tensor,
-                         q_target: torch.Tensor) -> torch.Tensor:
-    """TCP position ``(..., 3)`` that puts a point held rigidly in the gripper at ``tip_target (..., 3)``:
-    ``tip_target − R_target R_nowᵀ (tip_now − tcp_now)``, with the point ``tip_now (..., 3)`` and the TCP
-    ``tcp_now (..., 3)`` / ``q_now (..., 4)`` now and the TCP orientation ``q_target (..., 4)`` there (wxyz;
-    torch only, differentiable in the positions; :func:`carried_tcp_target` for whole poses)."""
-    dtype = torch.promote_types(tip_target.dtype, torch.float32)
-    r_now, r_target = (quaternion_to_matrix(q.to(dtype)) for q in (q_now, q_target))
-    lever = (tip_now.to(dtype) - tcp_now.to(dtype)).unsqueeze(-1)
-    return tip_target.to(dtype) - (r_target @ (r_now.transpose(-1, -2) @ lever)).squeeze(-1)
 
 
 def quaternion_angle(q1: torch.Tensor | np.ndarray, q2: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:

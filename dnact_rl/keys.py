@@ -63,14 +63,6 @@ TARGET_OPEN = "target_open"
 TARGET_COLLISION = "target_collision"
 #: (T, D_a) float32 normalised action sequence following the keyframe (diffusion target a^0_T).
 ACTION_SEQ = "action_seq"
-#: () bool, True when the gripper carries one object rigidly from the observation to the target keyframe
-#: (``policy.carry_frame``; :mod:`dnact_rl.data.carry`).
-CARRIED = "carried"
-#: (3,) float32 world position of the carried object's tip (its vertex farthest from the TCP) now; the TCP
-#: position (``PROPRIO[:3]``) when nothing is carried.
-TIP_NOW = "tip_now"
-#: (3,) float32 world position of that tip at the target keyframe; ``TARGET_TRANS`` when nothing is carried.
-TIP_TARGET = "tip_target"
 
 # ----------------------------------------------------------------------------- model outputs
 #: (3,) float32 predicted translation (Q_trans).
@@ -87,15 +79,6 @@ FUSED_FEATURE = "fused_feature"
 POINT_FEATURES = "point_features"
 #: (N,) float32 vote logits of the point-vote translation head (softmax over the N points = each point's weight).
 VOTE_LOGITS = "vote_logits"
-#: (3,) float32 the translation vote itself; with ``policy.carry_frame`` the carried tip's target position
-#: (``Q_TRANS`` is then the TCP target composed from it).
-VOTE_TRANS = "vote_trans"
-#: (3,) float32 the tip-now vote (``policy.carry_frame``): where the carried object's tip is now.
-TIP_NOW_PRED = "tip_now_pred"
-#: (N,) float32 vote logits of the tip-now vote (``policy.carry_frame``).
-TIP_NOW_LOGITS = "tip_now_logits"
-#: () float32 logit of "the gripper carries an object over this keyframe" (``policy.carry_frame``).
-CARRY_LOGIT = "carry_logit"
 #: (L,) float32 instruction code: ``LANG_EMB`` whitened over the training instructions
 #: (``policy.instruction_whitening``; :class:`dnact_rl.modules.q_heads.InstructionWhitening`).
 INSTRUCTION_CODE = "instruction_code"
@@ -115,5 +98,3 @@ EVAL_EPISODE = "eval_episode"
 OBSERVATION_KEYS = (RGB, DEPTH, INTRINSICS, EXTRINSICS, POINT_MAP, POINT_MASK, PROPRIO, TASK_ID, VARIATION, KEYFRAME_INDEX)
 #: Keys of the per-keyframe training targets.
 TARGET_KEYS = (TARGET_TRANS, TARGET_ROT, TARGET_OPEN, TARGET_COLLISION, ACTION_SEQ)
-#: Keys of the carried-object annotations (``policy.carry_frame`` only).
-CARRY_KEYS = (CARRIED, TIP_NOW, TIP_TARGET)

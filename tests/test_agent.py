@@ -40,8 +40,6 @@ HEADS = {
     "mlp": {"policy.translation": "mlp", "policy.language_film": False, "policy.pooled_heads": False},
     "point_vote": {"policy.translation": "point_vote", "policy.language_film": False, "policy.pooled_heads": False},
     "point_vote+language": {"policy.translation": "point_vote", "policy.language_film": True, "policy.pooled_heads": True},
-    "point_vote+carry_frame": {"policy.translation": "point_vote", "policy.language_film": True, "policy.pooled_heads": True,
-                               "policy.carry_frame": True},
 }
 
 

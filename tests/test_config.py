@@ -149,25 +149,3 @@ def test_fields_added_later_keep_stored_stage_keys_at_their_old_value():
     assert cfg.hashed_dict()["train"] == cfg.train.hashed_dict()  # nested sections filtered too
     with pytest.raises(ConfigError, match="train.precision"):
         TrainConfig(precision="fp16")
-    # policy.carry_frame and loss.carry likewise: off / at their default the stored stage keys stay what they were
-    for preset in ("paper", "paper-tasks", "tiny", "smoke"):
-        c = make_config(preset)
-        assert "carry_frame" not in c.policy.hashed_dict() and "carry" not in c.loss.hashed_dict()
-        assert "carry_frame" in c.policy.to_dict() and "carry" in c.loss.to_dict()
-    tiny = make_config("tiny")
-    on = tiny.replace(**{"policy.carry_frame": True})
-    assert on.section_hash("policy") != tiny.section_hash("policy") and on.hash() != tiny.hash()
-    assert tiny.replace(**{"loss.carry": 2.0}).section_hash("loss") != tiny.section_hash("loss")
-    assert DNActConfig.from_json(on.to_json()).policy.carry_frame is True
-
-
-def test_carry_frame_is_validated_and_named():
-    from dnact_rl.config import LossConfig, PolicyConfig
-
-    with pytest.raises(ConfigError, match="policy.carry_frame must be a bool"):
-        PolicyConfig(translation="point_vote", carry_frame="yes")
-    with pytest.raises(ConfigError, match=r"policy.carry_frame needs policy.translation='point_vote'"):
-        make_config("paper", **{"policy.carry_frame": True})  # the paper's MLP translation head has no vote
-    with pytest.raises(ConfigError, match="loss.carry must be >= 0"):
-        LossConfig(carry=-1.0)
-    assert make_config("tiny", **{"policy.carry_frame": True}).policy.carry_frame is True

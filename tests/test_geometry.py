@@ -73,29 +73,6 @@ def test_carried_tcp_target_moves_the_held_object_onto_the_target():
     assert g.rotation_angle(moved[3:], target[3:]) < 1e-6
 
 
-def test_carried_tcp_position_puts_a_rigidly_held_tip_at_its_target():
-    """A tip rigidly held at a fixed offset in the TCP frame: from the tip now, the TCP pose now, the target TCP
-    orientation and where the tip goes, the formula gives back the target TCP position — for any rotations and
-    any batch shape — and agrees with the whole-pose ``carried_tcp_target``."""
-    now, target = _poses(200, seed=8), _poses(200, seed=9)
-    offset = np.random.default_rng(10).uniform(-0.3, 0.3, (200, 3))  # the tip in the TCP frame
-    r_now, r_target = g.quaternion_to_matrix(now[:, 3:]), g.quaternion_to_matrix(target[:, 3:])
-    tip_now = now[:, :3] + np.einsum("bij,bj->bi", r_now, offset)
-    tip_target = target[:, :3] + np.einsum("bij,bj->bi", r_target, offset)
-    t = lambda x: torch.as_tensor(x).reshape(4, 50, x.shape[-1])  # noqa: E731 - a leading batch of two dims
-    tcp = g.carried_tcp_position(t(tip_target), t(tip_now), t(now[:, :3]), t(now[:, 3:]), t(target[:, 3:]))
-    assert tcp.shape == (4, 50, 3) and tcp.dtype == torch.float64
-    np.testing.assert_allclose(tcp.reshape(200, 3).numpy(), target[:, :3], atol=1e-12)
-    # the tip as a held object with the TCP's orientation, carried to the tip target with the target's orientation
-    p, _ = g.carried_tcp_target((tip_now[0], now[0, 3:]), (now[0, :3], now[0, 3:]), (tip_target[0], target[0, 3:]))
-    np.testing.assert_allclose(p, tcp.reshape(200, 3)[0].numpy(), atol=1e-9)
-    # gradients reach both tip positions; float32 in, float32 out
-    a, b = (torch.tensor(x[:5], dtype=torch.float32, requires_grad=True) for x in (tip_target, tip_now))
-    out = g.carried_tcp_position(a, b, torch.tensor(now[:5, :3]).float(), torch.tensor(now[:5, 3:]).float(), torch.tensor(target[:5, 3:]).float())
-    out.sum().backward()
-    assert out.dtype == torch.float32 and a.grad is not None and b.grad is not None
-
-
 def test_slerp_hits_its_endpoints_and_halves_the_angle():
     q1, q2 = _quats(2, seed=8)
     assert g.rotation_angle(g.slerp(q1, q2, 0.0), q1) < 1e-6

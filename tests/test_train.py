@@ -60,17 +60,8 @@ def synthetic_dataset(cfg, num_tasks: int = 2, episodes_per_task: int = 2, keyfr
                     K.PROPRIO: prop, K.LANG_EMB: lang, K.TASK_ID: torch.tensor(task), K.VARIATION: torch.tensor(0),
                     K.KEYFRAME_INDEX: torch.tensor(j), K.ACTION: actions[j], K.TARGET_TRANS: trans[j], K.TARGET_ROT: bins[j],
                     K.TARGET_OPEN: flags[j, 0].long(), K.TARGET_COLLISION: flags[j, 1].long(), K.ACTION_SEQ: seq[j],
-                } | _carry(cfg, j, prop, trans[j]), batch_size=[]))
+                }, batch_size=[]))
     return torch.stack(rows)
-
-
-def _carry(cfg, j: int, prop: torch.Tensor, target: torch.Tensor) -> dict:
-    """Carry annotations (``policy.carry_frame`` only): the last keyframe carries a tip 15 cm beside the TCP."""
-    if not cfg.policy.carry_frame:
-        return {}
-    carried = j > 0
-    offset = torch.tensor([0.15, 0.0, 0.0]) if carried else torch.zeros(3)
-    return {K.CARRIED: torch.tensor(carried), K.TIP_NOW: prop[:3] + offset, K.TIP_TARGET: target + offset}
 
 
 def smoke_cfg(**over):
@@ -284,38 +275,6 @@ def test_train_policy_logs_counts_writes_checkpoints_and_loads_back_as_an_actor(
     for key in [k for k in state["model"] if k.startswith("heads.translation.") and k.endswith(".weight")]:
         name = next(k for k in loaded if k.endswith("module." + key[len("heads."):]))
         assert torch.equal(loaded[name], state["model"][key]), key
-
-
-def test_carry_frame_trains_saves_and_acts_with_the_composed_translation(tmp_path, one_thread):
-    """The smoke preset with ``policy.carry_frame=true`` trains 20 steps (finite carry terms), its checkpoint loads
-    back as an actor of the same architecture, and the actor's ``Q_TRANS`` is the composition of its votes."""
-    cfg = smoke_cfg(**{"policy.carry_frame": True, "train.iterations": 20, "train.checkpoint_every": 20, "train.log_every": 10})
-    data = synthetic_dataset(cfg)
-    res = train_policy(cfg, data, tmp_path, encoder=VoxelUNet3D(cfg.encoder), progress=False)
-    assert all(k in res.metrics and torch.isfinite(torch.tensor(res.metrics[k])) for k in ("loss_tip", "loss_carry", "loss_trans"))
-    actor, cfg2 = load_policy(res.checkpoint)
-    assert cfg2.policy.carry_frame
-    obs = data[:3].select(K.POINT_MAP, K.POINT_MASK, K.RGB, K.PROPRIO, K.LANG_EMB)
-    with torch.no_grad():
-        out = actor(obs)
-    assert out[K.ACTION].shape == (3, 9) and torch.equal(out[K.ACTION][:, :3], out[K.Q_TRANS])
-    assert {K.VOTE_TRANS, K.TIP_NOW_PRED, K.TIP_NOW_LOGITS, K.CARRY_LOGIT} <= set(out.keys())
-    with pytest.raises(KeyError, match="carried"):
-        train_policy(cfg, data.exclude(K.CARRIED), tmp_path / "missing", encoder=VoxelUNet3D(cfg.encoder), progress=False)
-
-
-def test_augmentation_moves_the_carried_tips_with_the_scene():
-    cfg = smoke_cfg(**{"train.augment": True, "policy.carry_frame": True})
-    data = synthetic_dataset(cfg, num_tasks=1, episodes_per_task=2, keyframes=2)
-    torch.manual_seed(3)
-    aug = augment_batch(data, cfg)
-    for key in (K.TIP_NOW, K.TIP_TARGET):
-        d0 = (data[K.POINTS] - data[key].unsqueeze(1)).norm(dim=-1)
-        d1 = (aug[K.POINTS] - aug[key].unsqueeze(1)).norm(dim=-1)
-        assert not torch.allclose(aug[key], data[key]) and torch.allclose(d0, d1, atol=1e-4)
-    assert torch.equal(aug[K.CARRIED], data[K.CARRIED])
-    lever = lambda td: (td[K.TIP_NOW] - td[K.PROPRIO][:, :3]).norm(dim=-1)  # noqa: E731
-    assert torch.allclose(lever(aug), lever(data), atol=1e-5)
 
 
 def test_learning_from_scratch_trains_without_an_encoder(tmp_path):

@@ -25,9 +25,6 @@ key                    shape (per row)      dtype    meaning
 ``RGB``                (C, H, W, 3)         uint8    dropped with ``include_images=False``
 ``episode_index``      ()                   int64    position of the episode in the sorted
                                                      ``DemoStore.episode_ids()`` used
-``CARRIED``            ()                   bool     ``policy.carry_frame`` only: the carried-object
-``TIP_NOW``            (3,)                 float32  annotations of :mod:`dnact_rl.data.carry`, from
-``TIP_TARGET``         (3,)                 float32  the episode's recorded sim states
 =====================  ===================  =======  ==============================================
 
 Points are sampled with :func:`dnact_rl.data.points.sample_points` and a generator seeded by
@@ -51,7 +48,6 @@ from __future__ import annotations
 
 import json
 import logging
-from contextlib import ExitStack
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -61,7 +57,6 @@ from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayB
 from torchrl.data.replay_buffers.samplers import Sampler
 
 from dnact_rl import keys
-from dnact_rl.data.carry import CarryAnnotator
 from dnact_rl.data.points import point_seed, sample_points
 from dnact_rl.errors import UnknownTaskError
 
@@ -100,7 +95,7 @@ def build_keyframe_dataset(
 
     Args:
         cfg: a ``DNActConfig`` (uses ``pointnext.num_points``, ``demos.action_seq_len``,
-            ``env.bounds``, ``train.seed``, ``policy.rotation_bins``, ``policy.carry_frame``, ``demos.tasks``).
+            ``env.bounds``, ``train.seed``, ``policy.rotation_bins``, ``demos.tasks``).
         language_encoder: ``Callable[[list[str]], Tensor (B, L)]``.
         tasks: env ids to include (default ``cfg.demos.tasks``; empty = every env in the store).
         episode_ids: explicit episodes (overrides ``tasks``).
@@ -148,8 +143,11 @@ def build_keyframe_dataset(
     lang = {t: emb[i] for i, t in enumerate(instructions)}
     total = sum(int(h["meta"]["num_keyframe_samples"]) for h in headers.values())
 
+    n_points = int(cfg.pointnext.num_points)
+    above_fraction, above_height = float(cfg.pointnext.above_table_fraction), float(cfg.pointnext.above_height)
     T = int(cfg.demos.action_seq_len)
     bounds = cfg.env.bounds
+    seed = int(cfg.train.seed)
     num_bins = int(cfg.policy.rotation_bins)
     data: TensorDict | None = None
     row = 0
@@ -158,52 +156,39 @@ def build_keyframe_dataset(
         from tqdm.auto import tqdm
 
         it = tqdm(ids, desc="keyframe dataset", unit="episode")
-    with ExitStack() as stack:
-        annotate = stack.enter_context(CarryAnnotator()) if cfg.policy.carry_frame else None
-        for eid in it:
-            ep = store.load_episode(eid, bounds=bounds, action_seq_len=T, num_bins=num_bins)
-            chunk = _episode_rows(ep, cfg, task_of[eid], lang[str(ep.meta["instruction"])], episode_index[eid], include_images, annotate)
-            K = chunk.batch_size[0]
-            if data is None:
-                data = _allocate(chunk, total, out_dir)
-            else:
-                _check_like(data, chunk, eid)
-            data[row: row + K] = chunk
-            row += K
+    for eid in it:
+        ep = store.load_episode(eid, bounds=bounds, action_seq_len=T, num_bins=num_bins)
+        kf = ep.keyframes
+        seeds = [point_seed(eid, int(j), seed) for j in kf[keys.KEYFRAME_INDEX]]
+        K = kf.batch_size[0]
+        pts, cols = [], []
+        for j in range(K):
+            g = torch.Generator().manual_seed(seeds[j])
+            try:
+                p, c = sample_points(kf[keys.POINT_MAP][j], kf[keys.POINT_MASK][j], kf[keys.RGB][j], n_points, g,
+                                     above_fraction, above_height)
+            except ValueError as e:
+                raise ValueError(f"episode {eid} sample {j}: {e}") from e
+            pts.append(p)
+            cols.append(c)
+        rows = {k: kf[k] for k in _ROW_KEYS}
+        rows[keys.TASK_ID] = torch.full((K,), task_of[eid], dtype=torch.int64)
+        rows[keys.POINTS] = torch.stack(pts)
+        rows[keys.POINT_RGB] = torch.stack(cols)
+        rows[keys.LANG_EMB] = lang[str(ep.meta["instruction"])].expand(K, -1).clone()
+        rows[EPISODE_INDEX] = torch.full((K,), episode_index[eid], dtype=torch.int64)
+        if include_images:
+            for k in IMAGE_KEYS:
+                rows[k] = kf[k]
+        chunk = TensorDict(rows, batch_size=[K])
+        if data is None:
+            data = _allocate(chunk, total, out_dir)
+        else:
+            _check_like(data, chunk, eid)
+        data[row: row + K] = chunk
+        row += K
     assert data is not None and row == total, (row, total)
     return data
-
-
-def _episode_rows(ep: Any, cfg: Any, task_id: int, lang: torch.Tensor, episode_index: int, include_images: bool,
-                  annotate: Callable[[Any], dict[str, torch.Tensor]] | None) -> TensorDict:
-    """One episode's rows of :func:`build_keyframe_dataset` (``annotate``: the carry annotations, or None)."""
-    eid, kf = ep.episode_id, ep.keyframes
-    n_points = int(cfg.pointnext.num_points)
-    above_fraction, above_height = float(cfg.pointnext.above_table_fraction), float(cfg.pointnext.above_height)
-    seeds = [point_seed(eid, int(j), int(cfg.train.seed)) for j in kf[keys.KEYFRAME_INDEX]]
-    K = kf.batch_size[0]
-    pts, cols = [], []
-    for j in range(K):
-        g = torch.Generator().manual_seed(seeds[j])
-        try:
-            p, c = sample_points(kf[keys.POINT_MAP][j], kf[keys.POINT_MASK][j], kf[keys.RGB][j], n_points, g,
-                                 above_fraction, above_height)
-        except ValueError as e:
-            raise ValueError(f"episode {eid} sample {j}: {e}") from e
-        pts.append(p)
-        cols.append(c)
-    rows = {k: kf[k] for k in _ROW_KEYS}
-    rows[keys.TASK_ID] = torch.full((K,), task_id, dtype=torch.int64)
-    rows[keys.POINTS] = torch.stack(pts)
-    rows[keys.POINT_RGB] = torch.stack(cols)
-    rows[keys.LANG_EMB] = lang.expand(K, -1).clone()
-    rows[EPISODE_INDEX] = torch.full((K,), episode_index, dtype=torch.int64)
-    if include_images:
-        for k in IMAGE_KEYS:
-            rows[k] = kf[k]
-    if annotate is not None:
-        rows |= annotate(ep)
-    return TensorDict(rows, batch_size=[K])
 
 
 def _allocate(like: TensorDict, n: int, out_dir: str | Path | None) -> TensorDict:

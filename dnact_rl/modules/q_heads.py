@@ -26,14 +26,6 @@ Language that selects (departures from the paper, flags the tiny preset turns on
   win the vote instead of reaching them only through the max-pooled v_f.
 * ``pooled_heads`` — the rotation / open / collision MLP also reads ``Σ_i w_i ReLU(h_i)``, the
   point features pooled with the vote's own weights: the features of the object the vote picked.
-
-The carry frame (``policy.carry_frame``, a departure, off at every preset): where the gripper carries an object,
-the TCP target lies where nothing in the scene marks it, but the object's tip goes next to something that does (a
-stick's hook behind a cube). The point vote then predicts the tip's target ``y_tip``, a second vote over the same
-points the tip now ``x_tip`` (the held object is among the points), the shared MLP a carry logit, and
-``Q_trans = y_tip − R_target R_nowᵀ (x_tip − p_tcp)`` (:func:`dnact_rl.geometry.carried_tcp_position`) with the TCP
-pose now ``(p_tcp, R_now)`` from the proprioception and ``R_target`` the argmax rotation bins, where the carry
-logit is > 0; ``Q_trans`` is the vote elsewhere.
 """
 from __future__ import annotations
 
@@ -41,9 +33,6 @@ from typing import Sequence
 
 import torch
 from torch import Tensor, nn
-
-from dnact_rl.geometry import carried_tcp_position
-from dnact_rl.rotation import bins_to_quaternion
 
 
 def _mlp(in_dim: int, hidden_dim: int, out_dim: int, num_hidden: int = 2) -> nn.Sequential:
@@ -131,21 +120,16 @@ class PointVoteTranslationHead(nn.Module):
     and an offset ``o_i = max_offset · tanh(·)`` (metres); the translation is
     ``Σ_i softmax(s)_i (x_i + o_i)``, so it stays within ``max_offset`` of the points' hull.
     ``pooled = Σ_i softmax(s)_i ReLU(h_i)`` is the vote-weighted point feature; ``logits`` are the s_i.
-
-    ``second_vote=True`` (the carry frame's tip-now vote) gives every point a second score s'_i and offset o'_i
-    from the same MLP and also returns ``(second (..., 3), second_logits (..., N))``, ``second = Σ_i
-    softmax(s')_i (x_i + o'_i)``.
     """
 
-    def __init__(self, in_dim: int, point_dim: int, hidden_dim: int, max_offset: float, film_dim: int = 0,
-                 second_vote: bool = False) -> None:
+    def __init__(self, in_dim: int, point_dim: int, hidden_dim: int, max_offset: float, film_dim: int = 0) -> None:
         super().__init__()
         if point_dim <= 0:
             raise ValueError(f"point-vote translation needs per-point features (point_dim > 0), got {point_dim}")
         if max_offset <= 0:
             raise ValueError(f"max_offset must be > 0, got {max_offset}")
         self.point_dim, self.max_offset, self.film_dim = point_dim, float(max_offset), int(film_dim)
-        self.hidden_dim, self.second_vote = hidden_dim, bool(second_vote)
+        self.hidden_dim = hidden_dim
         self.point_proj = nn.Linear(point_dim, hidden_dim)
         self.fused_proj = nn.Linear(in_dim, hidden_dim)
         self.film = None
@@ -154,9 +138,9 @@ class PointVoteTranslationHead(nn.Module):
             nn.init.zeros_(self.film.weight)
             nn.init.zeros_(self.film.bias)
         self.mlp = nn.Sequential(nn.ReLU(inplace=False), nn.Linear(hidden_dim, hidden_dim), nn.ReLU(inplace=True),
-                                 nn.Linear(hidden_dim, 8 if self.second_vote else 4))
+                                 nn.Linear(hidden_dim, 4))
 
-    def forward(self, fused: Tensor, xyz: Tensor, point_features: Tensor, lang: Tensor | None = None) -> tuple[Tensor, ...]:
+    def forward(self, fused: Tensor, xyz: Tensor, point_features: Tensor, lang: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         lead = fused.shape[:-1]
         if xyz.shape[:-2] != lead or xyz.shape[-1] != 3:
             raise ValueError(f"expected points of shape {(*lead, 'N', 3)}, got {tuple(xyz.shape)}")
@@ -174,17 +158,11 @@ class PointVoteTranslationHead(nn.Module):
         r = torch.relu(h)  # ReLU(h_i): read by the score / offset MLP (its first layer) and by the pooled feature
         out = self.mlp[1:](r).to(xyz.dtype)  # scores and offsets at the coordinates' precision (float32 under autocast)
         weights = torch.softmax(out[..., 0], dim=-1).unsqueeze(-2)  # (..., 1, N)
-        votes = xyz + self.max_offset * torch.tanh(out[..., 1:4].contiguous())  # strided tanh: 5x slower on CPU
+        votes = xyz + self.max_offset * torch.tanh(out[..., 1:].contiguous())  # strided tanh: 5x slower on CPU
         pooled = (weights.to(r.dtype) @ r).squeeze(-2)  # Σ_i w_i ReLU(h_i) as one batched matmul, no (..., N, H) product
         with torch.autocast(xyz.device.type, enabled=False):  # the translation itself never in bfloat16 (~2 mm at 0.5 m)
             translation = (weights @ votes).squeeze(-2)
-        if not self.second_vote:
-            return translation, pooled, out[..., 0]
-        second_weights = torch.softmax(out[..., 4], dim=-1).unsqueeze(-2)
-        second_votes = xyz + self.max_offset * torch.tanh(out[..., 5:8].contiguous())
-        with torch.autocast(xyz.device.type, enabled=False):
-            second = (second_weights @ second_votes).squeeze(-2)
-        return translation, pooled, out[..., 0], second, out[..., 4]
+        return translation, pooled, out[..., 0]
 
     def _film_hidden(self, features: Tensor, fused: Tensor, lang: Tensor) -> Tensor:
         """``h_i = (W_p f_i + b_p + W_f v_f) ⊙ (1 + γ) + β`` as one batched matmul-add: (1 + γ) folded into a
@@ -200,31 +178,24 @@ class PointVoteTranslationHead(nn.Module):
 
 
 class DiscreteActionHead(nn.Module):
-    """Shared MLP for Q_rot (..., 3, R), Q_open (..., 2) and Q_collision (..., 2)[, the carry logit (...)] from
-    v_f (..., D_f) (the carry logit with ``carry_logit=True``)."""
+    """Shared MLP for Q_rot (..., 3, R), Q_open (..., 2) and Q_collision (..., 2) from v_f (..., D_f)."""
 
-    def __init__(self, in_dim: int, hidden_dim: int, rotation_bins: int, carry_logit: bool = False) -> None:
+    def __init__(self, in_dim: int, hidden_dim: int, rotation_bins: int) -> None:
         super().__init__()
-        self.rotation_bins, self.carry_logit = rotation_bins, bool(carry_logit)
-        self.mlp = _mlp(in_dim, hidden_dim, 3 * rotation_bins + 4 + int(self.carry_logit))
+        self.rotation_bins = rotation_bins
+        self.mlp = _mlp(in_dim, hidden_dim, 3 * rotation_bins + 4)
 
-    def forward(self, fused: Tensor) -> tuple[Tensor, ...]:
+    def forward(self, fused: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         out = self.mlp(fused)
         R = self.rotation_bins
         q_rot = out[..., : 3 * R].unflatten(-1, (3, R))
-        if not self.carry_logit:
-            return q_rot, out[..., 3 * R: 3 * R + 2], out[..., 3 * R + 2:]
-        return q_rot, out[..., 3 * R: 3 * R + 2], out[..., 3 * R + 2: 3 * R + 4], out[..., 3 * R + 4]
+        return q_rot, out[..., 3 * R: 3 * R + 2], out[..., 3 * R + 2:]
 
 
 class PolicyMLP(nn.Module):
-    """The Q heads: ``v_f (..., D_f)[, xyz (..., N, 3), rgb (..., N, 3), v_p (..., N, D_p)[, v_s (..., N, D_s)][, lang (..., L)]
-    [, proprio (..., P)]] → (q_trans (..., 3), q_rot (..., 3, R), q_open (..., 2), q_collision (..., 2)[, vote_logits (..., N)]
-    [, vote_trans (..., 3), tip_now (..., 3), tip_now_logits (..., N), carry_logit (...)])``
-    (``vote_logits`` with ``translation="point_vote"`` only; the last four and the ``proprio`` input with ``carry_frame``).
-
-    With ``carry_frame`` the vote is the carried tip's target ``vote_trans``, ``tip_now`` the tip-now vote, and
-    ``q_trans`` the TCP target composed from them (module docstring), in float32 whatever the autocast.
+    """The Q heads: ``v_f (..., D_f)[, xyz (..., N, 3), rgb (..., N, 3), v_p (..., N, D_p)[, v_s (..., N, D_s)][, lang (..., L)]]
+    → (q_trans (..., 3), q_rot (..., 3, R), q_open (..., 2), q_collision (..., 2)[, vote_logits (..., N)])``
+    (``vote_logits`` with ``translation="point_vote"`` only).
 
     Args:
         translation: ``"mlp"`` (paper, reads v_f only) or ``"point_vote"`` (also reads the
@@ -233,31 +204,27 @@ class PolicyMLP(nn.Module):
         vote_offset: largest offset (m) a point may propose.
         film_dim: L of the instruction code that FiLM-modulates the vote (0 = none).
         pooled_heads: the rotation / open / collision MLP also reads the vote-pooled point feature.
-        carry_frame: the carried tip's target and current position are voted for and the TCP target composed
-            from them (``"point_vote"`` only; ``forward`` then needs ``proprio``, the TCP pose at ``[0:7]``).
     """
 
     def __init__(self, in_dim: int, hidden_dim: int, rotation_bins: int, bounds: Sequence[Sequence[float]],
                  translation: str = "mlp", point_dim: int = 0, semantic_dim: int = 0, vote_offset: float = 0.1,
-                 film_dim: int = 0, pooled_heads: bool = False, carry_frame: bool = False) -> None:
+                 film_dim: int = 0, pooled_heads: bool = False) -> None:
         super().__init__()
         if translation not in ("mlp", "point_vote"):
             raise ValueError(f"translation must be 'mlp' or 'point_vote', got {translation!r}")
-        if translation == "mlp" and (film_dim or pooled_heads or carry_frame):
-            raise ValueError("language FiLM, pooled heads and the carry frame need translation='point_vote' (they act on the vote)")
+        if translation == "mlp" and (film_dim or pooled_heads):
+            raise ValueError("language FiLM and pooled heads need translation='point_vote' (they act on the vote)")
         self.in_dim, self.mode, self.semantic_dim = in_dim, translation, semantic_dim
-        self.film_dim, self.pooled_heads, self.carry_frame = int(film_dim), bool(pooled_heads), bool(carry_frame)
+        self.film_dim, self.pooled_heads = int(film_dim), bool(pooled_heads)
         if translation == "mlp":
             self.translation = TranslationHead(in_dim, hidden_dim, bounds)
         else:
-            self.translation = PointVoteTranslationHead(in_dim, 3 + point_dim + semantic_dim, hidden_dim, vote_offset, film_dim,
-                                                        second_vote=self.carry_frame)
-        self.discrete = DiscreteActionHead(in_dim + (hidden_dim if pooled_heads else 0), hidden_dim, rotation_bins,
-                                           carry_logit=self.carry_frame)
+            self.translation = PointVoteTranslationHead(in_dim, 3 + point_dim + semantic_dim, hidden_dim, vote_offset, film_dim)
+        self.discrete = DiscreteActionHead(in_dim + (hidden_dim if pooled_heads else 0), hidden_dim, rotation_bins)
 
     def forward(self, fused: Tensor, xyz: Tensor | None = None, point_rgb: Tensor | None = None,
                 point_features: Tensor | None = None, semantic_features: Tensor | None = None,
-                lang: Tensor | None = None, proprio: Tensor | None = None) -> tuple[Tensor, ...]:
+                lang: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor] | tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
         if fused.shape[-1] != self.in_dim:
             raise ValueError(f"expected fused_feature of shape (..., {self.in_dim}), got {tuple(fused.shape)}")
         if self.mode == "mlp":
@@ -271,25 +238,6 @@ class PolicyMLP(nn.Module):
             if semantic_features is None:
                 raise ValueError(f"point_vote translation built with semantic_dim={self.semantic_dim} needs semantic_features (got None)")
             parts.append(semantic_features.to(point_features.dtype))
-        if self.carry_frame and (proprio is None or proprio.shape[:-1] != fused.shape[:-1] or proprio.shape[-1] < 7):
-            raise ValueError(f"the carry frame needs proprio of shape {(*fused.shape[:-1], 'P >= 7')} (TCP position and "
-                             f"wxyz quaternion at [0:7]), got {None if proprio is None else tuple(proprio.shape)}")
-        votes = self.translation(fused, xyz, torch.cat(parts, dim=-1), lang)
-        q_trans, pooled, logits = votes[:3]
-        discrete = self.discrete(torch.cat([fused, pooled], dim=-1) if self.pooled_heads else fused)
-        q_rot, q_open, q_collision = discrete[:3]
-        if not self.carry_frame:
-            return q_trans, q_rot, q_open, q_collision, logits
-        tip_now, tip_logits, carry_logit = votes[3], votes[4], discrete[3]
-        composed = self.compose(q_trans, tip_now, proprio, q_rot, carry_logit)
-        return composed, q_rot, q_open, q_collision, logits, q_trans, tip_now, tip_logits, carry_logit
-
-    def compose(self, vote: Tensor, tip_now: Tensor, proprio: Tensor, q_rot: Tensor, carry_logit: Tensor) -> Tensor:
-        """The carry frame's TCP target ``(..., 3)`` float32: :func:`dnact_rl.geometry.carried_tcp_position` of the tip
-        votes, the TCP pose now (``proprio[..., 0:7]``) and the argmax rotation bins of ``q_rot`` where
-        ``carry_logit > 0``, the vote elsewhere."""
-        with torch.autocast(vote.device.type, enabled=False):
-            q_target = bins_to_quaternion(q_rot.argmax(-1), self.discrete.rotation_bins).to(vote.device)
-            p = proprio.float()
-            composed = carried_tcp_position(vote, tip_now, p[..., 0:3], p[..., 3:7], q_target)
-            return torch.where((carry_logit > 0).unsqueeze(-1), composed, vote.float())
+        q_trans, pooled, logits = self.translation(fused, xyz, torch.cat(parts, dim=-1), lang)
+        q_rot, q_open, q_collision = self.discrete(torch.cat([fused, pooled], dim=-1) if self.pooled_heads else fused)
+        return q_trans, q_rot, q_open, q_collision, logits

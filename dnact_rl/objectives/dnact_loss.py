@@ -22,16 +22,6 @@ between the vote's softmax over the points (``VOTE_LOGITS``) and ``softmax_i(−
 same points (σ = ``loss.vote_sigma``): the points nearest the target should win the vote, as in
 PolarNet's / Act3D's point heatmaps. Without it the L1 loss can be met by every point voting a large
 offset, which the few object points never out-vote.
-
-``carry_frame=True`` (``policy.carry_frame``, a departure; :mod:`dnact_rl.modules.q_heads`) trains the carry frame's
-parts with teacher forcing: ``loss_trans`` is the L1 between ``TARGET_TRANS`` and
-``carried_tcp_position(VOTE_TRANS, TIP_NOW_PRED, PROPRIO[:3], PROPRIO[3:7], q(TARGET_ROT))`` on the samples the
-annotations mark ``CARRIED`` (the decoded ground-truth bins; :func:`dnact_rl.geometry.carried_tcp_position`) and
-``VOTE_TRANS`` itself elsewhere — there exactly the loss without the carry frame —; ``loss_vote``'s heatmap is
-centred on ``TIP_TARGET`` (``TARGET_TRANS`` where nothing is carried); ``loss_tip`` = ``λ_heatmap`` × the
-heatmap of ``TIP_NOW_LOGITS`` around ``TIP_NOW`` + ``λ_trans`` × ``|TIP_NOW_PRED − TIP_NOW|₁``, both means over
-the carried samples only (0 in a batch without one); ``loss_carry`` = ``loss.carry`` × the binary
-cross-entropy of ``CARRY_LOGIT`` against ``CARRIED``.
 """
 from __future__ import annotations
 
@@ -47,8 +37,6 @@ from torchrl.objectives.common import LossModule
 
 from dnact_rl import keys as K
 from dnact_rl.config import DiffusionConfig, LossConfig
-from dnact_rl.geometry import carried_tcp_position
-from dnact_rl.rotation import bins_to_quaternion
 
 
 def rotation_targets(bins: torch.Tensor, num_bins: int, sigma: float) -> torch.Tensor:
@@ -62,25 +50,14 @@ def rotation_targets(bins: torch.Tensor, num_bins: int, sigma: float) -> torch.T
     return p / p.sum(-1, keepdim=True)
 
 
-def vote_heatmap_loss(logits: torch.Tensor, points: torch.Tensor, target: torch.Tensor, sigma: float,
-                      reduction: str = "mean") -> torch.Tensor:
-    """Cross-entropy between ``softmax(logits (B, N))`` and ``softmax(−|points (B, N, 3) − target (B, 3)|² / 2σ²)``:
-    the batch mean (``reduction="mean"``) or one per sample ``(B,)`` (``"none"``)."""
+def vote_heatmap_loss(logits: torch.Tensor, points: torch.Tensor, target: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Batch-mean cross-entropy between ``softmax(logits (B, N))`` and ``softmax(−|points (B, N, 3) − target (B, 3)|² / 2σ²)``."""
     if logits.shape != points.shape[:-1] or target.shape != (*points.shape[:-2], 3):
         raise ValueError(f"expected vote logits (B, N), points (B, N, 3) and target (B, 3), got {tuple(logits.shape)}, "
                          f"{tuple(points.shape)}, {tuple(target.shape)}")
-    if reduction not in ("mean", "none"):
-        raise ValueError(f"reduction must be 'mean' or 'none', got {reduction!r}")
-    d2 = (points.to(logits.dtype) - target.to(logits.dtype).unsqueeze(-2)).pow(2).sum(-1)
+    d2 = (points.to(logits.dtype) - target.unsqueeze(-2)).pow(2).sum(-1)
     labels = torch.softmax(-d2 / (2 * sigma ** 2), dim=-1)
-    ce = -(labels * torch.log_softmax(logits, dim=-1)).sum(-1)
-    return ce.mean() if reduction == "mean" else ce
-
-
-def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean of ``values (B,)`` over the rows where ``mask (B,)`` holds; 0 (with gradients) where none does."""
-    m = mask.to(values.dtype)
-    return (values * m).sum() / m.sum().clamp(min=1.0)
+    return -(labels * torch.log_softmax(logits, dim=-1)).sum(-1).mean()
 
 
 def _full(x: torch.Tensor) -> torch.Tensor:
@@ -103,9 +80,6 @@ class DNActLoss(LossModule):
         autocast: ``torch.bfloat16`` runs the network and the noise predictor under autocast (``train.precision``,
             resolved by :func:`dnact_rl.runtime.autocast_dtype`); the loss terms are computed from their outputs
             cast back to float32. ``None`` (default): float32 throughout.
-        carry_frame: the network has the carry frame's outputs (``policy.carry_frame``; module docstring): the
-            batches then need ``carried, tip_now, tip_target`` and ``proprio``, and the loss adds ``loss_tip``
-            and ``loss_carry``.
 
     Input keys (configurable with :meth:`set_keys`): the network's in_keys, ``target_trans``
     (..., 3), ``target_rot`` (..., 3) int, ``target_open`` (...) int, ``target_collision``
@@ -113,8 +87,7 @@ class DNActLoss(LossModule):
     and ``diffusion_timestep`` (...) int fix ε and k (otherwise drawn from the global RNG).
     Any batch shape is accepted.
 
-    Returns a TensorDict with scalars ``loss_trans, loss_rot, loss_open, loss_collision``,
-    (with ``loss.vote_heatmap > 0``) ``loss_vote``, (with the carry frame) ``loss_tip, loss_carry``
+    Returns a TensorDict with scalars ``loss_trans, loss_rot, loss_open, loss_collision``
     and (with a noise predictor) ``loss_diffusion``.
     """
 
@@ -134,14 +107,6 @@ class DNActLoss(LossModule):
         action_seq: NestedKey = K.ACTION_SEQ
         vote_logits: NestedKey = K.VOTE_LOGITS
         points: NestedKey = K.POINTS
-        proprio: NestedKey = K.PROPRIO
-        vote_trans: NestedKey = K.VOTE_TRANS
-        tip_now_pred: NestedKey = K.TIP_NOW_PRED
-        tip_now_logits: NestedKey = K.TIP_NOW_LOGITS
-        carry_logit: NestedKey = K.CARRY_LOGIT
-        carried: NestedKey = K.CARRIED
-        tip_now: NestedKey = K.TIP_NOW
-        tip_target: NestedKey = K.TIP_TARGET
         diffusion_noise: NestedKey = "diffusion_noise"
         diffusion_timestep: NestedKey = "diffusion_timestep"
 
@@ -150,12 +115,11 @@ class DNActLoss(LossModule):
 
     def __init__(self, network: TensorDictModuleBase, noise_predictor: nn.Module | None = None, *,
                  weights: LossConfig | None = None, diffusion: DiffusionConfig | None = None,
-                 autocast: torch.dtype | None = None, carry_frame: bool = False) -> None:
+                 autocast: torch.dtype | None = None) -> None:
         super().__init__()
         if autocast not in (None, torch.bfloat16, torch.float16):
             raise ValueError(f"autocast must be None, torch.bfloat16 or torch.float16, got {autocast!r}")
         self.autocast = autocast
-        self.carry_frame = bool(carry_frame)
         self._in_keys = None
         self.network = network
         self.noise_predictor = noise_predictor
@@ -186,8 +150,6 @@ class DNActLoss(LossModule):
             keys = list(self.network.in_keys) + [tk.target_trans, tk.target_rot, tk.target_open, tk.target_collision]
             if self.noise_predictor is not None:
                 keys.append(tk.action_seq)
-            if self.carry_frame:
-                keys += [tk.proprio, tk.carried, tk.tip_now, tk.tip_target]
             self._in_keys = list(dict.fromkeys(keys))
         return self._in_keys
 
@@ -199,7 +161,6 @@ class DNActLoss(LossModule):
     def out_keys(self):
         out = ["loss_trans", "loss_rot", "loss_open", "loss_collision"]
         out += ["loss_vote"] if self.weights.vote_heatmap > 0 else []
-        out += ["loss_tip", "loss_carry"] if self.carry_frame else []
         return out + (["loss_diffusion"] if self.noise_predictor is not None else [])
 
     @out_keys.setter
@@ -224,11 +185,6 @@ class DNActLoss(LossModule):
         if q_rot.shape[:-1] != y_rot.shape:
             raise ValueError(f"expected target_rot of shape {tuple(q_rot.shape[:-1])}, got {tuple(y_rot.shape)}")
         w = self.weights
-        vote_target = y_trans
-        if self.carry_frame:
-            carried = td.get(tk.carried).reshape(-1).bool()
-            vote_target = td.get(tk.tip_target).to(q_trans.dtype)
-            q_trans = self._teacher_forced_translation(td, y_rot, q_rot.shape[-1], carried)
         out = {
             "loss_trans": w.trans * F.l1_loss(q_trans, y_trans),
             "loss_rot": w.rot * F.cross_entropy(q_rot.reshape(-1, q_rot.shape[-1]),
@@ -240,33 +196,10 @@ class DNActLoss(LossModule):
             logits = td.get(tk.vote_logits, None)
             if logits is None:
                 raise KeyError(f"DNActLoss: loss.vote_heatmap > 0 needs the point vote's {tk.vote_logits!r} (policy.translation='point_vote')")
-            out["loss_vote"] = w.vote_heatmap * vote_heatmap_loss(_full(logits), td.get(tk.points), vote_target, w.vote_sigma)
-        if self.carry_frame:
-            out |= self._carry_losses(td, carried)
+            out["loss_vote"] = w.vote_heatmap * vote_heatmap_loss(_full(logits), td.get(tk.points), y_trans, w.vote_sigma)
         if self.noise_predictor is not None:
             out["loss_diffusion"] = w.diffusion * self._diffusion_loss(td)
         return TensorDict(out, batch_size=[])
-
-    def _teacher_forced_translation(self, td: TensorDictBase, y_rot: torch.Tensor, num_bins: int, carried: torch.Tensor) -> torch.Tensor:
-        """The carry frame's TCP translation (B, 3) from the raw votes, the ground-truth rotation and carry flag."""
-        tk = self.tensor_keys
-        vote, tip_now = _full(td.get(tk.vote_trans)).float(), _full(td.get(tk.tip_now_pred)).float()
-        proprio = td.get(tk.proprio).float()
-        q_target = bins_to_quaternion(y_rot, num_bins).to(vote.device)
-        composed = carried_tcp_position(vote, tip_now, proprio[..., 0:3], proprio[..., 3:7], q_target)
-        return torch.where(carried.unsqueeze(-1), composed, vote)
-
-    def _carry_losses(self, td: TensorDictBase, carried: torch.Tensor) -> dict[str, torch.Tensor]:
-        """``loss_tip`` (the tip-now vote, carried samples only) and ``loss_carry`` (the carry logit's BCE)."""
-        tk, w = self.tensor_keys, self.weights
-        tip_pred, tip_gt = _full(td.get(tk.tip_now_pred)).float(), td.get(tk.tip_now).float()
-        per_sample = w.trans * (tip_pred - tip_gt).abs().mean(-1)
-        if w.vote_heatmap > 0:
-            per_sample = per_sample + w.vote_heatmap * vote_heatmap_loss(_full(td.get(tk.tip_now_logits)).float(), td.get(tk.points),
-                                                                         tip_gt, w.vote_sigma, reduction="none")
-        logit = _full(td.get(tk.carry_logit)).float().reshape(-1)
-        return {"loss_tip": _masked_mean(per_sample, carried),
-                "loss_carry": w.carry * F.binary_cross_entropy_with_logits(logit, carried.to(logit.dtype))}
 
     def _diffusion_loss(self, td: TensorDictBase) -> torch.Tensor:
         tk = self.tensor_keys

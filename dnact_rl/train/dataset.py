@@ -84,8 +84,7 @@ def augment_batch(batch: TensorDictBase, cfg: DNActConfig, max_tries: int = 10) 
     (±``train.augment_yaw_deg``) about the vertical axis through the workspace centre.
 
     Applied consistently to ``POINTS, POINT_MAP`` (the full cloud, for the v_s recompute),
-    the TCP pose in ``PROPRIO``, ``TARGET_TRANS``, ``TARGET_ROT``, ``ACTION_SEQ`` and (``policy.carry_frame``)
-    ``TIP_NOW, TIP_TARGET``.
+    the TCP pose in ``PROPRIO``, ``TARGET_TRANS``, ``TARGET_ROT`` and ``ACTION_SEQ``.
     Perturbations that would move the target outside the workspace are redrawn (up to
     ``max_tries``; a sample that never fits is left unchanged). Draws from the global RNG,
     so checkpointed RNG states make resumed runs exact. ``SEMANTIC_FEATURES`` are dropped: stale after
@@ -134,9 +133,6 @@ def augment_batch(batch: TensorDictBase, cfg: DNActConfig, max_tries: int = 10) 
     if K.POINT_MAP in td.keys():
         td[K.POINT_MAP] = move(td[K.POINT_MAP])
     td[K.TARGET_TRANS] = move(td[K.TARGET_TRANS].unsqueeze(1)).squeeze(1)
-    for key in (K.TIP_NOW, K.TIP_TARGET):
-        if key in td.keys():
-            td[key] = move(td[key].unsqueeze(1)).squeeze(1)
     q_target = bins_to_quaternion(td[K.TARGET_ROT].reshape(B, 3), cfg.policy.rotation_bins)
     td[K.TARGET_ROT] = quaternion_to_bins(turn(q_target.unsqueeze(1)).squeeze(1), cfg.policy.rotation_bins).reshape(td[K.TARGET_ROT].shape)
     prop = td[K.PROPRIO].clone()

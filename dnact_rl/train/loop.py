@@ -112,8 +112,6 @@ def _check_dataset(dataset: TensorDictBase, cfg: DNActConfig, need_obs: bool) ->
     need = [K.POINTS, K.POINT_RGB, K.PROPRIO, K.LANG_EMB, K.TARGET_TRANS, K.TARGET_ROT, K.TARGET_OPEN, K.TARGET_COLLISION]
     if cfg.variant.use_diffusion:
         need.append(K.ACTION_SEQ)
-    if cfg.policy.carry_frame:
-        need += list(K.CARRY_KEYS)  # build_keyframe_dataset annotates them with the flag on
     if need_obs:
         need += [K.POINT_MAP, K.POINT_MASK, K.RGB]
     missing = [k for k in need if k not in dataset.keys()]
@@ -190,8 +188,7 @@ def _train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path
     network = make_network(cfg, model, semantic if recompute else None)
     precision, precision_why = autocast_dtype(cfg.train.precision, device.type)
     log.info("training arithmetic: %s", precision_why)
-    loss = DNActLoss(network, model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion, autocast=precision,
-                     carry_frame=cfg.policy.carry_frame).to(device)
+    loss = DNActLoss(network, model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion, autocast=precision).to(device)
     if semantic is not None:
         semantic.to(device)
     params = [p for p in model.parameters() if p.requires_grad]
