@@ -179,3 +179,160 @@ def test_point_vote_translation_stays_float32_under_bf16_autocast():
         half = head(*args)
     assert half[0].dtype == torch.float32 and half[4].dtype == torch.float32
     assert torch.allclose(half[0], full[0], atol=5e-3)  # metres: the points stay float32, only the offsets round
+
+
+# ----------------------------------------------------------------------------- rotation attention
+def _attention_head(seed: int = 0, rotation_attention: bool = True, film_dim: int = 6) -> PolicyMLP:
+    torch.manual_seed(seed)
+    return PolicyMLP(16, 32, 72, BOUNDS, translation="point_vote", point_dim=8, semantic_dim=4, vote_offset=0.05,
+                     film_dim=film_dim, pooled_heads=True, rotation_attention=rotation_attention)
+
+
+def _attention_args(*lead: int, n: int = 40, seed: int = 1) -> tuple[torch.Tensor, ...]:
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(*lead, 16, generator=g), torch.rand(*lead, n, 3, generator=g), torch.rand(*lead, n, 3, generator=g),
+            torch.randn(*lead, n, 8, generator=g), torch.randn(*lead, n, 4, generator=g), torch.randn(*lead, 6, generator=g))
+
+
+def test_rotation_attention_off_builds_the_same_head_as_before_the_flag():
+    """Off, the head has the parameters, initial values, outputs and gradients of a head built without the argument
+    (checked once against the code of cf0584e, before the flag, too)."""
+    torch.manual_seed(0)
+    ref = PolicyMLP(16, 32, 72, BOUNDS, translation="point_vote", point_dim=8, semantic_dim=4, vote_offset=0.05, film_dim=6,
+                    pooled_heads=True)
+    off = _attention_head(rotation_attention=False)
+    assert off.vote_attention is None
+    assert {k: v.shape for k, v in off.state_dict().items()} == {k: v.shape for k, v in ref.state_dict().items()}
+    assert all(torch.equal(off.state_dict()[k], v) for k, v in ref.state_dict().items())
+    args = _attention_args(3)
+    a, b = off(*args), ref(*args)
+    assert len(a) == 5 and all(torch.equal(x, y) for x, y in zip(a, b))
+    sum(x.pow(2).sum() for x in a).backward()
+    sum(x.pow(2).sum() for x in b).backward()
+    grads = dict(ref.named_parameters())
+    assert all(torch.equal(p.grad, grads[k].grad) for k, p in off.named_parameters())
+
+
+def test_rotation_attention_shapes_any_leading_batch_and_grown_input():
+    from dnact_rl.modules.q_heads import VoteCrossAttention
+
+    head = _attention_head()
+    assert isinstance(head.vote_attention, VoteCrossAttention)
+    assert head.discrete.mlp[0].in_features == 16 + 2 * 32  # fused, pooled, attention read
+    assert head.vote_attention.query.in_features == 32 + 6  # [pooled ; lang]
+    q_trans, q_rot, q_open, q_col, logits = head(*_attention_args(2, 3))
+    assert q_trans.shape == (2, 3, 3) and q_rot.shape == (2, 3, 3, 72) and q_open.shape == q_col.shape == (2, 3, 2)
+    assert logits.shape == (2, 3, 40)
+    read = head.vote_attention(torch.randn(2, 3, 38), torch.rand(2, 3, 40, 3), torch.randn(2, 3, 40, 15), torch.rand(2, 3, 3))
+    assert read.shape == (2, 3, 32)
+    no_film = _attention_head(film_dim=0)  # without FiLM the query is the pooled feature alone
+    assert no_film.vote_attention.query.in_features == 32
+    assert no_film(*_attention_args(4)[:5])[1].shape == (4, 3, 72)
+
+
+def test_attention_read_is_multi_head_attention_over_keys_and_values_of_features_and_relative_positions():
+    """The read computed in the points' input space equals torch's multi-head attention of q = W_q query over
+    k_i = W_k f_i + P_k φ_i, v_i = W_v f_i + P_v φ_i + b_v (4 heads, softmax over the points), then W_o."""
+    import torch.nn.functional as F
+
+    from dnact_rl.modules.q_heads import VoteCrossAttention
+
+    torch.manual_seed(0)
+    attn = VoteCrossAttention(12, 7, 32).double()
+    g = torch.Generator().manual_seed(0)
+    query, xyz, f, t = (torch.randn(5, 12, generator=g).double(), torch.rand(5, 50, 3, generator=g).double(),
+                        torch.randn(5, 50, 7, generator=g).double(), torch.rand(5, 3, generator=g).double())
+    phi = attn.relative_position_features(xyz, t)
+    assert phi.shape == (5, 50, 24)
+    k = attn.key_features(f) + attn.key_position(phi)
+    v = attn.value_features(f) + attn.value_position(phi)
+    k, v = (x.reshape(5, 50, 4, 8).transpose(1, 2) for x in (k, v))
+    expected = attn.out(F.scaled_dot_product_attention(attn.query(query).reshape(5, 4, 1, 8), k, v).reshape(5, 32))
+    assert torch.allclose(attn(query, xyz, f, t), expected, atol=1e-12)
+
+
+def test_rotation_loss_trains_the_attention_but_not_the_vote_offsets_through_the_detached_translation():
+    head = _attention_head()
+    _, q_rot, q_open, q_col, _ = head(*_attention_args(5))
+    (q_rot.logsumexp(-1).sum() + q_open.sum() + q_col.sum()).backward()
+    for name, p in head.vote_attention.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, f"no gradient on vote_attention.{name}"
+    last = head.translation.mlp[-1]  # rows: score, offset x, y, z
+    assert last.weight.grad[0].abs().sum() > 0  # the scores weight the pooled feature the query reads
+    assert torch.equal(last.weight.grad[1:], torch.zeros_like(last.weight.grad[1:]))
+    assert torch.equal(last.bias.grad[1:], torch.zeros_like(last.bias.grad[1:]))
+
+
+def test_rotation_attention_reads_where_the_other_points_lie_relative_to_the_vote():
+    """Same v_f, same features, one far point moved → the attention read and the rotation logits change."""
+    head = _attention_head()
+    args = list(_attention_args(2))
+    moved = args[1].clone()
+    moved[:, 0] += torch.tensor([0.0, 0.2, 0.0])
+    a, b = head(*args)[1], head(args[0], moved, *args[2:])[1]
+    assert not torch.allclose(a, b)
+
+
+def test_rotation_logits_do_not_depend_on_the_order_of_the_points():
+    head = _attention_head()
+    fused, xyz, rgb, feats, sem, lang = _attention_args(3)
+    perm = torch.randperm(40, generator=torch.Generator().manual_seed(2))
+    a = head(fused, xyz, rgb, feats, sem, lang)
+    b = head(fused, xyz[:, perm], rgb[:, perm], feats[:, perm], sem[:, perm], lang)
+    assert all(torch.allclose(x, y, atol=1e-5) for x, y in zip(a[:4], b[:4]))
+    assert torch.allclose(a[4][:, perm], b[4], atol=1e-5)
+
+
+def test_attention_read_depends_only_on_positions_relative_to_the_location():
+    """Every point and the location moved by one vector (features unchanged) → the same read; and in the head, the
+    vote moves with the points so the rotation logits stay."""
+    from dnact_rl.modules.q_heads import VoteCrossAttention
+
+    torch.manual_seed(0)
+    attn = VoteCrossAttention(12, 7, 32)
+    g = torch.Generator().manual_seed(3)
+    query, xyz, feats, t = torch.randn(4, 12, generator=g), torch.rand(4, 50, 3, generator=g), torch.randn(4, 50, 7, generator=g), torch.rand(4, 3, generator=g)
+    shift = torch.tensor([0.37, -0.21, 0.13])
+    assert torch.allclose(attn(query, xyz, feats, t), attn(query, xyz + shift, feats, t + shift), atol=1e-5)
+    assert not torch.allclose(attn(query, xyz, feats, t), attn(query, xyz, feats, t + shift), atol=1e-3)
+    head = _attention_head()
+    fused, xyz, rgb, f, sem, lang = _attention_args(3)
+    assert torch.allclose(head(fused, xyz, rgb, f, sem, lang)[1], head(fused, xyz + shift, rgb, f, sem, lang)[1], atol=1e-4)
+
+
+def test_attention_geometry_stays_float32_under_bf16_autocast():
+    """The relative-position features are float32 under autocast, and the read stays close to the float32 one."""
+    from dnact_rl.modules.q_heads import VoteCrossAttention
+
+    torch.manual_seed(0)
+    attn = VoteCrossAttention(12, 7, 32)
+    g = torch.Generator().manual_seed(4)
+    args = (torch.randn(3, 12, generator=g), 0.5 + torch.rand(3, 60, 3, generator=g), torch.randn(3, 60, 7, generator=g),
+            0.5 + torch.rand(3, 3, generator=g))
+    full = attn(*args)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        phi = attn.relative_position_features(args[1], args[3])
+        half = attn(*args)
+    assert phi.dtype == torch.float32 and torch.equal(phi, attn.relative_position_features(args[1], args[3]))
+    assert torch.allclose(half.float(), full, atol=5e-2)
+    head = _attention_head()
+    head_args = _attention_args(3)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = head(*head_args)
+    assert out[0].dtype == torch.float32 and torch.allclose(out[0], head(*head_args)[0], atol=5e-3)
+
+
+def test_rotation_attention_needs_the_pooled_vote_and_rejects_wrong_shapes():
+    from dnact_rl.modules.q_heads import VoteCrossAttention
+
+    with pytest.raises(ValueError, match="rotation attention needs"):
+        PolicyMLP(16, 32, 72, BOUNDS, translation="point_vote", point_dim=8, rotation_attention=True)
+    with pytest.raises(ValueError, match="need translation='point_vote'"):
+        PolicyMLP(16, 32, 72, BOUNDS, pooled_heads=True, rotation_attention=True)
+    with pytest.raises(ValueError, match="divisible by num_heads=4"):
+        VoteCrossAttention(8, 7, 30)
+    attn = VoteCrossAttention(8, 7, 32)
+    with pytest.raises(ValueError, match=r"expected a location of shape \(2, 3\)"):
+        attn(torch.randn(2, 8), torch.rand(2, 10, 3), torch.randn(2, 10, 7), torch.rand(2, 10, 3))
+    with pytest.raises(ValueError, match=r"expected point features of shape \(2, 10, 7\)"):
+        attn(torch.randn(2, 8), torch.rand(2, 10, 3), torch.randn(2, 10, 6), torch.rand(2, 3))
