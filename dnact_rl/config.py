@@ -399,24 +399,17 @@ class PolicyConfig(_Section):
     instruction_whitening: bool = False  # LANG_EMB whitened over the distinct training instructions, for every consumer
     language_film: bool = False  # the instruction FiLM-modulates every point's feature in the point vote
     pooled_heads: bool = False  # rotation / open / collision also read the vote-pooled point feature
-    # and a 4-head cross-attention read of every point relative to the (detached) voted translation
-    rotation_attention: bool = False
     _retired = {"relational_vote": False, "scene_tokens": 0}
-    _added = {"rotation_attention": False}
 
     def __post_init__(self) -> None:
         _positive(self, "hidden_dim", "rotation_bins", "vote_offset")
         _check(self.translation in ("mlp", "point_vote"), "policy.translation", "must be 'mlp' or 'point_vote'", self.translation)
-        for f in ("instruction_whitening", "language_film", "pooled_heads", "rotation_attention"):
+        for f in ("instruction_whitening", "language_film", "pooled_heads"):
             _check(isinstance(getattr(self, f), bool), f"policy.{f}", "must be a bool", getattr(self, f))
-        for f in ("language_film", "pooled_heads", "rotation_attention"):
+        for f in ("language_film", "pooled_heads"):
             _check(not getattr(self, f) or self.translation == "point_vote", f"policy.{f}",
                    f"needs policy.translation='point_vote' (it acts on the point vote; with 'mlp' set policy.{f}=false)",
                    getattr(self, f))
-        _check(not self.rotation_attention or self.pooled_heads, "policy.rotation_attention",
-               "needs policy.pooled_heads=true (its query is the vote-pooled feature)", self.rotation_attention)
-        _check(not self.rotation_attention or self.hidden_dim % 4 == 0, "policy.hidden_dim",
-               "must be divisible by 4 with policy.rotation_attention (its 4 heads)", self.hidden_dim)
         _check(360 % self.rotation_bins == 0, "policy.rotation_bins", "must divide 360", self.rotation_bins)
 
 

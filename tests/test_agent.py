@@ -40,8 +40,6 @@ HEADS = {
     "mlp": {"policy.translation": "mlp", "policy.language_film": False, "policy.pooled_heads": False},
     "point_vote": {"policy.translation": "point_vote", "policy.language_film": False, "policy.pooled_heads": False},
     "point_vote+language": {"policy.translation": "point_vote", "policy.language_film": True, "policy.pooled_heads": True},
-    "point_vote+language+rotation_attention": {"policy.translation": "point_vote", "policy.language_film": True,
-                                               "policy.pooled_heads": True, "policy.rotation_attention": True},
 }
 
 

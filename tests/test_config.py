@@ -149,38 +149,3 @@ def test_fields_added_later_keep_stored_stage_keys_at_their_old_value():
     assert cfg.hashed_dict()["train"] == cfg.train.hashed_dict()  # nested sections filtered too
     with pytest.raises(ConfigError, match="train.precision"):
         TrainConfig(precision="fp16")
-
-
-@pytest.mark.parametrize("preset", ["paper", "paper-tasks", "tiny", "smoke"])
-def test_rotation_attention_off_keeps_every_stored_stage_key(preset):
-    """policy.rotation_attention, added after stages were stored, is saved but not hashed at its default (False):
-    every section's hash is the one of a config without the field; turned on, the policy's keys move."""
-    import dataclasses
-
-    cfg = make_config(preset)
-    assert cfg.policy.rotation_attention is False and "rotation_attention" in cfg.policy.to_dict()
-    before = {k: v for k, v in cfg.policy.to_dict().items() if k != "rotation_attention"}  # the section as it was stored
-    assert cfg.policy.hashed_dict() == before
-    sections = [f.name for f in dataclasses.fields(cfg) if f.name != "preset"]
-    data = cfg.to_dict()
-    del data["policy"]["rotation_attention"]  # a config saved before the field loads at the default
-    assert DNActConfig.from_dict(data) == cfg
-    if cfg.policy.pooled_heads:
-        on = cfg.replace(**{"policy.rotation_attention": True})
-        assert on.section_hash("policy") != cfg.section_hash("policy") and on.hash() != cfg.hash()
-        assert all(on.section_hash(s) == cfg.section_hash(s) for s in sections if s != "policy")
-
-
-def test_rotation_attention_is_validated_and_set_from_the_command_line():
-    from dnact_rl.config import PolicyConfig
-    from dnact_rl.overrides import parse_set
-
-    assert make_config("tiny", **parse_set(["policy.rotation_attention=true"])).policy.rotation_attention is True
-    with pytest.raises(ConfigError, match=r"policy.rotation_attention must be a bool, got 1"):
-        PolicyConfig(translation="point_vote", pooled_heads=True, rotation_attention=1)
-    with pytest.raises(ConfigError, match=r"policy.rotation_attention needs policy.translation='point_vote'"):
-        PolicyConfig(rotation_attention=True)
-    with pytest.raises(ConfigError, match=r"policy.rotation_attention needs policy.pooled_heads=true"):
-        PolicyConfig(translation="point_vote", rotation_attention=True)
-    with pytest.raises(ConfigError, match=r"policy.hidden_dim must be divisible by 4"):
-        PolicyConfig(hidden_dim=130, translation="point_vote", pooled_heads=True, rotation_attention=True)

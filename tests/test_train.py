@@ -482,27 +482,3 @@ def test_loss_history_skips_a_torn_line_and_a_resume_drops_the_steps_it_retrains
     assert [r["step"] for r in read_history(path)] == [2, 4]
     _truncate_history(path, 2)
     assert read_history(path) == [{"step": 2, "loss": 1.0}]
-
-
-def test_training_with_rotation_attention_checkpoints_an_actor_that_rebuilds_it_and_acts(tmp_path, one_thread):
-    """20 smoke steps with policy.rotation_attention: the checkpoint's config rebuilds the attention, its weights load
-    (trained: moved from the initial ones) and the actor acts."""
-    from dnact_rl.train import load_model
-
-    cfg = smoke_cfg(**{"train.iterations": 20, "train.checkpoint_every": 20, "train.log_every": 10,
-                       "policy.rotation_attention": True})
-    data = synthetic_dataset(cfg)
-    torch.manual_seed(cfg.train.seed)
-    initial = {k: v.clone() for k, v in DNActModel(cfg).state_dict().items() if k.startswith("heads.vote_attention.")}
-    res = train_policy(cfg, data, tmp_path, encoder=VoxelUNet3D(cfg.encoder), progress=False)
-    assert all(torch.isfinite(torch.tensor(v)) for k, v in res.metrics.items() if k.startswith("loss_"))
-    model, _, cfg2 = load_model(res.checkpoint)
-    assert cfg2.policy.rotation_attention and model.heads.vote_attention is not None
-    state, _ = load_checkpoint(res.checkpoint)
-    trained = {k: v for k, v in state["model"].items() if k.startswith("heads.vote_attention.")}
-    assert set(trained) == set(initial) and any(not torch.equal(trained[k], initial[k]) for k in initial)
-    actor, _ = load_policy(res.checkpoint)
-    obs = data[:2].select(K.POINT_MAP, K.POINT_MASK, K.RGB, K.PROPRIO, K.LANG_EMB)
-    with torch.no_grad():
-        act = actor(obs)[K.ACTION]
-    assert act.shape == (2, 9) and torch.isfinite(act).all()

@@ -26,13 +26,9 @@ Language that selects (departures from the paper, flags the tiny preset turns on
   win the vote instead of reaching them only through the max-pooled v_f.
 * ``pooled_heads`` — the rotation / open / collision MLP also reads ``Σ_i w_i ReLU(h_i)``, the
   point features pooled with the vote's own weights: the features of the object the vote picked.
-* ``rotation_attention`` — and :class:`VoteCrossAttention`'s read of every point from the voted location
-  (relative positions ``x_i − t``, as Act3D's ghost points and 3D Diffuser Actor attend to the scene): where the
-  other objects lie relative to the chosen place, which local point features and a max-pooled v_f do not say.
 """
 from __future__ import annotations
 
-import math
 from typing import Sequence
 
 import torch
@@ -181,80 +177,6 @@ class PointVoteTranslationHead(nn.Module):
         return h.reshape(*lead, N, self.hidden_dim)
 
 
-class VoteCrossAttention(nn.Module):
-    """One cross-attention read of the scene from the voted location:
-    ``query (..., D_q), xyz (..., N, 3), point_features (..., N, D_p), location (..., 3) → (..., H)``.
-
-    One query token per sample, ``q = W_q query`` (the vote-pooled feature, and the instruction code where FiLM
-    reads one). Per point i, with ``u_i = (x_i − t) / scale`` (t = ``location``, the voted translation) and the
-    Fourier features ``φ(u) = [sin(π f u), cos(π f u)]`` for f in ``frequencies`` (6·F values):
-    ``k_i = W_k f_i + P_k φ(u_i)``, ``v_i = W_v f_i + P_v φ(u_i) + b_v`` (f_i the point's colour, v_p, v_s: the
-    vote's input). ``num_heads``-head attention, each head's softmax over the N points, then ``W_o``.
-
-    Keys and values are linear in the point's inputs, so each head's scores are ``f_i · W_kᵀq_h + φ_i · P_kᵀq_h``
-    and its read is ``W_v Σ_i a_i f_i + P_v Σ_i a_i φ_i + b_v``: the (..., N, H) keys and values are never formed
-    (a key bias would shift every score of a head equally; the softmax drops it, so there is none).
-    The output depends on the points only through ``x_i − t`` (moving every point and t together leaves it
-    unchanged) and not on their order. ``x_i − t``, φ, the position part of the scores, the softmax and the
-    position part of the read are float32 (or the model's precision) even under autocast; the feature
-    projections may run in bfloat16. The caller detaches t where the rotation loss must not move the translation.
-    """
-
-    def __init__(self, query_dim: int, point_dim: int, hidden_dim: int, num_heads: int = 4,
-                 frequencies: Sequence[float] = (1.0, 2.0, 4.0, 8.0), scale: float = 0.3) -> None:
-        super().__init__()
-        if hidden_dim % num_heads:
-            raise ValueError(f"hidden_dim must be divisible by num_heads={num_heads}, got {hidden_dim}")
-        if scale <= 0:
-            raise ValueError(f"scale must be > 0 (metres), got {scale}")
-        if len(frequencies) == 0:
-            raise ValueError("expected at least one Fourier frequency, got none")
-        self.query_dim, self.point_dim, self.hidden_dim, self.num_heads = int(query_dim), int(point_dim), int(hidden_dim), int(num_heads)
-        self.scale = float(scale)
-        self.register_buffer("angular", math.pi * torch.as_tensor(frequencies, dtype=torch.float32), persistent=False)
-        head_of_channel = torch.arange(hidden_dim).div(hidden_dim // num_heads, rounding_mode="floor")
-        self.register_buffer("head_blocks", (head_of_channel.unsqueeze(-1) == torch.arange(num_heads)).float(), persistent=False)  # (H, heads)
-        position_dim = 6 * len(frequencies)
-        self.query = nn.Linear(self.query_dim, hidden_dim)  # W_q
-        self.key_features = nn.Linear(self.point_dim, hidden_dim, bias=False)  # W_k
-        self.key_position = nn.Linear(position_dim, hidden_dim, bias=False)  # P_k
-        self.value_features = nn.Linear(self.point_dim, hidden_dim)  # W_v, b_v
-        self.value_position = nn.Linear(position_dim, hidden_dim, bias=False)  # P_v
-        self.out = nn.Linear(hidden_dim, hidden_dim)  # W_o
-
-    def relative_position_features(self, xyz: Tensor, location: Tensor) -> Tensor:
-        """φ((x_i − t) / scale): xyz (..., N, 3), location (..., 3) → (..., N, 6·F), at float32 or above."""
-        dtype = torch.promote_types(torch.promote_types(xyz.dtype, location.dtype), torch.float32)
-        with torch.autocast(xyz.device.type, enabled=False):
-            u = (xyz.to(dtype) - location.to(dtype).unsqueeze(-2)) / self.scale
-            angles = (u.unsqueeze(-1) * self.angular.to(dtype)).flatten(-2)  # (..., N, 3·F)
-            return torch.cat([angles.sin(), angles.cos()], dim=-1)
-
-    def forward(self, query: Tensor, xyz: Tensor, point_features: Tensor, location: Tensor) -> Tensor:
-        lead = query.shape[:-1]
-        if query.shape[-1] != self.query_dim:
-            raise ValueError(f"expected a query of shape (..., {self.query_dim}), got {tuple(query.shape)}")
-        if xyz.shape[:-2] != lead or xyz.shape[-1] != 3:
-            raise ValueError(f"expected points of shape {(*lead, 'N', 3)}, got {tuple(xyz.shape)}")
-        if point_features.shape != (*xyz.shape[:-1], self.point_dim):
-            raise ValueError(f"expected point features of shape {(*xyz.shape[:-1], self.point_dim)}, got {tuple(point_features.shape)}")
-        if location.shape != (*lead, 3):
-            raise ValueError(f"expected a location of shape {(*lead, 3)}, got {tuple(location.shape)}")
-        N, H, heads = xyz.shape[-2], self.hidden_dim, self.num_heads
-        dtype = self.key_position.weight.dtype  # the model's precision, for the geometric path
-        phi = self.relative_position_features(xyz, location).reshape(-1, N, self.key_position.in_features).to(dtype)
-        features = point_features.reshape(-1, N, self.point_dim).to(self.key_features.weight.dtype)
-        q = self.query(query).reshape(-1, H, 1) * self.head_blocks.to(dtype)  # (B*, H, heads): q_h in head h's block
-        scores = torch.bmm(features, torch.matmul(self.key_features.weight.t(), q))  # (B*, N, heads): f_i · W_kᵀ q_h
-        with torch.autocast(xyz.device.type, enabled=False):
-            scores = scores.to(dtype) + torch.bmm(phi, torch.matmul(self.key_position.weight.t(), q.to(dtype)))  # + φ_i · P_kᵀ q_h
-            attention = torch.softmax(scores * (H // heads) ** -0.5, dim=-2).transpose(1, 2)  # (B*, heads, N)
-            read_position = self.value_position(torch.bmm(attention, phi))  # (B*, heads, H): P_v Σ_i a_i φ_i
-        read = self.value_features(torch.bmm(attention.to(features.dtype), features)) + read_position  # (B*, heads, H)
-        attended = (read * self.head_blocks.t().to(read.dtype)).sum(-2)  # (B*, H): head h keeps its own block
-        return self.out(attended.reshape(*lead, H))
-
-
 class DiscreteActionHead(nn.Module):
     """Shared MLP for Q_rot (..., 3, R), Q_open (..., 2) and Q_collision (..., 2) from v_f (..., D_f)."""
 
@@ -282,32 +204,23 @@ class PolicyMLP(nn.Module):
         vote_offset: largest offset (m) a point may propose.
         film_dim: L of the instruction code that FiLM-modulates the vote (0 = none).
         pooled_heads: the rotation / open / collision MLP also reads the vote-pooled point feature.
-        rotation_attention: and the :class:`VoteCrossAttention` read from the voted translation (detached: the
-            rotation / open / collision losses do not move it) with the query ``[pooled ; lang]`` (``lang`` where
-            ``film_dim > 0``); needs ``pooled_heads``. The shared MLP's input grows by ``hidden_dim``.
     """
 
     def __init__(self, in_dim: int, hidden_dim: int, rotation_bins: int, bounds: Sequence[Sequence[float]],
                  translation: str = "mlp", point_dim: int = 0, semantic_dim: int = 0, vote_offset: float = 0.1,
-                 film_dim: int = 0, pooled_heads: bool = False, rotation_attention: bool = False) -> None:
+                 film_dim: int = 0, pooled_heads: bool = False) -> None:
         super().__init__()
         if translation not in ("mlp", "point_vote"):
             raise ValueError(f"translation must be 'mlp' or 'point_vote', got {translation!r}")
         if translation == "mlp" and (film_dim or pooled_heads):
             raise ValueError("language FiLM and pooled heads need translation='point_vote' (they act on the vote)")
-        if rotation_attention and not pooled_heads:
-            raise ValueError("rotation attention needs translation='point_vote' and pooled_heads=True (its query is the vote-pooled feature)")
         self.in_dim, self.mode, self.semantic_dim = in_dim, translation, semantic_dim
         self.film_dim, self.pooled_heads = int(film_dim), bool(pooled_heads)
         if translation == "mlp":
             self.translation = TranslationHead(in_dim, hidden_dim, bounds)
         else:
             self.translation = PointVoteTranslationHead(in_dim, 3 + point_dim + semantic_dim, hidden_dim, vote_offset, film_dim)
-        extra = (hidden_dim if pooled_heads else 0) + (hidden_dim if rotation_attention else 0)
-        self.discrete = DiscreteActionHead(in_dim + extra, hidden_dim, rotation_bins)
-        self.vote_attention = None
-        if rotation_attention:
-            self.vote_attention = VoteCrossAttention(hidden_dim + self.film_dim, 3 + point_dim + semantic_dim, hidden_dim)
+        self.discrete = DiscreteActionHead(in_dim + (hidden_dim if pooled_heads else 0), hidden_dim, rotation_bins)
 
     def forward(self, fused: Tensor, xyz: Tensor | None = None, point_rgb: Tensor | None = None,
                 point_features: Tensor | None = None, semantic_features: Tensor | None = None,
@@ -325,12 +238,6 @@ class PolicyMLP(nn.Module):
             if semantic_features is None:
                 raise ValueError(f"point_vote translation built with semantic_dim={self.semantic_dim} needs semantic_features (got None)")
             parts.append(semantic_features.to(point_features.dtype))
-        features = torch.cat(parts, dim=-1)
-        q_trans, pooled, logits = self.translation(fused, xyz, features, lang)
-        if self.vote_attention is not None:
-            query = torch.cat([pooled, lang.to(pooled.dtype)], dim=-1) if self.film_dim else pooled
-            read = self.vote_attention(query, xyz, features, q_trans.detach())
-            q_rot, q_open, q_collision = self.discrete(torch.cat([fused, pooled, read], dim=-1))
-        else:
-            q_rot, q_open, q_collision = self.discrete(torch.cat([fused, pooled], dim=-1) if self.pooled_heads else fused)
+        q_trans, pooled, logits = self.translation(fused, xyz, torch.cat(parts, dim=-1), lang)
+        q_rot, q_open, q_collision = self.discrete(torch.cat([fused, pooled], dim=-1) if self.pooled_heads else fused)
         return q_trans, q_rot, q_open, q_collision, logits

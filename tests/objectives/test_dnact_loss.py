@@ -230,21 +230,3 @@ def test_bf16_autocast_gives_float32_losses_close_to_float32_and_float32_gradien
     assert all(g is not None and g.dtype == torch.float32 and torch.isfinite(g).all() for g in grads)
     with pytest.raises(ValueError, match="autocast"):
         DNActLoss(make_network(cfg, model), model.noise_predictor, autocast=torch.float64)
-
-
-def test_rotation_attention_is_trained_by_loss_rot_and_leaves_the_vote_offsets_to_loss_trans():
-    """With policy.rotation_attention every parameter gets a gradient from the total; loss_rot alone reaches the
-    attention but not the vote's offset rows (the voted translation it reads from is detached)."""
-    cfg = _cfg(**{"policy.rotation_attention": True})
-    loss, model = _loss(cfg)
-    batch = _batch(cfg, 5)
-    out = loss(batch)
-    sum(out.values()).backward()
-    for name, p in model.named_parameters():
-        assert p.grad is not None and p.grad.abs().sum() > 0, f"no gradient on {name}"
-    model.zero_grad(set_to_none=True)
-    loss(batch)["loss_rot"].backward()
-    for name, p in model.heads.vote_attention.named_parameters():
-        assert p.grad is not None and p.grad.abs().sum() > 0, f"loss_rot does not reach vote_attention.{name}"
-    last = model.heads.translation.mlp[-1]  # rows: score, offset x, y, z
-    assert not last.weight.grad[1:].any() and not last.bias.grad[1:].any()
