@@ -11,7 +11,9 @@ MLflow layout written by :class:`MLflowTracker`
   supports the ``./mlruns`` file store). Any other tracking URI works too.
 * One **parent run** per pipeline run (:meth:`MLflowTracker.parent_run`), **nested runs**
   per stage (:meth:`MLflowTracker.stage_run`, tag ``dnact.stage``); they may nest deeper
-  (comparison → method → stage).
+  (comparison → method → stage). Each run carries the host and pid of the process that opened it (``dnact.host``,
+  ``dnact.pid``): a top-level run ends the runs still marked RUNNING whose process on this host is gone (a killed
+  job's, :meth:`MLflowTracker.end_orphaned_runs`) as ``KILLED``, so the UI does not list them as running forever.
 * Params: the whole config, flattened to dotted keys (:func:`flatten_params`), plus
   ``config.json`` as an artifact (:meth:`MLflowTracker.log_config`).
 * Metrics with steps; evaluation metric names are the same for every method
@@ -41,6 +43,8 @@ import importlib
 import json
 import logging
 import math
+import os
+import socket
 import tempfile
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -48,6 +52,21 @@ from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 log = logging.getLogger(__name__)
+
+#: Tags of every run: the host and pid of the process that opened it (:meth:`MLflowTracker.end_orphaned_runs`).
+HOST_TAG = "dnact.host"
+PID_TAG = "dnact.pid"
+
+
+def _process_alive(pid: int) -> bool:
+    """Whether a process ``pid`` exists on this host (signal 0; one of another user counts as alive)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 #: MLflow 3's experiment-kind tag: a model-training experiment opens on its runs in the UI, not on the GenAI
@@ -325,9 +344,12 @@ class MLflowTracker:
     def _run(self, name: str, tags: Mapping[str, str]) -> Iterator[str]:
         from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME
 
-        all_tags = {MLFLOW_RUN_NAME: name, **{k: str(v) for k, v in tags.items()}}
+        all_tags = {MLFLOW_RUN_NAME: name, HOST_TAG: socket.gethostname(), PID_TAG: str(os.getpid()),
+                    **{k: str(v) for k, v in tags.items()}}
         if self._stack:
             all_tags[MLFLOW_PARENT_RUN_ID] = self._stack[-1].run_id
+        else:
+            self.end_orphaned_runs()
         run = self.client.create_run(self.experiment_id, run_name=name, tags=all_tags)
         self._stack.append(_Run(run.info.run_id, name))
         status = "FINISHED"
@@ -342,6 +364,23 @@ class MLflowTracker:
         finally:
             self._stack.pop()
             self.client.set_terminated(run.info.run_id, status=status)
+
+    def end_orphaned_runs(self) -> list[str]:
+        """End as ``KILLED`` this experiment's runs still marked RUNNING whose process (``dnact.host`` /
+        ``dnact.pid`` tags) was on this host and is gone — what a SIGKILLed job leaves behind; returns their ids.
+        Runs of other hosts, of live processes and without the tags (made before them) are left alone."""
+        host, ended = socket.gethostname(), []
+        runs = self.client.search_runs([self.experiment_id], filter_string="attributes.status = 'RUNNING'", max_results=1000)
+        for run in runs:
+            tags = run.data.tags
+            if tags.get(HOST_TAG) != host or not str(tags.get(PID_TAG, "")).isdigit() or _process_alive(int(tags[PID_TAG])):
+                continue
+            self.client.set_tag(run.info.run_id, "dnact.ended", f"its process {tags[PID_TAG]} on {host} was gone when a later run started")
+            self.client.set_terminated(run.info.run_id, status="KILLED")
+            ended.append(run.info.run_id)
+        if ended:
+            log.info("ended %d MLflow run(s) of processes that are gone as KILLED", len(ended))
+        return ended
 
     @contextlib.contextmanager
     def attach(self, run_id: str) -> Iterator[str]:

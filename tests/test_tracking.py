@@ -160,6 +160,38 @@ def test_failed_stage_marks_the_run_failed(store):
     assert not tracker.active
 
 
+def test_runs_of_a_killed_process_are_ended_as_killed(store):
+    """A SIGKILLed job cannot end its runs; the next top-level run ends those of gone processes on this host."""
+    import os
+    import socket
+    import subprocess
+
+    from dnact_rl.tracking import HOST_TAG, PID_TAG
+
+    tracker = MLflowTracker(workdir=store, experiment="orphans")
+    gone = subprocess.Popen(["true"])
+    gone.wait()
+    host = socket.gethostname()
+
+    def running(tags):
+        return tracker.client.create_run(tracker.experiment_id, tags=tags).info.run_id
+
+    dead = running({HOST_TAG: host, PID_TAG: str(gone.pid)})
+    dead_child = running({HOST_TAG: host, PID_TAG: str(gone.pid), "mlflow.parentRunId": dead})
+    alive = running({HOST_TAG: host, PID_TAG: str(os.getpid())})
+    elsewhere = running({HOST_TAG: host + "-other", PID_TAG: str(gone.pid)})
+    untagged = running({})
+    with tracker.parent_run("pipeline") as pid:
+        with tracker.stage_run("train") as sid:
+            assert tracker.client.get_run(sid).info.status == "RUNNING"  # a nested run ends nothing
+    status = {r: tracker.client.get_run(r).info.status for r in (dead, dead_child, alive, elsewhere, untagged, pid)}
+    assert status == {dead: "KILLED", dead_child: "KILLED", alive: "RUNNING", elsewhere: "RUNNING", untagged: "RUNNING",
+                      pid: "FINISHED"}
+    assert "was gone" in tracker.client.get_run(dead).data.tags["dnact.ended"]
+    run = tracker.client.get_run(pid)
+    assert run.data.tags[HOST_TAG] == host and run.data.tags[PID_TAG] == str(os.getpid())
+
+
 def test_attach_nests_a_stage_under_a_run_opened_elsewhere(store):
     owner = MLflowTracker(workdir=store, experiment="attach")
     with owner.parent_run("pipeline") as pid:
