@@ -62,11 +62,11 @@ def _start_ticks(pid: int) -> int | None:
         return None
 
 
-def _alive(holder: dict[str, Any]) -> bool:
-    """Whether the process recorded in a lock is still running (True when it cannot be told: another host)."""
-    if holder.get("host") != socket.gethostname():
+def process_alive(host: str | None, pid: int, start_ticks: int | None = None) -> bool:
+    """Whether process ``pid`` of ``host`` still runs (True when it cannot be told: another host); with
+    ``start_ticks`` (:func:`_start_ticks` when it was recorded) a reused pid counts as gone."""
+    if host != socket.gethostname():
         return True
-    pid = int(holder.get("pid", -1))
     if pid <= 0:
         return False
     try:
@@ -78,8 +78,12 @@ def _alive(holder: dict[str, Any]) -> bool:
     ticks = _start_ticks(pid)
     if ticks == -1:
         return False
-    recorded = holder.get("start_ticks")
-    return recorded is None or ticks is None or int(recorded) == ticks
+    return start_ticks is None or ticks is None or int(start_ticks) == ticks
+
+
+def _alive(holder: dict[str, Any]) -> bool:
+    """Whether the process recorded in a lock is still running (True when it cannot be told: another host)."""
+    return process_alive(holder.get("host"), int(holder.get("pid", -1)), holder.get("start_ticks"))
 
 
 def _read(lock: Path) -> dict[str, Any] | None:

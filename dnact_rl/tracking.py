@@ -51,22 +51,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
+from dnact_rl.locks import process_alive
+
 log = logging.getLogger(__name__)
 
 #: Tags of every run: the host and pid of the process that opened it (:meth:`MLflowTracker.end_orphaned_runs`).
 HOST_TAG = "dnact.host"
 PID_TAG = "dnact.pid"
 
-
-def _process_alive(pid: int) -> bool:
-    """Whether a process ``pid`` exists on this host (signal 0; one of another user counts as alive)."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's: it exists
-        pass
-    return True
 
 
 #: MLflow 3's experiment-kind tag: a model-training experiment opens on its runs in the UI, not on the GenAI
@@ -373,7 +365,7 @@ class MLflowTracker:
         runs = self.client.search_runs([self.experiment_id], filter_string="attributes.status = 'RUNNING'", max_results=1000)
         for run in runs:
             tags = run.data.tags
-            if tags.get(HOST_TAG) != host or not str(tags.get(PID_TAG, "")).isdigit() or _process_alive(int(tags[PID_TAG])):
+            if not str(tags.get(PID_TAG, "")).isdigit() or process_alive(tags.get(HOST_TAG), int(tags[PID_TAG])):
                 continue
             self.client.set_tag(run.info.run_id, "dnact.ended", f"its process {tags[PID_TAG]} on {host} was gone when a later run started")
             self.client.set_terminated(run.info.run_id, status="KILLED")
