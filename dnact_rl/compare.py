@@ -84,6 +84,9 @@ def _ablation(flag: str) -> dict[str, Any]:
     return {a.key: a.value for a in ABLATIONS if a.flag == flag}
 
 
+#: demos per pretraining task of task-agnostic pretraining: the paper's DNAct* (five out-of-domain tasks, fifty each)
+TASK_AGNOSTIC_DEMOS = 50
+
 METHODS: dict[str, MethodSpec] = {m.name: m for m in (
     MethodSpec("dnact", "DNAct", {}, paper_success=59.6,
                description="pretrained 3D encoder (neural rendering + 2D feature distillation) + diffusion training"),
@@ -95,8 +98,9 @@ METHODS: dict[str, MethodSpec] = {m.name: m for m in (
                description="distil DINOv2 features instead of the default extractor"),
     MethodSpec("clip", "SD → CLIP", {"features.extractor": "clip"}, paper_success=53.2,
                description="distil CLIP features instead of the default extractor"),
-    MethodSpec("task-agnostic", "task-agnostic pretraining", {}, pretrain_on_other_tasks=True, paper_success=54.1,
-               description="pretrain the 3D encoder on demos of tasks that are not trained or evaluated on"),
+    MethodSpec("task-agnostic", "task-agnostic pretraining", {"pretrain.demos_per_task": TASK_AGNOSTIC_DEMOS},
+               pretrain_on_other_tasks=True, paper_success=54.1,
+               description="pretrain the 3D encoder on demos of tasks that are not trained or evaluated on, fifty each"),
     MethodSpec("actions-from-diffusion", "actions from diffusion", {}, _ablation("--actions-from-diffusion"),
                paper_success=14.2, description="act with DDPM samples of the noise predictor instead of the Q-heads"),
 )}

@@ -298,7 +298,10 @@ class PretrainConfig(_Section):
 
     _section = "pretrain"
     _retired = {"lr_schedule": "constant", "lr_min_ratio": 0.05}  # a constant lr, as GNFactor / DNAct
+    _added = {"demos_per_task": 0}
     tasks: tuple[str, ...] = ()  # demos to pretrain on; empty = the training tasks (task-agnostic ablation: others)
+    # demos collected per pretraining-only task (``tasks`` outside demos.tasks); 0 = demos.demos_per_task
+    demos_per_task: int = 0
     iterations: int = 20000
     lr: float = 5e-4
     log_every: int = 100
@@ -313,6 +316,9 @@ class PretrainConfig(_Section):
     def __post_init__(self) -> None:
         _positive(self, "iterations", "lr", "log_every", "eval_every", "checkpoint_every", "eval_keyframes", "eval_rays",
                   "feature_stats_keyframes")
+        _non_negative(self, "demos_per_task")
+        _check(isinstance(self.demos_per_task, int) and not isinstance(self.demos_per_task, bool), "pretrain.demos_per_task",
+               "must be an int (0 = demos.demos_per_task)", self.demos_per_task)
         _check(0 <= self.holdout_fraction < 1, "pretrain.holdout_fraction", "must be in [0, 1)", self.holdout_fraction)
 
 

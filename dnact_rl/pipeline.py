@@ -341,8 +341,10 @@ def pretrain_only_tasks(cfg: DNActConfig) -> tuple[str, ...]:
 
 
 def pretrain_demos_config(cfg: DNActConfig) -> DNActConfig:
-    """The config the ``pretrain_collect`` stage collects with: the pretraining-only tasks, no held-out demos."""
-    return cfg.replace(**{"demos.tasks": pretrain_only_tasks(cfg), "demos.holdout_per_task": 0})
+    """The config the ``pretrain_collect`` stage collects with: the pretraining-only tasks, ``pretrain.demos_per_task``
+    demos each (0: ``demos.demos_per_task``), no held-out demos."""
+    per_task = int(cfg.pretrain.demos_per_task) or int(cfg.demos.demos_per_task)
+    return cfg.replace(**{"demos.tasks": pretrain_only_tasks(cfg), "demos.holdout_per_task": 0, "demos.demos_per_task": per_task})
 
 
 def _pretrains(cfg: DNActConfig) -> bool:

@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import pytest
 
-from dnact_rl.compare import METHODS, CompareError, compare_methods, method_config, method_stage_keys, resolve_methods
+from dnact_rl.compare import (METHODS, TASK_AGNOSTIC_DEMOS, CompareError, compare_methods, method_config, method_stage_keys,
+                               resolve_methods)
 from dnact_rl.config import make_config
 
 SUITE = ("DNAct-SlideBlock-v0", "DNAct-LiftCylinder-v0", "DNAct-PutInBowl-v0")
@@ -58,6 +59,7 @@ def test_task_agnostic_pretrains_on_the_five_suite_tasks_outside_the_papers_ten(
         assert train_cfg.pretrain.tasks == ("DNAct-LiftCylinder-v0", "DNAct-OpenDoor-v0", "DNAct-PushButton-v0",
                                             "DNAct-PutInBowl-v0", "DNAct-StackBlocks-v0")
         assert set(train_cfg.pretrain.tasks) <= set(envs.list_tasks()) - set(PAPER_TASKS)
+        assert train_cfg.pretrain.demos_per_task == TASK_AGNOSTIC_DEMOS == 50  # the paper's DNAct*: fifty demos each
 
 
 def test_resolve_methods_rejects_unknown_names():
@@ -96,7 +98,8 @@ def test_task_agnostic_pretraining_is_one_config_whichever_path_runs_it():
 
     cfg = make_config("smoke")
     compared = method_stage_keys(cfg, "task-agnostic", tasks=SUITE[:1], suite=SUITE)
-    via_flag = pipeline.method_stage_keys(pipeline_config("smoke", list(SUITE[:1]), pretrain_tasks=list(SUITE[1:])))
+    via_flag = pipeline.method_stage_keys(pipeline_config("smoke", list(SUITE[:1]), pretrain_tasks=list(SUITE[1:]),
+                                                          overrides={"pretrain.demos_per_task": TASK_AGNOSTIC_DEMOS}))
     assert compared == via_flag
     assert via_flag["collect"] == pipeline.method_stage_keys(pipeline_config("smoke", list(SUITE[:1])))["collect"]
 

@@ -149,3 +149,9 @@ def test_fields_added_later_keep_stored_stage_keys_at_their_old_value():
     assert cfg.hashed_dict()["train"] == cfg.train.hashed_dict()  # nested sections filtered too
     with pytest.raises(ConfigError, match="train.precision"):
         TrainConfig(precision="fp16")
+
+
+@pytest.mark.parametrize("value", [-1, 2.5, True])
+def test_pretrain_demos_per_task_must_be_a_non_negative_int(value):
+    with pytest.raises(ConfigError, match="pretrain.demos_per_task"):
+        make_config("tiny", **{"pretrain.demos_per_task": value})

@@ -56,6 +56,25 @@ def test_pretraining_on_other_tasks_adds_their_own_collect_stage_and_keeps_the_t
     assert set(calls["features"][0].inputs) == {"collect", "pretrain_collect"}
 
 
+def test_pretrain_demos_per_task_sizes_only_the_pretraining_only_tasks_store():
+    """``pretrain.demos_per_task`` (task-agnostic pretraining's fifty) is the other tasks' demo count; the training
+    tasks' store and the keys of a config without pretraining-only tasks stay as they were."""
+    from dnact_rl.pipeline import collect_units, pretrain_demos_config
+
+    base = make_config("tiny").replace(**{"pretrain.tasks": ("DNAct-SlideBlock-v0",)})
+    fifty = base.replace(**{"pretrain.demos_per_task": 50})
+    assert pretrain_demos_config(base).demos.demos_per_task == base.demos.demos_per_task  # 0: demos.demos_per_task
+    assert pretrain_demos_config(fifty).demos.demos_per_task == 50
+    a, b = _keys(base), _keys(fifty)
+    assert a["collect"] == b["collect"] and all(a[s] != b[s] for s in ("pretrain_collect", "pretrain", "train"))
+    call = stage_calls(fifty, "/w")["pretrain_collect"][0]
+    assert call.cfg.demos.demos_per_task == 50 and call.cfg.demos.holdout_per_task == 0
+    assert [u["task"] for u in collect_units(call.cfg, "/w/p")] == ["DNAct-SlideBlock-v0"]
+    # at 0 the field is not hashed: the stages stored before it keep their keys
+    assert _keys(make_config("tiny")) == _keys(make_config("tiny").replace(**{"pretrain.demos_per_task": 0}))
+    assert "demos_per_task" not in make_config("tiny").pretrain.hashed_dict()
+
+
 @pytest.mark.parametrize("pretrain_tasks, reads", [
     ((), ["collect"]),  # the default: pretrain on the training tasks
     (("DNAct-SlideBlock-v0",), ["pretrain_collect"]),  # task-agnostic: only the other tasks' store
