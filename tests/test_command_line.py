@@ -82,6 +82,29 @@ def test_usage_errors_exit_2(inputs, capsys):
     assert e.value.code == 2
 
 
+@pytest.mark.parametrize("uri", [None, "sqlite:////elsewhere/shared.db"])
+def test_compare_names_the_tracking_store_its_runs_went_to(uri, tmp_path, capsys, monkeypatch):
+    import types
+
+    import dnact_rl.compare
+    from dnact_rl.cli import main
+
+    seen = {}
+
+    def fake_compare(cfg, methods, workdir, **kw):  # the comparison itself is tested in test_compare.py
+        seen["uri"] = cfg.tracking.tracking_uri
+        (tmp_path / "eval").mkdir(exist_ok=True)
+        return types.SimpleNamespace(markdown="", tables={"ablation": {"md": tmp_path / "eval" / "ablation.md"}},
+                                     mlflow_run_id="abc123", failures={})
+
+    monkeypatch.setattr(dnact_rl.compare, "compare_methods", fake_compare)
+    argv = ["compare", "--preset", "smoke", "--methods", "dnact", "--workdir", str(tmp_path / "w")]
+    assert main(argv + (["--tracking-uri", uri] if uri else [])) == 0
+    line = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("MLflow parent run abc123")]
+    expected = uri or f"sqlite:///{(tmp_path / 'w').resolve() / 'mlflow.db'}"
+    assert seen["uri"] == uri and len(line) == 1 and line[0].endswith(f"--backend-store-uri {expected})"), line
+
+
 def test_ablation_flags_and_set_build_the_same_config_on_a_command_and_in_the_pipeline():
     from dnact_rl.cli import build_parser
     from dnact_rl.cli.common import make_command_config

@@ -66,7 +66,7 @@ def _compare(args: argparse.Namespace) -> int:
                               keep_going=args.keep_going, progress=args.progress)
     sys.stdout.write(res.markdown)
     sys.stdout.write(f"tables: {res.tables['ablation']['md'].parent}\n")
-    if res.mlflow_run_id:
-        sys.stdout.write(f"MLflow parent run {res.mlflow_run_id} (mlflow ui --backend-store-uri "
-                         f"sqlite:///{Path(args.workdir).resolve() / 'mlflow.db'})\n")
+    if res.mlflow_run_id:  # the store the runs went to: --tracking-uri where given, else the workdir's
+        uri = cfg.tracking.tracking_uri or f"sqlite:///{Path(args.workdir).resolve() / 'mlflow.db'}"
+        sys.stdout.write(f"MLflow parent run {res.mlflow_run_id} (mlflow ui --backend-store-uri {uri})\n")
     return 1 if res.failures else 0
