@@ -72,7 +72,10 @@ def format_results_markdown(results: Mapping[str, EvalResult], title: str | None
     any_r = next(iter(results.values()))
     eps = {m: len(r.episodes) for m, r in results.items()}
     pf = {m: r.planner_failures() for m, r in results.items()}
-    lines += ["", f"Success rate (%) on the {any_r.split} split: mean ± std over seeds {list(any_r.seeds)} "
+    seeds = {m: list(r.seeds) for m, r in results.items()}
+    # one list when every column played the same seeds, else each column's (a comparison's units of several seeds)
+    seeds_text = str(seeds[methods[0]]) if all(v == seeds[methods[0]] for v in seeds.values()) else f"per method {seeds}"
+    lines += ["", f"Success rate (%) on the {any_r.split} split: mean ± std over seeds {seeds_text} "
                   f"[{int(round(100 * any_r.confidence))}% Wilson interval over all episodes]. "
                   f"Episodes per method: {eps}. Planner failures (keyframes): {pf}."]
     return "\n".join(lines) + "\n"

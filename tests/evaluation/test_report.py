@@ -52,6 +52,14 @@ def _result(rates: dict[str, float], seeds=(0, 1), n=10) -> EvalResult:
     return EvalResult("test", tuple(rates), tuple(seeds), eps)
 
 
+def test_the_table_names_each_columns_seeds_when_they_differ():
+    same = format_results_markdown({"dnact": _result({"T-v0": 0.5}, seeds=(2,)), "lfs": _result({"T-v0": 0.4}, seeds=(2,))})
+    assert "mean ± std over seeds [2] [" in same
+    mixed = format_results_markdown({"dnact": _result({"T-v0": 0.5}, seeds=(2,)),
+                                     "no-diffusion": _result({"T-v0": 0.4}, seeds=(1,))})
+    assert "over seeds per method {'dnact': [2], 'no-diffusion': [1]}" in mixed
+
+
 def test_success_bar_chart_draws_one_bar_group_per_task(tmp_path):
     res = {"dnact": _result({"DNAct-SlideBlock-v0": 0.8, "DNAct-PutInSafe-v0": 0.3}),
            "lfs": _result({"DNAct-SlideBlock-v0": 0.4, "DNAct-PutInSafe-v0": 0.0})}
