@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 from dnact_rl.cli.common import writing
 from dnact_rl.cli.evaluate import _seeds, add_protocol_flags, protocol_config
@@ -66,7 +65,9 @@ def _compare(args: argparse.Namespace) -> int:
                               keep_going=args.keep_going, progress=args.progress)
     sys.stdout.write(res.markdown)
     sys.stdout.write(f"tables: {res.tables['ablation']['md'].parent}\n")
-    if res.mlflow_run_id:  # the store the runs went to: --tracking-uri where given, else the workdir's
-        uri = cfg.tracking.tracking_uri or f"sqlite:///{Path(args.workdir).resolve() / 'mlflow.db'}"
+    if res.mlflow_run_id:  # the store the runs went to: the tracker's own (--tracking-uri, else the workdir's)
+        from dnact_rl.tracking import MLflowTracker
+
+        uri = MLflowTracker.from_config(cfg, args.workdir).tracking_uri
         sys.stdout.write(f"MLflow parent run {res.mlflow_run_id} (mlflow ui --backend-store-uri {uri})\n")
     return 1 if res.failures else 0
