@@ -69,7 +69,7 @@ from dnact_rl.train import make_optimizer, parameter_counts, train_policy, train
 
 #: the training-speed levers of issue 22 at the values that give the model and arithmetic from before them
 #: (``[0]`` compares the preset against itself with these)
-LEVERS_OFF = {"train.precision": "fp32"}
+LEVERS_OFF = {"train.precision": "fp32", "train.point_views": 0}
 #: ``train.threads`` of the tiny preset before issue 22 (torch's default: one per core), for [4]
 THREADS_BEFORE = {"tiny": 0}
 
@@ -188,9 +188,14 @@ def _parts(cfg, device: torch.device, seed: int = 0):
     with torch.no_grad():
         cached = batch.exclude(K.POINT_MAP, K.POINT_MASK, K.RGB)
         cached[K.SEMANTIC_FEATURES] = semantic(batch[K.POINT_MAP], batch[K.POINT_MASK], batch[K.RGB], batch[K.POINTS])
+        if cfg.train.point_views:  # the neighbours come with the batch (train.point_views computes them with the dataset)
+            points = cached[K.POINTS]
+            cached[K.POINT_PLAN] = TensorDict(model.point_encoder.pointnext.plan(points) | model.fusion.plan(points),
+                                              batch_size=cached.batch_size)
     opt = make_optimizer(cfg, model.parameters())
     autocast, _ = autocast_dtype(cfg.train.precision, device.type)
-    loss = DNActLoss(make_network(cfg, model), model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion, autocast=autocast)
+    loss = DNActLoss(make_network(cfg, model, planned=bool(cfg.train.point_views)), model.noise_predictor, weights=cfg.loss,
+                     diffusion=cfg.diffusion, autocast=autocast)
     return encoder, model, opt, loss, batch, cached
 
 
@@ -282,7 +287,8 @@ def main(argv: list[str] | None = None) -> int:
     ab = levers_ab(old_cfg, cfg, device, args.repeats)
     (s_old, s_new), (a_old, a_new) = ab["step"], ab["actor"]
     print(f"[0] throughput levers at {args.preset} ({torch.get_num_threads()} threads, {'CPU time' if args.cpu_time else 'wall-clock'}): "
-          f"old = the preset with {changed or 'no lever changed'}, new = {cfg.train.precision} arithmetic "
+          f"old = the preset with {changed or 'no lever changed'}, new = {cfg.train.precision} arithmetic, "
+          f"train.point_views={cfg.train.point_views} "
           f"({autocast_dtype(cfg.train.precision, device.type)[1]})")
     print(f"  cached train step   old {s_old * 1e3:8.1f} ms   new {s_new * 1e3:8.1f} ms   {s_old / s_new:5.2f} x   (goal >= 2x)")
     print(f"  full actor          old {a_old * 1e3:8.1f} ms   new {a_new * 1e3:8.1f} ms   {a_old / a_new:5.2f} x   (goal: new <= 15 ms)")
@@ -290,8 +296,8 @@ def main(argv: list[str] | None = None) -> int:
         old_real = old_cfg.replace(**({"train.threads": THREADS_BEFORE[args.preset]} if args.preset in THREADS_BEFORE else {}))
         old_r, new_r = real_train_rates(cfg, old_real, args.workdir, max(args.train_steps, 50))
         print(f"[4] train stage on {args.workdir}'s keyframes ({max(args.train_steps, 50)} steps each, alternated, wall-clock): "
-              f"old (train.threads={old_real.train.threads}, {old_real.train.precision}) "
-              f"{' / '.join(f'{r:.2f}' for r in old_r)} steps/s, new (train.threads={cfg.train.threads}, {cfg.train.precision}) "
+              f"old (train.threads={old_real.train.threads}, {old_real.train.precision}, point_views={old_real.train.point_views}) "
+              f"{' / '.join(f'{r:.2f}' for r in old_r)} steps/s, new (train.threads={cfg.train.threads}, {cfg.train.precision}, point_views={cfg.train.point_views}) "
               f"{' / '.join(f'{r:.2f}' for r in new_r)}: {statistics.median(new_r) / statistics.median(old_r):.2f} x (goal >= 2x)")
     if args.only_levers:
         return 0

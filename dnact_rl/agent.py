@@ -21,7 +21,7 @@ policy MLP with the instruction FiLM and the vote-pooled heads).
 """
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
@@ -142,11 +142,12 @@ class PointEncoder(nn.Module):
         self.register_buffer("centre", (b[0] + b[1]) / 2, persistent=False)
         self.register_buffer("half_extent", (b[1] - b[0]) / 2, persistent=False)
 
-    def forward(self, points: Tensor, point_rgb: Tensor) -> Tensor:
+    def forward(self, points: Tensor, point_rgb: Tensor, plan: Mapping[str, Tensor] | None = None) -> Tensor:
+        """``plan``: the points' neighbour indices computed beforehand (``keys.POINT_PLAN``), else searched here."""
         if point_rgb.shape != points.shape:
             raise ValueError(f"expected point_rgb of shape {tuple(points.shape)} (like points), got {tuple(point_rgb.shape)}")
         feats = torch.cat([point_rgb.to(points.dtype), (points - self.centre) / self.half_extent], dim=-1)
-        return self.pointnext(points, feats)
+        return self.pointnext(points, feats, plan)
 
 
 class DNActModel(nn.Module):
@@ -247,23 +248,28 @@ class DiffusionActionSampler(nn.Module):
 
 
 # ----------------------------------------------------------------------------- TensorDict wiring
-def make_network(cfg: DNActConfig, model: DNActModel, encoder: nn.Module | None = None) -> TensorDictSequential:
+def make_network(cfg: DNActConfig, model: DNActModel, encoder: nn.Module | None = None,
+                 planned: bool = False) -> TensorDictSequential:
     """The training network: ``POINTS, POINT_RGB, [SEMANTIC_FEATURES], LANG_EMB, PROPRIO`` → v_p, v_f, Q outputs.
 
     With ``encoder`` given (recompute path, e.g. with augmentation) it starts with
     :class:`SemanticFeatures` reading ``POINT_MAP, POINT_MASK, RGB, POINTS``; otherwise it
-    reads cached ``SEMANTIC_FEATURES`` (unless the variant learns from scratch).
+    reads cached ``SEMANTIC_FEATURES`` (unless the variant learns from scratch). ``planned``: PointNeXt and
+    the fusion decoder also read the points' neighbour indices (``POINT_PLAN``, ``train.point_views``)
+    instead of searching them.
     """
     parts: list[TensorDictModule] = []
     if encoder is not None and cfg.variant.use_pretrained_encoder:
         parts.append(semantic_module(cfg, encoder))
     if model.instruction_whitening is not None:
         parts.append(TensorDictModule(model.instruction_whitening, in_keys=[K.LANG_EMB], out_keys=[K.INSTRUCTION_CODE]))
-    parts.append(TensorDictModule(model.point_encoder, in_keys=[K.POINTS, K.POINT_RGB], out_keys=[K.POINT_FEATURES]))
-    fusion_in = [K.POINTS, K.POINT_FEATURES, instruction_key(cfg), K.PROPRIO]
+    plan = {K.POINT_PLAN: "plan"} if planned else {}
+    parts.append(TensorDictModule(model.point_encoder, in_keys={K.POINTS: "points", K.POINT_RGB: "point_rgb"} | plan,
+                                  out_to_in_map=False, out_keys=[K.POINT_FEATURES]))
+    fusion_in = {K.POINTS: "xyz", K.POINT_FEATURES: "point_features", instruction_key(cfg): "lang_emb", K.PROPRIO: "proprio"}
     if cfg.variant.use_pretrained_encoder:
-        fusion_in.append(K.SEMANTIC_FEATURES)
-    parts.append(TensorDictModule(model.fusion, in_keys=fusion_in, out_keys=[K.FUSED_FEATURE]))
+        fusion_in[K.SEMANTIC_FEATURES] = "semantic_features"
+    parts.append(TensorDictModule(model.fusion, in_keys=fusion_in | plan, out_to_in_map=False, out_keys=[K.FUSED_FEATURE]))
     q_keys = [K.Q_TRANS, K.Q_ROT, K.Q_OPEN, K.Q_COLLISION] + ([K.VOTE_LOGITS] if cfg.policy.translation == "point_vote" else [])
     parts.append(TensorDictModule(model.heads, in_keys=head_in_keys(cfg), out_to_in_map=False,  # {td key: forward argument}
                                   out_keys=q_keys))

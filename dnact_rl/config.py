@@ -463,7 +463,7 @@ class TrainConfig(_Section):
 
     _section = "train"
     _retired = {"augment_recompute": True}  # augmentation recomputes v_s on the moved scene
-    _added = {"precision": "fp32"}
+    _added = {"precision": "fp32", "point_views": 0}
     batch_size: int = 32
     lr: float = 5e-4
     lr_schedule: str = "constant"  # paper: no scheduler; "cosine" decays lr to lr_min_ratio × lr at the last step
@@ -482,6 +482,10 @@ class TrainConfig(_Section):
     # Each keyframe stores point_pool × pointnext.num_points sampled points (with their cached v_s);
     # every step draws a fresh pointnext.num_points of them, so the policy never sees one fixed sample.
     point_pool: int = 1
+    # departure (0 = a fresh draw from the pool every step): this many fixed draws of pointnext.num_points points per
+    # keyframe, made once with the dataset together with their PointNeXt / fusion neighbour indices, so a step only
+    # picks one of them instead of searching neighbours (issue 22)
+    point_views: int = 0
     buffer_storage: str = "memmap"  # "memmap" (LazyMemmapStorage) or "memory" (LazyTensorStorage)
     # torch intra-op threads while training (0 = torch's default, one per core); small models on few cores train faster on one
     threads: int = 0
@@ -501,6 +505,8 @@ class TrainConfig(_Section):
         _check(self.lr_min_ratio <= 1.0, "train.lr_min_ratio", "must be <= 1", self.lr_min_ratio)
         _check(isinstance(self.augment, bool), "train.augment", "must be a bool", self.augment)
         _check(isinstance(self.point_pool, int) and self.point_pool >= 1, "train.point_pool", "must be an int >= 1", self.point_pool)
+        _check(isinstance(self.point_views, int) and not isinstance(self.point_views, bool) and self.point_views >= 0,
+               "train.point_views", "must be an int >= 0 (0 = a fresh draw every step)", self.point_views)
         _check(isinstance(self.augment_copies, int) and not isinstance(self.augment_copies, bool) and self.augment_copies >= 0,
                "train.augment_copies", "must be an int >= 0", self.augment_copies)
         _check(self.buffer_storage in ("memmap", "memory"), "train.buffer_storage", "must be 'memmap' or 'memory'", self.buffer_storage)
@@ -669,8 +675,10 @@ def tiny_config() -> DNActConfig:
         loss=LossConfig(vote_heatmap=1.0, rot_smoothing=1.0),
         # bf16 matmuls where the CPU has them, one torch thread: 6.7 -> 8.7 steps/s in the main job, success within the
         # intervals (docs/tiny-preset.md "Throughput, issue 22")
+        # 4 fixed point views per keyframe with their neighbours computed once: cached step 82 -> 66 ms, success within the
+        # intervals (docs/tiny-preset.md "Throughput, issue 22")
         train=TrainConfig(batch_size=16, lr=1e-3, lr_schedule="cosine", iterations=3000, checkpoint_every=1000, log_every=25, augment=False,
-                          point_pool=4, buffer_storage="memory", threads=1, precision="auto"),
+                          point_pool=4, point_views=4, buffer_storage="memory", threads=1, precision="auto"),
         # one trained policy, the paper's 25 test episodes per task; units of 5 episodes keep both workers busy
         eval=EvalConfig(episodes_per_task=25, seeds=(0,), validation_episodes=2, train_per_seed=False, unit_episodes=5),
     )
@@ -692,6 +700,8 @@ def paper_tasks_config() -> DNActConfig:
         # two checkpoints chosen between on validation (the best one is tested too)
         "train.checkpoint_every": 8000,
         "train.log_every": 50,
+        # fresh point draws every step, as the issue-26 units trained so far (point views unmeasured at this preset)
+        "train.point_views": 0,
     })
 
 

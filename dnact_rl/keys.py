@@ -49,6 +49,12 @@ POINTS = "points"
 POINT_RGB = "point_rgb"
 #: (N, D_s) float32 frozen 3D-encoder features trilinearly sampled at POINTS (paper: v_s, D_s = 64).
 SEMANTIC_FEATURES = "semantic_features"
+#: (V, N) int16 / int32 ``train.point_views`` fixed draws of N points from a training sample's point pool.
+POINT_VIEWS = "point_views"
+#: nested TensorDict of the neighbour indices PointNeXt and the fusion decoder search on POINTS
+#: (:meth:`dnact_rl.modules.pointnext.PointNeXt.plan`, :meth:`dnact_rl.modules.fusion.FusionDecoder.plan`):
+#: (V, ...) per training sample with ``POINT_VIEWS``, (...) per drawn view in a training batch.
+POINT_PLAN = "point_plan"
 
 # ----------------------------------------------------------------------------- actions / targets
 #: (9,) float32 keyframe action (see module docstring).

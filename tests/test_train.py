@@ -459,6 +459,85 @@ def test_training_runs_with_augmented_copies_and_their_v_s_cache(tmp_path):
     assert res.metrics["loss"] > 0
 
 
+# ----------------------------------------------------------------------------- fixed point views (train.point_views)
+def test_point_views_are_fixed_draws_of_the_pool_with_the_modules_own_neighbours():
+    from dnact_rl.train import with_point_views
+
+    cfg = smoke_cfg(**{"train.point_pool": 3, "train.point_views": 2})
+    data = synthetic_dataset(cfg, num_tasks=1, episodes_per_task=2, keyframes=2)
+    model = DNActModel(cfg, language_embed_dim=data[K.LANG_EMB].shape[-1], semantic_dim=4)
+    state = torch.get_rng_state()
+    out = with_point_views(data, cfg, model, chunk=3)  # chunks that do not divide the rows
+    assert torch.equal(torch.get_rng_state(), state)  # a private stream: the training RNG is untouched
+    rows, n, pool = data.shape[0], cfg.pointnext.num_points, data[K.POINTS].shape[-2]
+    views = out[K.POINT_VIEWS]
+    assert views.shape == (rows, 2, n) and views.dtype == torch.int16
+    for r in range(rows):
+        for v in range(2):
+            assert views[r, v].unique().numel() == n and int(views[r, v].max()) < pool
+    assert not torch.equal(views[:, 0], views[:, 1])
+    assert out[K.POINT_PLAN].batch_size == torch.Size([rows, 2])
+    pts = data[K.POINTS][1][views[1, 1].long()].unsqueeze(0)
+    want = model.point_encoder.pointnext.plan(pts) | model.fusion.plan(pts)
+    assert sorted(out[K.POINT_PLAN].keys()) == sorted(want)
+    for name, t in want.items():
+        assert torch.equal(out[K.POINT_PLAN][name][1, 1].to(t.dtype), t[0]), name
+    assert torch.equal(with_point_views(data, cfg, model)[K.POINT_VIEWS], views)  # same config → same views
+    assert not torch.equal(with_point_views(data, cfg.replace(**{"train.seed": 1}), model)[K.POINT_VIEWS], views)
+    with pytest.raises(Exception, match="train.point_views must be an int >= 0"):
+        smoke_cfg(**{"train.point_views": -1})
+
+
+def test_the_network_on_a_drawn_view_and_its_plan_equals_the_network_searching_neighbours():
+    from dnact_rl.train import draw_views, with_point_views
+
+    cfg = smoke_cfg(**{"train.point_pool": 2, "train.point_views": 3})
+    data = synthetic_dataset(cfg, num_tasks=2, episodes_per_task=1, keyframes=2)
+    data[K.SEMANTIC_FEATURES] = torch.randn(*data[K.POINTS].shape[:-1], 4)
+    torch.manual_seed(0)
+    model = DNActModel(cfg, language_embed_dim=data[K.LANG_EMB].shape[-1], semantic_dim=4)
+    viewed = with_point_views(data, cfg, model)
+    torch.manual_seed(5)
+    batch = draw_views(viewed)
+    assert batch[K.POINTS].shape == (data.shape[0], cfg.pointnext.num_points, 3)
+    assert K.POINT_VIEWS not in batch.keys()
+    with torch.no_grad():
+        planned = make_network(cfg, model, planned=True)(batch.clone())
+        searched = make_network(cfg, model)(batch.exclude(K.POINT_PLAN))
+    for key in (K.POINT_FEATURES, K.FUSED_FEATURE, K.Q_TRANS, K.Q_ROT):
+        assert torch.equal(planned[key], searched[key]), key
+    # the view's points, v_s and colours are one draw, picked by the global RNG
+    torch.manual_seed(5)
+    pick = torch.randint(3, (data.shape[0],))
+    for r in range(data.shape[0]):
+        i = viewed[K.POINT_VIEWS][r, pick[r]].long()
+        for key in (K.POINTS, K.POINT_RGB, K.SEMANTIC_FEATURES):
+            assert torch.equal(data[key][r][i], batch[key][r]), key
+        assert torch.equal(batch[K.POINT_PLAN]["fu0_ball"][r], viewed[K.POINT_PLAN]["fu0_ball"][r, pick[r]].long())
+
+
+def test_a_plan_of_another_leading_shape_is_refused():
+    cfg = smoke_cfg()
+    model = DNActModel(cfg, semantic_dim=4)
+    xyz = torch.rand(2, cfg.pointnext.num_points, 3)
+    plan = model.point_encoder.pointnext.plan(xyz[:1])
+    with pytest.raises(ValueError, match="leading shape"):
+        model.point_encoder(xyz, torch.rand_like(xyz), plan)
+
+
+def test_training_with_point_views_resumes_exactly(tmp_path, one_thread):
+    over = {"train.point_pool": 2, "train.point_views": 2, "train.checkpoint_every": 2, "train.lr_schedule": "constant"}
+    data = synthetic_dataset(smoke_cfg(**over), num_tasks=1, episodes_per_task=2, keyframes=2)
+    enc = VoxelUNet3D(smoke_cfg().encoder)
+    train_policy(smoke_cfg(**over, **{"train.iterations": 2}), data, tmp_path / "a", encoder=enc, progress=False)
+    resumed = train_policy(smoke_cfg(**over, **{"train.iterations": 4}), data, tmp_path / "a", encoder=enc, progress=False)
+    straight = train_policy(smoke_cfg(**over, **{"train.iterations": 4}), data, tmp_path / "b", encoder=enc, progress=False)
+    a, _ = load_checkpoint(resumed.checkpoint)
+    b, _ = load_checkpoint(straight.checkpoint)
+    for k in b["model"]:
+        assert torch.allclose(a["model"][k], b["model"][k], atol=1e-6, rtol=0), k
+
+
 def test_training_fits_the_instruction_whitening_and_the_checkpoint_keeps_it(tmp_path):
     from dnact_rl.train import load_model
 

@@ -14,11 +14,13 @@ centroid (xyz relative to the centroid mean) followed by max pooling.
 """
 from __future__ import annotations
 
+from typing import Mapping
+
 import torch
 from torch import Tensor, nn
 
 from dnact_rl.config import FusionConfig
-from dnact_rl.modules.pointnext import SetAbstraction, mlp
+from dnact_rl.modules.pointnext import SetAbstraction, flatten_plan, group, mlp
 
 
 class FusionDecoder(nn.Module):
@@ -52,8 +54,21 @@ class FusionDecoder(nn.Module):
             in_dim = w
         self.global_mlp = mlp([in_dim + 3, cfg.fused_dim], last_act=False)
 
+    @torch.no_grad()
+    def plan(self, xyz: Tensor) -> dict[str, Tensor]:
+        """The set abstractions' neighbour indices, from the points alone: xyz (B, N, 3) → ``fu{i}_centres`` (B, M_i)
+        and ``fu{i}_ball`` (B, M_i, k), indices into layer i's input points (what the forward computes without one)."""
+        out: dict[str, Tensor] = {}
+        p = xyz
+        for i, sa in enumerate(self.sa):
+            centres, ball, _ = sa.neighbourhood(p)
+            out[f"fu{i}_centres"], out[f"fu{i}_ball"] = centres, ball
+            p = group(p, centres.unsqueeze(-1)).squeeze(2)
+        return out
+
     def forward(self, xyz: Tensor, point_features: Tensor, lang_emb: Tensor, proprio: Tensor,
-                semantic_features: Tensor | None = None) -> Tensor:
+                semantic_features: Tensor | None = None, plan: Mapping[str, Tensor] | None = None) -> Tensor:
+        """``plan``: :meth:`plan` of ``xyz`` computed beforehand (leading shape as xyz's), used instead of searching."""
         if xyz.dim() < 2 or xyz.shape[-1] != 3:
             raise ValueError(f"expected xyz of shape (..., N, 3), got {tuple(xyz.shape)}")
         lead, N = xyz.shape[:-2], xyz.shape[-2]
@@ -81,9 +96,10 @@ class FusionDecoder(nn.Module):
         # point, so they enter its first layer once per sample (SetAbstraction's ``constant``), not as N copies
         h = torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]
         constant = torch.cat([lang, prop], dim=-1)
+        plan = flatten_plan(plan, lead) if plan is not None else self.plan(xyz)
         p = xyz
-        for sa in self.sa:
-            p, h = sa(p, h, constant)
+        for i, sa in enumerate(self.sa):
+            p, h = sa(p, h, constant, neighbours=(plan[f"fu{i}_centres"], plan[f"fu{i}_ball"]))
             constant = None
         rel = p - p.mean(dim=1, keepdim=True)
         v_f = self.global_mlp(torch.cat([rel, h], dim=-1)).amax(dim=1)

@@ -26,6 +26,10 @@ points (the same values bit for bit, so the same neighbours, without recomputing
 its nearest point the gradient goes to one copy instead of being split over identical ones,
 which sums to the same gradient of the shared source point).
 
+Every index the forward searches depends on the points only: :meth:`PointNeXt.plan` returns them, and a forward
+given that plan skips the search (``train.point_views`` computes the plans of fixed point views once, with the
+training dataset).
+
 Normalisation is ``LayerNorm`` over channels rather than PointNeXt's BatchNorm: every
 sample's output then depends on that sample only, so a batch of 1 at inference behaves as
 in training, resumed runs are exact, and DDP gradients equal single-process gradients.
@@ -34,6 +38,8 @@ Dimensions: ``B`` batch (any leading shape is flattened), ``N`` points, ``M`` ce
 ``k`` neighbours, ``C`` channels.
 """
 from __future__ import annotations
+
+from typing import Mapping
 
 import numpy as np
 import torch
@@ -409,14 +415,8 @@ class SetAbstraction(nn.Module):
     def sample(self, xyz: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
         """Centroids and their balls (no autograd): xyz (B, N, 3) → ``(new_xyz (B, M, 3), idx (B, M, k) into N,
         sq_dist (B, M, N) centroid × point squared distances, or None when over the chunk budget)``."""
-        N = xyz.shape[1]
-        m = self.num_centroids if self.num_centroids is not None else max(1, N // self.stride)
-        m = min(m, N)
-        centre_idx = farthest_point_sample(xyz, m)
-        new_xyz = group(xyz, centre_idx.unsqueeze(-1)).squeeze(2)  # (B, M, 3)
-        sq_dist = distance_matrix(new_xyz, xyz)
-        idx = ball_query(xyz, new_xyz, self.radius, self.num_neighbors, sq_dist)
-        return new_xyz, idx, sq_dist
+        centre_idx, idx, sq_dist = self.neighbourhood(xyz)
+        return group(xyz, centre_idx.unsqueeze(-1)).squeeze(2), idx, sq_dist
 
     def aggregate(self, xyz: Tensor, features: Tensor, new_xyz: Tensor, idx: Tensor, constant: Tensor | None = None) -> Tensor:
         """Shared MLP over each ball, max-pooled: xyz (B, N, 3), features (B, N, C_in), new_xyz (B, M, 3), idx (B, M, k)
@@ -425,8 +425,24 @@ class SetAbstraction(nn.Module):
         h = self.mlp(self.first(features, idx, rel, constant))  # (B, M, k, C_out)
         return h.max(dim=2).values
 
-    def forward(self, xyz: Tensor, features: Tensor, constant: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        new_xyz, idx, _ = self.sample(xyz)
+    def neighbourhood(self, xyz: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+        """:meth:`sample` as indices: xyz (B, N, 3) → ``(centre_idx (B, M) into N, idx (B, M, k) into N, sq_dist)``."""
+        N = xyz.shape[1]
+        m = self.num_centroids if self.num_centroids is not None else max(1, N // self.stride)
+        centre_idx = farthest_point_sample(xyz, min(m, N))
+        new_xyz = group(xyz, centre_idx.unsqueeze(-1)).squeeze(2)
+        sq_dist = distance_matrix(new_xyz, xyz)
+        return centre_idx, ball_query(xyz, new_xyz, self.radius, self.num_neighbors, sq_dist), sq_dist
+
+    def forward(self, xyz: Tensor, features: Tensor, constant: Tensor | None = None,
+                neighbours: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor]:
+        """``neighbours``: ``(centre_idx (B, M), idx (B, M, k))`` of :meth:`neighbourhood` computed beforehand
+        (:meth:`PointNeXt.plan`, :meth:`~dnact_rl.modules.fusion.FusionDecoder.plan`), used instead of searching them again."""
+        if neighbours is None:
+            new_xyz, idx, _ = self.sample(xyz)
+        else:
+            centre_idx, idx = neighbours
+            new_xyz = group(xyz, centre_idx.unsqueeze(-1)).squeeze(2)
         return new_xyz, self.aggregate(xyz, features, new_xyz, idx, constant)
 
 
@@ -448,8 +464,14 @@ class InvResMLP(nn.Module):
                                        nn.Linear(dim * expansion, dim), nn.LayerNorm(dim))
         self.act = nn.ReLU(inplace=True)
 
-    def forward(self, xyz: Tensor, features: Tensor) -> Tensor:
-        idx = ball_query(xyz, xyz, self.radius, self.num_neighbors)
+    def neighbourhood(self, xyz: Tensor) -> Tensor:
+        """The block's balls: xyz (B, N, 3) → idx (B, N, k) into N."""
+        return ball_query(xyz, xyz, self.radius, self.num_neighbors)
+
+    def forward(self, xyz: Tensor, features: Tensor, idx: Tensor | None = None) -> Tensor:
+        """``idx``: (B, N, k) balls of :meth:`neighbourhood` computed beforehand, used instead of searching them."""
+        if idx is None:
+            idx = self.neighbourhood(xyz)
         rel = _relative(xyz, idx, xyz, self.radius)
         h = self.local(self.first(features, idx, rel)).max(dim=2).values
         return self.act(features + self.pointwise(h))
@@ -468,9 +490,14 @@ class FeaturePropagation(nn.Module):
         self.k = k
         self.mlp = mlp([coarse_dim + skip_dim, out_dim, out_dim])
 
+    def neighbourhood(self, fine_xyz: Tensor, coarse_xyz: Tensor, sq_dist: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """The interpolation's neighbours: ``(sq_dist (B, N, k), idx (B, N, k) into M)``, nearest first."""
+        return knn(coarse_xyz, fine_xyz, self.k, sq_dist)
+
     def forward(self, fine_xyz: Tensor, fine_features: Tensor, coarse_xyz: Tensor, coarse_features: Tensor,
-                sq_dist: Tensor | None = None) -> Tensor:
-        d, idx = knn(coarse_xyz, fine_xyz, self.k, sq_dist)
+                sq_dist: Tensor | None = None, neighbours: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        """``neighbours``: :meth:`neighbourhood` computed beforehand, used instead of searching them."""
+        d, idx = self.neighbourhood(fine_xyz, coarse_xyz, sq_dist) if neighbours is None else neighbours
         w = 1.0 / (d.sqrt() + 1e-8)
         w = w / w.sum(-1, keepdim=True)
         interp = (group(coarse_features, idx) * w.unsqueeze(-1).to(coarse_features.dtype)).sum(2)
@@ -507,7 +534,31 @@ class PointNeXt(nn.Module):
         self.up = nn.ModuleList(FeaturePropagation(widths[s + 1], widths[s], widths[s]) for s in reversed(range(cfg.num_stages)))
         self.head = nn.Linear(w, w)
 
-    def forward(self, xyz: Tensor, features: Tensor) -> Tensor:
+    @torch.no_grad()
+    def plan(self, xyz: Tensor) -> dict[str, Tensor]:
+        """Every neighbour index the forward uses, from the points alone (no autograd).
+
+        ``xyz (B, N, 3) →`` per stage ``s``: ``pn{s}_centres`` (B, M_s) and ``pn{s}_ball`` (B, M_s, k) (the set
+        abstraction, indices into the stage's input points), ``pn{s}_block{b}`` (B, M_s, k) (each InvResMLP block),
+        ``pn{s}_up_idx`` / ``pn{s}_up_d`` (B, N_s, 3) (the propagation back onto the stage's input points: indices
+        into its centroids and squared distances). The forward computes exactly this when it is not given a plan.
+        """
+        _check_xyz("xyz", xyz)
+        out: dict[str, Tensor] = {}
+        p = xyz
+        for s, (sa, blocks, fp) in enumerate(zip(self.down, self.blocks, reversed(self.up))):
+            centres, ball, sq_dist = sa.neighbourhood(p)
+            new_p = group(p, centres.unsqueeze(-1)).squeeze(2)
+            out[f"pn{s}_centres"], out[f"pn{s}_ball"] = centres, ball
+            for b, block in enumerate(blocks):
+                out[f"pn{s}_block{b}"] = block.neighbourhood(new_p)
+            out[f"pn{s}_up_d"], out[f"pn{s}_up_idx"] = fp.neighbourhood(p, new_p, sq_dist.transpose(1, 2) if sq_dist is not None else None)
+            p = new_p
+        return out
+
+    def forward(self, xyz: Tensor, features: Tensor, plan: Mapping[str, Tensor] | None = None) -> Tensor:
+        """``plan``: :meth:`plan` of these points computed beforehand (any leading shape, as xyz's), used instead
+        of searching the neighbours again — the same output."""
         if xyz.shape[-1] != 3 or xyz.dim() < 2:
             raise ValueError(f"expected xyz of shape (..., N, 3), got {tuple(xyz.shape)}")
         if features.shape[:-1] != xyz.shape[:-1] or features.shape[-1] != self.in_dim:
@@ -515,22 +566,32 @@ class PointNeXt(nn.Module):
         lead = xyz.shape[:-2]
         N = xyz.shape[-2]
         xyz = xyz.reshape(-1, N, 3)
+        plan = self.plan(xyz) if plan is None else flatten_plan(plan, lead)
         h = self.stem(features.reshape(-1, N, self.in_dim))
         levels = [(xyz, h)]
-        distances = []  # per stage: (B, M, N) centroid × input-point squared distances, or None
-        for sa, blocks in zip(self.down, self.blocks):
+        for s, (sa, blocks) in enumerate(zip(self.down, self.blocks)):
             p, f = levels[-1]
-            new_p, idx, sq_dist = sa.sample(p)
-            f = sa.aggregate(p, f, new_p, idx)
-            for block in blocks:
-                f = block(new_p, f)
+            new_p, f = sa(p, f, neighbours=(plan[f"pn{s}_centres"], plan[f"pn{s}_ball"]))
+            for b, block in enumerate(blocks):
+                f = block(new_p, f, plan[f"pn{s}_block{b}"])
             levels.append((new_p, f))
-            distances.append(sq_dist)
         p, f = levels[-1]
-        for fp, (fine_p, fine_f), sq_dist in zip(self.up, reversed(levels[:-1]), reversed(distances)):
-            f = fp(fine_p, fine_f, p, f, sq_dist.transpose(1, 2) if sq_dist is not None else None)
+        for s, fp, (fine_p, fine_f) in zip(reversed(range(len(self.up))), self.up, reversed(levels[:-1])):
+            f = fp(fine_p, fine_f, p, f, neighbours=(plan[f"pn{s}_up_d"], plan[f"pn{s}_up_idx"]))
             p = fine_p
         return self.head(f).reshape(*lead, N, -1)
+
+
+def flatten_plan(plan: Mapping[str, Tensor], lead: tuple[int, ...] | torch.Size) -> dict[str, Tensor]:
+    """A plan's tensors with their ``lead`` leading dimensions flattened into one (indices as int64)."""
+    out = {}
+    for name in plan.keys():
+        t = plan[name]
+        if tuple(t.shape[:len(lead)]) != tuple(lead):
+            raise ValueError(f"plan tensor {name!r} has shape {tuple(t.shape)}, expected the leading shape {tuple(lead)}")
+        t = t.reshape(-1, *t.shape[len(lead):])
+        out[name] = t if t.is_floating_point() else t.long()
+    return out
 
 
 def num_parameters(module: nn.Module, trainable_only: bool = False) -> int:

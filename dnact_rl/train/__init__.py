@@ -41,8 +41,10 @@ from dnact_rl.train.dataset import (
     augment_batch,
     augmented_copies,
     compute_semantic_features,
+    draw_views,
     subsample_points,
     training_dataset,
+    with_point_views,
 )
 from dnact_rl.train.distributed import DistInfo, setup_distributed, wrap_ddp
 from dnact_rl.train.loop import (
@@ -75,6 +77,8 @@ __all__ = [
     "read_history",
     "setup_distributed",
     "subsample_points",
+    "with_point_views",
+    "draw_views",
     "train_policy",
     "train_step",
     "training_dataset",

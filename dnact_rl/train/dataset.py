@@ -8,7 +8,7 @@ from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torch import nn
+from torch import Tensor, nn
 
 from dnact_rl import keys as K
 from dnact_rl.agent import SemanticFeatures
@@ -56,6 +56,61 @@ def training_dataset(store_dir: str | Path, cfg: DNActConfig, language_encoder: 
 
     pooled = cfg.replace(**{"pointnext.num_points": cfg.pointnext.num_points * cfg.train.point_pool})
     return build_keyframe_dataset(store_dir, pooled, language_encoder, **kwargs)
+
+
+def with_point_views(dataset: TensorDictBase, cfg: DNActConfig, model: Any, chunk: int = 64) -> TensorDictBase:
+    """``dataset`` with ``train.point_views`` fixed draws of ``pointnext.num_points`` points from every sample's
+    point pool and the neighbour indices PointNeXt and the fusion decoder search on them, computed once.
+
+    Adds ``POINT_VIEWS`` (R, V, N) (indices into the pool, int16 where the pool allows) and ``POINT_PLAN``, a nested
+    TensorDict of batch size (R, V) (``model.point_encoder.pointnext.plan`` and ``model.fusion.plan`` of each
+    view's points: they depend on the points and the config only, not on the weights). Drawn from a private RNG
+    stream seeded by ``train.seed``, so the same config gives the same views. :func:`draw_views` picks one per step.
+    """
+    views_per_sample, n = int(cfg.train.point_views), int(cfg.pointnext.num_points)
+    if views_per_sample < 1:
+        raise ValueError(f"with_point_views needs train.point_views >= 1, got {views_per_sample}")
+    points = dataset[K.POINTS]
+    rows, pool = points.shape[0], points.shape[-2]
+    if pool < n:
+        raise ValueError(f"dataset POINTS has {pool} points per sample, fewer than pointnext.num_points={n}")
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(cfg.train.seed) + 15_485_863)
+        views = torch.rand(rows, views_per_sample, pool).topk(n, dim=-1, largest=False, sorted=True).indices
+    index_dtype = torch.int16 if pool <= torch.iinfo(torch.int16).max else torch.int32
+    parts: dict[str, list[Tensor]] = {}
+    for s in range(0, rows, chunk):
+        v = views[s:s + chunk]  # (r, V, N)
+        pts = points[s:s + chunk].unsqueeze(1).expand(-1, views_per_sample, -1, -1)
+        pts = torch.gather(pts, 2, v.unsqueeze(-1).expand(*v.shape, 3)).reshape(-1, n, 3)
+        plan = model.point_encoder.pointnext.plan(pts) | model.fusion.plan(pts)
+        for name, t in plan.items():
+            t = t.reshape(v.shape[0], views_per_sample, *t.shape[1:])
+            parts.setdefault(name, []).append(t if t.is_floating_point() else t.to(index_dtype))
+    out = dataset.clone(False)
+    out[K.POINT_VIEWS] = views.to(index_dtype)
+    out[K.POINT_PLAN] = TensorDict({name: torch.cat(ts) for name, ts in parts.items()}, batch_size=[rows, views_per_sample])
+    return out
+
+
+def draw_views(batch: TensorDictBase) -> TensorDictBase:
+    """One of each sample's ``POINT_VIEWS`` (:func:`with_point_views`), drawn uniformly with the (checkpointed)
+    global torch RNG: its ``POINTS``, ``POINT_RGB`` and cached ``SEMANTIC_FEATURES`` and its ``POINT_PLAN``
+    (indices as int64), in place of the sample's pool and all of its views."""
+    views = batch[K.POINT_VIEWS]
+    b, count = views.shape[:2]
+    rows = torch.arange(b)
+    pick = torch.randint(count, (b,))
+    idx = views[rows, pick].long()  # (B, N)
+    out = batch.exclude(K.POINT_VIEWS, K.POINT_PLAN)
+    for key in (K.POINTS, K.POINT_RGB, K.SEMANTIC_FEATURES):
+        if key in batch.keys():
+            v = batch[key]
+            out.set(key, torch.gather(v, -2, idx.unsqueeze(-1).expand(*idx.shape, v.shape[-1])))
+    plan = batch[K.POINT_PLAN]
+    out.set(K.POINT_PLAN, TensorDict({name: (t[rows, pick] if t.is_floating_point() else t[rows, pick].long())
+                                      for name, t in plan.items()}, batch_size=[b]))
+    return out
 
 
 def subsample_points(batch: TensorDictBase, num_points: int) -> TensorDictBase:

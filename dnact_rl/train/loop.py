@@ -34,7 +34,8 @@ from dnact_rl.train.checkpoints import (
     _truncate_history,
     read_history,
 )
-from dnact_rl.train.dataset import augment_batch, augmented_copies, compute_semantic_features, subsample_points
+from dnact_rl.train.dataset import (augment_batch, augmented_copies, compute_semantic_features, draw_views, subsample_points,
+                                    with_point_views)
 from dnact_rl.train.distributed import setup_distributed, wrap_ddp
 
 log = logging.getLogger(__name__)
@@ -185,7 +186,12 @@ def _train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path
     semantic = None
     if use_vs and encoder is not None:
         semantic = encoder if isinstance(encoder, SemanticFeatures) else SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution)
-    network = make_network(cfg, model, semantic if recompute else None)
+    views = cfg.train.point_views
+    if views:
+        t0 = time.perf_counter()
+        dataset = with_point_views(dataset, cfg, model)
+        log.info("%d fixed point views per keyframe sample and their neighbours in %.1f s", views, time.perf_counter() - t0)
+    network = make_network(cfg, model, semantic if recompute else None, planned=bool(views))
     precision, precision_why = autocast_dtype(cfg.train.precision, device.type)
     log.info("training arithmetic: %s", precision_why)
     loss = DNActLoss(network, model.noise_predictor, weights=cfg.loss, diffusion=cfg.diffusion, autocast=precision).to(device)
@@ -240,7 +246,7 @@ def _train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path
     saved_any = resumed_from is not None
     for step in range(start + 1, iterations + 1):
         t0 = time.perf_counter()
-        batch = subsample_points(buffer.sample(), cfg.pointnext.num_points)
+        batch = draw_views(buffer.sample()) if views else subsample_points(buffer.sample(), cfg.pointnext.num_points)
         if augment:
             batch = augment_batch(batch, cfg)
         batch = batch.to(device)

@@ -56,7 +56,7 @@ def _ref_grouped(first, rest, features, xyz, centres, idx, radius):
     return rest(_ref_group(first.feature(features), idx) + first.offset(rel)).amax(dim=2)
 
 
-def _ref_set_abstraction(sa, xyz, features, constant=None):
+def _ref_set_abstraction(sa, xyz, features, constant=None, neighbours=None):  # searches its own neighbours
     N = xyz.shape[1]
     if constant is not None:  # the per-sample channels as N copies, concatenated (the fusion's way before ``constant``)
         features = torch.cat([features, constant.unsqueeze(1).expand(-1, N, -1)], dim=-1)
@@ -80,7 +80,7 @@ def _ref_feature_propagation(fp, fine_xyz, fine_features, coarse_xyz, coarse_fea
     return fp.mlp(torch.cat([interp, fine_features], dim=-1))
 
 
-def _ref_pointnext(net, xyz, features):
+def _ref_pointnext(net, xyz, features, plan=None):  # searches its own neighbours
     lead, N = xyz.shape[:-2], xyz.shape[-2]
     xyz = xyz.reshape(-1, N, 3)
     levels = [(xyz, net.stem(features.reshape(-1, N, net.in_dim)))]

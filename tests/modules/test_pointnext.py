@@ -104,3 +104,20 @@ def test_pointnext_rejects_bad_shapes():
         net(torch.rand(2, 64, 3), torch.rand(2, 64, 5))
     with pytest.raises(ValueError, match=r"expected xyz of shape \(B, N, 3\)"):
         farthest_point_sample(torch.rand(64, 6), 4)
+
+
+def test_forward_with_its_plan_equals_forward_searching_neighbours():
+    """PointNeXt.plan is every neighbour index the forward uses: given it, the same output and gradients."""
+    cfg = PointNeXtConfig(num_points=128, width=8, num_stages=2, stride=4, radius=0.1, num_neighbors=6, blocks_per_stage=2)
+    net = PointNeXt(cfg, in_dim=6)
+    xyz = torch.rand(2, 3, 128, 3) * 0.4  # leading shape (2, 3)
+    feats = torch.rand(2, 3, 128, 6, requires_grad=True)
+    plan = net.plan(xyz.reshape(6, 128, 3))
+    assert plan["pn0_centres"].shape == (6, 32) and plan["pn0_ball"].shape == (6, 32, 6)
+    assert plan["pn1_block1"].shape == (6, 8, 6) and plan["pn0_up_idx"].shape == (6, 128, 3)
+    lead_plan = {k: v.reshape(2, 3, *v.shape[1:]) for k, v in plan.items()}
+    a = net(xyz, feats, lead_plan)
+    ga, = torch.autograd.grad(a.square().sum(), feats)
+    b = net(xyz, feats)
+    gb, = torch.autograd.grad(b.square().sum(), feats)
+    assert torch.equal(a, b) and torch.equal(ga, gb)
