@@ -96,7 +96,7 @@ class FusionDecoder(nn.Module):
         # point, so they enter its first layer once per sample (SetAbstraction's ``constant``), not as N copies
         h = torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]
         constant = torch.cat([lang, prop], dim=-1)
-        plan = flatten_plan(plan, lead) if plan is not None else self.plan(xyz)
+        plan = flatten_plan(plan, lead, "fu") if plan is not None else self.plan(xyz)
         p = xyz
         for i, sa in enumerate(self.sa):
             p, h = sa(p, h, constant, neighbours=(plan[f"fu{i}_centres"], plan[f"fu{i}_ball"]))

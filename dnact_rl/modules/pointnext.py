@@ -566,7 +566,7 @@ class PointNeXt(nn.Module):
         lead = xyz.shape[:-2]
         N = xyz.shape[-2]
         xyz = xyz.reshape(-1, N, 3)
-        plan = self.plan(xyz) if plan is None else flatten_plan(plan, lead)
+        plan = self.plan(xyz) if plan is None else flatten_plan(plan, lead, "pn")
         h = self.stem(features.reshape(-1, N, self.in_dim))
         levels = [(xyz, h)]
         for s, (sa, blocks) in enumerate(zip(self.down, self.blocks)):
@@ -582,10 +582,13 @@ class PointNeXt(nn.Module):
         return self.head(f).reshape(*lead, N, -1)
 
 
-def flatten_plan(plan: Mapping[str, Tensor], lead: tuple[int, ...] | torch.Size) -> dict[str, Tensor]:
-    """A plan's tensors with their ``lead`` leading dimensions flattened into one (indices as int64)."""
+def flatten_plan(plan: Mapping[str, Tensor], lead: tuple[int, ...] | torch.Size, prefix: str = "") -> dict[str, Tensor]:
+    """The plan's tensors whose names start with ``prefix`` (one module's), their ``lead`` leading dimensions
+    flattened into one (indices as int64)."""
     out = {}
     for name in plan.keys():
+        if not name.startswith(prefix):
+            continue
         t = plan[name]
         if tuple(t.shape[:len(lead)]) != tuple(lead):
             raise ValueError(f"plan tensor {name!r} has shape {tuple(t.shape)}, expected the leading shape {tuple(lead)}")

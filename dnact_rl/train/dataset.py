@@ -102,11 +102,7 @@ def draw_views(batch: TensorDictBase) -> TensorDictBase:
     rows = torch.arange(b)
     pick = torch.randint(count, (b,))
     idx = views[rows, pick].long()  # (B, N)
-    out = batch.exclude(K.POINT_VIEWS, K.POINT_PLAN)
-    for key in (K.POINTS, K.POINT_RGB, K.SEMANTIC_FEATURES):
-        if key in batch.keys():
-            v = batch[key]
-            out.set(key, torch.gather(v, -2, idx.unsqueeze(-1).expand(*idx.shape, v.shape[-1])))
+    out = _gather_points(batch, batch.exclude(K.POINT_VIEWS, K.POINT_PLAN), idx)
     plan = batch[K.POINT_PLAN]
     out.set(K.POINT_PLAN, TensorDict({name: (t[rows, pick] if t.is_floating_point() else t[rows, pick].long())
                                       for name, t in plan.items()}, batch_size=[b]))
@@ -125,7 +121,12 @@ def subsample_points(batch: TensorDictBase, num_points: int) -> TensorDictBase:
     # the num_points smallest of uniform keys, ascending: argsort()[..., :num_points]'s indices (ties have probability 0)
     # by a partial sort, 2.7x faster at 512 of 2048
     idx = torch.rand(*lead, pool).topk(num_points, dim=-1, largest=False, sorted=True).indices
-    out = batch.clone(False)
+    return _gather_points(batch, batch.clone(False), idx)
+
+
+def _gather_points(batch: TensorDictBase, out: TensorDictBase, idx: Tensor) -> TensorDictBase:
+    """``out`` with ``batch``'s per-point keys (``POINTS``, ``POINT_RGB``, cached ``SEMANTIC_FEATURES``) at the points
+    ``idx`` (..., N) of each sample's pool, the same indices for every key."""
     for key in (K.POINTS, K.POINT_RGB, K.SEMANTIC_FEATURES):
         if key in batch.keys():
             v = batch[key]
