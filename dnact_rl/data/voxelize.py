@@ -17,8 +17,8 @@ volumes with that same layout.
 
 Voxel ``i`` along an axis covers ``[lower + i·s, lower + (i+1)·s)`` with
 ``s = (upper - lower) / R``; a point exactly on the upper face goes to the last voxel.
-Points outside the bounds or with ``mask == False`` are ignored. Everything is one
-``scatter_add`` over all points of the batch (no python loop over points).
+Points outside the bounds, not finite or with ``mask == False`` are ignored. Everything is one
+``index_add`` over the batch's points inside the grid (no python loop over points).
 """
 from __future__ import annotations
 
@@ -74,26 +74,25 @@ def voxelize(points: Tensor, rgb: Tensor, mask: Tensor | None, bounds: BoundsLik
     points = points.to(torch.float32)
     colours = rgb.to(torch.float32) / 255.0 if rgb.dtype == torch.uint8 else rgb.to(torch.float32)
 
-    inside = mask.to(torch.bool) & ((points >= lower) & (points <= upper)).all(-1) & torch.isfinite(points).all(-1)
-    idx = ((points - lower) / (upper - lower) * R).floor().long().clamp_(0, R - 1)  # (B, N, 3)
-    flat = ((idx[..., 0] * R + idx[..., 1]) * R + idx[..., 2])  # (B, N)
-    flat = flat + torch.arange(B, device=device).unsqueeze(1) * (R ** 3)
-    values = torch.cat([points, colours, torch.ones(B, N, 1, device=device)], dim=-1)  # (B, N, 7)
-    values = values * inside.unsqueeze(-1)
-    flat = torch.where(inside, flat, torch.zeros_like(flat))  # masked points add zeros to voxel 0
-
-    sums = torch.zeros(B * R ** 3, 7, device=device)
-    sums.index_add_(0, flat.reshape(-1), values.reshape(-1, 7))
-    sums = sums.view(B, R, R, R, 7)
-    count = sums[..., 6:7]
-    occupied = (count > 0).to(torch.float32)
-    means = sums[..., :6] / count.clamp_min(1.0)
-
+    # NaN and ±inf compare False, so the bounds test also drops non-finite points
+    inside = mask.to(torch.bool) & ((points >= lower) & (points <= upper)).all(-1)
+    batch, _ = inside.nonzero(as_tuple=True)  # only the points that land in the grid are scattered
+    pts = points[inside]
+    idx = ((pts - lower) / (upper - lower) * R).floor().long().clamp_(0, R - 1)  # (M, 3)
+    voxel = (idx[:, 0] * R + idx[:, 1]) * R + idx[:, 2]  # (M,)
+    values = torch.cat([pts, colours[inside], torch.ones(len(pts), 1, device=device)], dim=-1)  # (M, 7)
+    # channels 0-6 summed straight into the channel-first grid: element (b, c, v) at (b·10 + c)·R³ + v
+    target = (batch * 10).unsqueeze(1) + torch.arange(7, device=device)  # (M, 7)
+    grid = torch.zeros(B, 10, R, R, R, device=device)
+    grid.view(-1).index_add_(0, (target * R ** 3 + voxel.unsqueeze(1)).reshape(-1), values.reshape(-1))
+    count = grid[:, 6:7]
+    grid[:, :6] /= count.clamp_min(1.0)
+    grid[:, 6:7] = count > 0
     centres = (torch.arange(R, device=device, dtype=torch.float32) + 0.5) / R
-    cx, cy, cz = torch.meshgrid(centres, centres, centres, indexing="ij")
-    coords = torch.stack([cx, cy, cz], dim=-1).expand(B, R, R, R, 3)
-    grid = torch.cat([means, occupied, coords], dim=-1)  # (B, R, R, R, 10)
-    return grid.permute(0, 4, 1, 2, 3).contiguous()
+    grid[:, 7] = centres.view(R, 1, 1)
+    grid[:, 8] = centres.view(1, R, 1)
+    grid[:, 9] = centres.view(1, 1, R)
+    return grid
 
 
 def voxelize_observation(point_map: Tensor, point_mask: Tensor, rgb: Tensor, bounds: BoundsLike, resolution: int) -> Tensor:

@@ -54,6 +54,44 @@ def conv3d(conv: nn.Conv3d, x: Tensor) -> Tensor:
     return conv(x)
 
 
+#: the smallest spatial size (voxels of one channel) at which oneDNN's transposed convolution beats PyTorch's native
+#: kernel for the batch-1 inputs the heuristic above sends there (measured here at 32³: 16³ inputs 4.8 vs 3.2 ms a
+#: block, 8³ equal, 4³ and below slower through oneDNN's fixed cost)
+ONEDNN_TRANSPOSED_MIN_VOXELS = 4096
+
+
+def _has_mkldnn_op(name: str) -> bool:
+    try:
+        getattr(torch.ops.mkldnn, name)
+    except (AttributeError, RuntimeError):
+        return False
+    return True
+
+
+#: whether this torch build has oneDNN's transposed convolution op (x86 builds do)
+ONEDNN_TRANSPOSED_AVAILABLE = _has_mkldnn_op("_convolution_transpose_pointwise")
+
+
+def conv_transpose3d(conv: nn.ConvTranspose3d, x: Tensor, output_size: tuple[int, ...] | None = None) -> Tensor:
+    """``conv(x, output_size)``, through oneDNN for the inputs PyTorch would send to its native kernel (batch-1 float32
+    CPU, :data:`NATIVE_CONV_LIMIT`) when they are large enough to pay (:data:`ONEDNN_TRANSPOSED_MIN_VOXELS`) and no
+    gradient is needed (oneDNN's op has no backward): the frozen encoder's forward in the actor and the v_s cache."""
+    if (ONEDNN_TRANSPOSED_AVAILABLE and not torch.is_grad_enabled() and x.device.type == "cpu"
+            and x.dtype == torch.float32 and conv.weight.dtype == torch.float32 and conv.padding_mode == "zeros"
+            and isinstance(conv.padding, tuple) and x.dim() == 5
+            and x.shape[0] * x.shape[1] * x.shape[2] * x.shape[3] <= NATIVE_CONV_LIMIT
+            and x.shape[2:].numel() >= ONEDNN_TRANSPOSED_MIN_VOXELS
+            and torch.backends.mkldnn.is_available() and torch.backends.mkldnn.enabled):
+        k, s, p, d = conv.kernel_size, conv.stride, conv.padding, conv.dilation
+        natural = [(n - 1) * si - 2 * pi + di * (ki - 1) + 1 for n, ki, si, pi, di in zip(x.shape[2:], k, s, p, d)]
+        size = list(output_size)[-3:] if output_size is not None else [n + o for n, o in zip(natural, conv.output_padding)]
+        extra = [int(o) - n for o, n in zip(size, natural)]
+        if all(0 <= e < max(si, di) for e, si, di in zip(extra, s, d)):  # what nn.ConvTranspose3d accepts
+            return torch.ops.mkldnn._convolution_transpose_pointwise(x.contiguous(), conv.weight, conv.bias, list(p), extra,
+                                                                      list(s), list(d), conv.groups, "none", [], "")
+    return conv(x, output_size=output_size)
+
+
 class ConvBlock3d(nn.Module):
     """Conv3d (or ConvTranspose3d) → BatchNorm3d → LeakyReLU. (B, C_in, X, Y, Z) → (B, C_out, X', Y', Z')."""
 
@@ -67,7 +105,7 @@ class ConvBlock3d(nn.Module):
 
     def forward(self, x: Tensor, output_size: tuple[int, ...] | None = None) -> Tensor:
         if self.transposed:
-            x = self.conv(x, output_size=output_size)
+            x = conv_transpose3d(self.conv, x, output_size)
         else:
             x = conv3d(self.conv, x)
         return self.act(self.norm(x))

@@ -34,6 +34,16 @@ def test_masked_and_out_of_bounds_points_are_ignored():
     torch.testing.assert_close(grid[0, 0:3, 2, 2, 2], torch.tensor([0.0, 0.0, 0.5]))
 
 
+def test_non_finite_points_leave_every_voxel_finite():
+    """A NaN or infinite point, masked or not, adds nothing anywhere (it once poisoned voxel 0's mean through NaN · 0)."""
+    nan, inf = float("nan"), float("inf")
+    pts = torch.tensor([[[nan, nan, nan], [0.0, inf, 0.5], [-inf, 0.0, 0.5], [0.2, 0.2, 0.2], [nan, 0.0, 0.0]]])
+    grid = voxelize(pts, torch.ones(1, 5, 3), torch.tensor([[True, True, True, True, False]]), BOUNDS, 4)
+    assert torch.isfinite(grid).all()
+    assert grid[0, 6].sum() == 1.0 and grid[0, 6, 2, 2, 0] == 1.0
+    torch.testing.assert_close(grid[0, 0:3, 2, 2, 0], torch.tensor([0.2, 0.2, 0.2]))
+
+
 def test_upper_face_point_goes_to_last_voxel():
     grid = voxelize(torch.tensor([[[0.5, 0.5, 1.0]]]), torch.ones(1, 1, 3), None, BOUNDS, 5)
     assert grid[0, 6, 4, 4, 4] == 1.0

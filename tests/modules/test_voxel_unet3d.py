@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from dnact_rl.config import EncoderConfig, paper_config, tiny_config
-from dnact_rl.modules.voxel_unet3d import VoxelUNet3D, conv3d, count_parameters
+from dnact_rl.modules import voxel_unet3d
+from dnact_rl.modules.voxel_unet3d import VoxelUNet3D, conv3d, conv_transpose3d, count_parameters
 
 PAPER_PARAMETERS = 4.72e6
 
@@ -78,3 +79,37 @@ def test_onednn_fast_path_matches_nn_conv3d_values_and_gradients():
     torch.testing.assert_close(fast, ref, atol=1e-5, rtol=1e-4)
     torch.testing.assert_close(gx_fast, gx_ref, atol=1e-4, rtol=1e-4)
     torch.testing.assert_close(gw_fast, gw_ref, atol=1e-3, rtol=1e-4)
+
+
+@pytest.mark.skipif(not voxel_unet3d.ONEDNN_TRANSPOSED_AVAILABLE, reason="this torch build has no oneDNN transposed convolution")
+@pytest.mark.parametrize("size", [(16, 16, 16), (17, 16, 31)])
+def test_onednn_transposed_path_matches_nn_conv_transpose3d(size, monkeypatch):
+    """Without autograd a large batch-1 transposed conv runs through oneDNN (odd output sizes: the output padding the
+    skip's size asks for); with autograd, or below the size where it pays, through PyTorch."""
+    torch.manual_seed(0)
+    conv = torch.nn.ConvTranspose3d(16, 8, 3, stride=2, padding=1)
+    x = torch.randn(1, 16, *size)
+    out_size = tuple(2 * n - (n % 2) for n in size)  # the skip's size: 2n for even, 2n − 1 for odd parents
+    calls = []
+    real = torch.ops.mkldnn._convolution_transpose_pointwise
+    monkeypatch.setattr(torch.ops.mkldnn, "_convolution_transpose_pointwise", lambda *a: calls.append(1) or real(*a))
+    with torch.no_grad():
+        fast = conv_transpose3d(conv, x, out_size)
+        reference = conv(x, output_size=out_size)
+        conv_transpose3d(conv, torch.randn(1, 16, 8, 8, 8))  # below ONEDNN_TRANSPOSED_MIN_VOXELS: PyTorch
+    assert len(calls) == 1 and fast.shape == reference.shape == (1, 8, *out_size)
+    torch.testing.assert_close(fast, reference, atol=1e-5, rtol=1e-4)
+    x.requires_grad_(True)
+    conv_transpose3d(conv, x, out_size).sum().backward()  # autograd: PyTorch's op, which has a backward
+    assert len(calls) == 1 and x.grad is not None
+
+
+def test_eval_forward_without_autograd_matches_the_autograd_forward():
+    """The frozen encoder (eval, no grad: the actor, the v_s cache) takes the oneDNN transposed convs at 32³; its output
+    is the autograd forward's up to rounding."""
+    torch.manual_seed(0)
+    encoder = VoxelUNet3D(tiny_config().encoder).eval()
+    x = torch.rand(1, 10, 32, 32, 32)
+    with torch.no_grad():
+        fast = encoder(x)
+    torch.testing.assert_close(fast, encoder(x).detach(), atol=1e-5, rtol=1e-4)
