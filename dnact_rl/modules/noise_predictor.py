@@ -65,9 +65,15 @@ class ConditionalResidualBlock1D(nn.Module):
         self.residual = nn.Conv1d(in_dim, out_dim, 1) if in_dim != out_dim else nn.Identity()
         self.out_dim = out_dim
 
-    def forward(self, x: Tensor, cond: Tensor) -> Tensor:
+    def forward(self, x: Tensor, cond: Tensor | None = None, film: Tensor | None = None) -> Tensor:
+        """``film`` (B, 2·C_out): this block's ``Linear(Mish(cond))`` computed by the caller (the UNet computes every
+        block's at once); otherwise from ``cond``."""
         h = self.block1(x)
-        gamma, beta = self.film(cond).unsqueeze(-1).chunk(2, dim=1)
+        if film is None:
+            if cond is None:
+                raise ValueError("ConditionalResidualBlock1D needs cond or film")
+            film = self.film(cond)
+        gamma, beta = film.unsqueeze(-1).chunk(2, dim=1)
         h = gamma * h + beta
         return self.block2(h) + self.residual(x)
 
@@ -116,6 +122,16 @@ class ConditionalUnet1D(nn.Module):
         self.final = nn.Sequential(Conv1dBlock(cfg.down_dims[0], cfg.down_dims[0], k, g), nn.Conv1d(cfg.down_dims[0], action_dim, 1))
         self.horizon_multiple = 2 ** (len(cfg.down_dims) - 1)
 
+    def films(self, c: Tensor) -> list[Tensor]:
+        """Every residual block's FiLM output ``Linear_i(Mish(c))`` (B, 2·C_i), in the forward's order, as one Mish and
+        one matmul over the blocks' stacked weights: the same function as each block's own ``film`` (its parameters
+        stay per block) in 2 ops instead of 16."""
+        blocks = _residual_blocks(self)
+        weight = torch.cat([b.film[1].weight for b in blocks])
+        bias = torch.cat([b.film[1].bias for b in blocks])
+        out = nn.functional.linear(nn.functional.mish(c), weight, bias)
+        return list(out.split([b.film[1].out_features for b in blocks], dim=-1))
+
     def forward(self, noisy_actions: Tensor, timesteps: Tensor, cond: Tensor) -> Tensor:
         if noisy_actions.dim() < 2 or noisy_actions.shape[-1] != self.action_dim:
             raise ValueError(f"expected noisy_actions of shape (..., T, {self.action_dim}), got {tuple(noisy_actions.shape)}")
@@ -136,18 +152,25 @@ class ConditionalUnet1D(nn.Module):
         for layer in step_mlp:
             step = layer(step)
         c = self.cond_encoder(torch.cat([step, cond.reshape(-1, self.cond_dim)], dim=-1))
+        film = iter(self.films(c))
         skips = []
         for res1, res2, downsample in self.down:
-            x = res2(res1(x, c), c)
+            x = res2(res1(x, film=next(film)), film=next(film))
             skips.append(x)
             x = downsample(x)
         for res in self.mid:
-            x = res(x, c)
+            x = res(x, film=next(film))
         for res1, res2, upsample in self.up:
             x = torch.cat([x, skips.pop()], dim=1)
-            x = upsample(res2(res1(x, c), c))
+            x = upsample(res2(res1(x, film=next(film)), film=next(film)))
         x = self.final(x)
         return x.transpose(1, 2).reshape(*lead, T, self.action_dim)
+
+
+def _residual_blocks(unet: "ConditionalUnet1D") -> list[ConditionalResidualBlock1D]:
+    """The UNet's residual blocks in the order its forward applies them."""
+    blocks = [b for res1, res2, _ in unet.down for b in (res1, res2)] + list(unet.mid)
+    return blocks + [b for res1, res2, _ in unet.up for b in (res1, res2)]
 
 
 def ddpm_scheduler(cfg: DiffusionConfig):

@@ -37,6 +37,26 @@ def test_film_is_affine_in_the_modulated_features():
     assert torch.allclose(gamma * (2 * h) + beta - (gamma * h + beta), gamma * h, atol=1e-6)
 
 
+def test_stacked_films_equal_each_blocks_own_film_values_and_gradients():
+    """The UNet computes every block's FiLM as one matmul over the stacked weights; that is each block's own
+    ``film(cond)`` (the per-block path), and its gradients reach every block's FiLM layer as before."""
+    torch.manual_seed(0)
+    net = ConditionalUnet1D(9, 20, CFG)
+    c = torch.randn(3, CFG.cond_embed_dim)
+    from dnact_rl.modules.noise_predictor import _residual_blocks
+
+    blocks = _residual_blocks(net)
+    assert len(blocks) == sum(isinstance(m, ConditionalResidualBlock1D) for m in net.modules())
+    for stacked, block in zip(net.films(c), blocks, strict=True):
+        torch.testing.assert_close(stacked, block.film(c), atol=1e-6, rtol=1e-5)
+    x = torch.randn(3, 8, 9)
+    h = blocks[0].block1(x.transpose(1, 2))
+    torch.testing.assert_close(blocks[0](x.transpose(1, 2), film=net.films(c)[0]), blocks[0](x.transpose(1, 2), c))
+    assert h.shape == (3, 16, 8)
+    net(x, torch.tensor([1, 2, 3]), torch.randn(3, 20)).square().mean().backward()
+    assert all(b.film[1].weight.grad is not None and b.film[1].weight.grad.abs().sum() > 0 for b in blocks)
+
+
 def test_gradients_reach_condition():
     net = ConditionalUnet1D(9, 20, CFG)
     c = torch.randn(2, 20, requires_grad=True)
