@@ -24,8 +24,7 @@ from __future__ import annotations
 from typing import Mapping, Sequence
 
 import torch
-from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import Tensor, nn
 
 from dnact_rl import keys as K
@@ -300,41 +299,6 @@ def semantic_module(cfg: DNActConfig, encoder: nn.Module) -> TensorDictModule:
     """:class:`SemanticFeatures` as a TensorDictModule: ``POINT_MAP, POINT_MASK, RGB, POINTS → SEMANTIC_FEATURES``."""
     module = encoder if isinstance(encoder, SemanticFeatures) else SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution)
     return TensorDictModule(module, in_keys=[K.POINT_MAP, K.POINT_MASK, K.RGB, K.POINTS], out_keys=[K.SEMANTIC_FEATURES])
-
-
-class PointDrawEnsemble(TensorDictModuleBase):
-    """An actor of :func:`make_actor` acting on ``draws`` point draws of each observation (``eval.point_draws``).
-
-    Everything up to the Q outputs runs once per draw (its point sampler draws anew each time); the translation is the
-    per-axis median over the draws, the rotation bins, gripper and collision flags the argmax of the draws' mean
-    log-probabilities; the other outputs are the first draw's. With ``draws=1`` it is the actor.
-
-    Forward: the actor's observation TensorDict → the same with ``ACTION`` and the combined Q outputs.
-    """
-
-    def __init__(self, actor: TensorDictSequential, draws: int) -> None:
-        super().__init__()
-        if not isinstance(draws, int) or isinstance(draws, bool) or draws < 1:
-            raise ValueError(f"PointDrawEnsemble: draws must be an int >= 1, got {draws!r}")
-        modules = list(actor.module)
-        if not modules or not isinstance(getattr(modules[-1], "module", None), ActionDecoder):
-            raise ValueError("PointDrawEnsemble needs an actor that decodes Q outputs (ActionDecoder), not DDPM samples "
-                             "(variant.actions_from_diffusion)")
-        self.network = TensorDictSequential(*modules[:-1])
-        self.decoder = modules[-1]
-        self.draws = draws
-        self.in_keys = list(actor.in_keys)
-        self.out_keys = list(actor.out_keys)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        outs = [self.network(tensordict.clone(False)) for _ in range(self.draws)]
-        first = outs[0]
-        if self.draws > 1:
-            first.set(K.Q_TRANS, torch.stack([o.get(K.Q_TRANS) for o in outs]).median(0).values)
-            for key in (K.Q_ROT, K.Q_OPEN, K.Q_COLLISION):
-                first.set(key, torch.stack([o.get(key).float().log_softmax(-1) for o in outs]).mean(0))
-        tensordict.update(self.decoder(first))
-        return tensordict
 
 
 def make_actor(cfg: DNActConfig, encoder: nn.Module | None = None, model: DNActModel | None = None,

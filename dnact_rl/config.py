@@ -517,7 +517,6 @@ class EvalConfig(_Section):
     """Evaluation protocol (paper: 25 episodes × 3 seeds, final and best checkpoints)."""
 
     _section = "eval"
-    _added = {"point_draws": 1}
     episodes_per_task: int = 25
     seeds: tuple[int, ...] = (0, 1, 2)
     validation_episodes: int = 5
@@ -534,14 +533,9 @@ class EvalConfig(_Section):
     # episodes of one task in one unit (0 = all of them): smaller units share the workers evenly when tasks take
     # unequal time; each unit reloads the policy and the env
     unit_episodes: int = 0
-    # point draws a trained policy acts on per keyframe (agent.PointDrawEnsemble: median translation, mean log-probabilities
-    # of the rotation bins and gripper / collision flags over the draws); 1 = the paper's one forward pass
-    point_draws: int = 1
 
     def __post_init__(self) -> None:
         _positive(self, "episodes_per_task", "validation_episodes")
-        _check(isinstance(self.point_draws, int) and not isinstance(self.point_draws, bool) and 1 <= self.point_draws <= 64,
-               "eval.point_draws", "must be an int in [1, 64]", self.point_draws)
         _check(self.episodes_per_task <= 1000 and self.validation_episodes <= 1000, "eval.episodes_per_task",
                "and eval.validation_episodes must be <= 1000 (1000 env seeds per evaluation seed)",
                (self.episodes_per_task, self.validation_episodes))

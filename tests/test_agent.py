@@ -7,7 +7,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
 
 from dnact_rl import keys as K
-from dnact_rl.agent import ActionDecoder, DNActModel, PointDrawEnsemble, make_actor, make_network
+from dnact_rl.agent import ActionDecoder, DNActModel, make_actor, make_network
 from dnact_rl.config import make_config
 from dnact_rl.rotation import bins_to_quaternion
 from dnact_rl.modules.voxel_unet3d import VoxelUNet3D
@@ -94,36 +94,6 @@ def test_actor_needs_the_encoder_unless_learning_from_scratch():
     assert K.SEMANTIC_FEATURES not in actor.out_keys
     with torch.no_grad():
         _check_action(actor(_obs(lfs, 2))[K.ACTION])
-
-
-def test_point_draw_ensemble_combines_the_draws_of_the_same_actor():
-    """``eval.point_draws``: the actor's network on successive point draws, the median translation and the argmax of the
-    mean log-probabilities; one draw is the actor itself."""
-    torch.manual_seed(0)
-    cfg = make_config("smoke")
-    encoder, model = VoxelUNet3D(cfg.encoder).eval(), DNActModel(cfg).eval()
-    obs = _obs(cfg, 2)
-    with torch.no_grad():
-        single = make_actor(cfg, encoder, model, seed=3)
-        one = PointDrawEnsemble(make_actor(cfg, encoder, model, seed=3), 1)(obs.clone())
-        assert torch.equal(one[K.ACTION], single(obs.clone())[K.ACTION])
-        reference = make_actor(cfg, encoder, model, seed=3)  # the same sampler seed: the same three draws in turn
-        draws = [reference(obs.clone()) for _ in range(3)]
-        out = PointDrawEnsemble(make_actor(cfg, encoder, model, seed=3), 3)(obs.clone())
-    trans = torch.stack([d[K.Q_TRANS] for d in draws])
-    assert not torch.equal(trans[0], trans[1]), "the draws differ"
-    torch.testing.assert_close(out[K.Q_TRANS], trans.median(0).values)
-    torch.testing.assert_close(out[K.ACTION][..., :3], trans.median(0).values)
-    rot = torch.stack([d[K.Q_ROT].log_softmax(-1) for d in draws]).mean(0)
-    expected = ActionDecoder(cfg.policy.rotation_bins)(out[K.Q_TRANS], rot, *(
-        torch.stack([d[k].log_softmax(-1) for d in draws]).mean(0) for k in (K.Q_OPEN, K.Q_COLLISION)))
-    torch.testing.assert_close(out[K.ACTION], expected)
-    _check_action(out[K.ACTION])
-    diffusion = make_config("smoke", **{"variant.actions_from_diffusion": True})
-    with pytest.raises(ValueError, match="ActionDecoder"):
-        PointDrawEnsemble(make_actor(diffusion, encoder, DNActModel(diffusion)), 2)
-    with pytest.raises(Exception, match="eval.point_draws"):
-        make_config("smoke", **{"eval.point_draws": 0})
 
 
 def test_actions_from_diffusion_variant_executes_the_first_sampled_action():

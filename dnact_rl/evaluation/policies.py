@@ -173,8 +173,7 @@ def load_actor(source: str | Path, cfg: DNActConfig, inference_overrides: Mappin
     ``source``: a checkpoint folder (``train.load_policy``), or ``"oracle"`` / ``"random"``
     (:data:`REFERENCE_POLICIES`, built for ``cfg``). ``inference_overrides``: config overrides that
     change only how the trained weights act (e.g. ``variant.actions_from_diffusion``): the
-    checkpoint's model re-wrapped by ``make_actor`` under its config plus those overrides. With
-    ``cfg.eval.point_draws > 1`` the actor acts on that many point draws (:class:`dnact_rl.agent.PointDrawEnsemble`).
+    checkpoint's model re-wrapped by ``make_actor`` under its config plus those overrides.
     """
     if str(source) == "oracle":
         return OraclePolicy()
@@ -182,12 +181,12 @@ def load_actor(source: str | Path, cfg: DNActConfig, inference_overrides: Mappin
         return RandomKeyframePolicy(cfg.env.bounds)
     from dnact_rl.train import load_model, load_policy
 
-    from dnact_rl.agent import PointDrawEnsemble, make_actor
-
     if not inference_overrides:
         actor, _ = load_policy(Path(source))
-    else:
-        model, encoder, ck_cfg = load_model(Path(source))
-        actor = make_actor(ck_cfg.replace(**dict(inference_overrides)), encoder=encoder, model=model)
-        actor.eval()
-    return PointDrawEnsemble(actor, cfg.eval.point_draws).eval() if cfg.eval.point_draws > 1 else actor
+        return actor
+    from dnact_rl.agent import make_actor
+
+    model, encoder, ck_cfg = load_model(Path(source))
+    actor = make_actor(ck_cfg.replace(**dict(inference_overrides)), encoder=encoder, model=model)
+    actor.eval()
+    return actor
