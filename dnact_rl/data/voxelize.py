@@ -76,11 +76,12 @@ def voxelize(points: Tensor, rgb: Tensor, mask: Tensor | None, bounds: BoundsLik
 
     # NaN and ±inf compare False, so the bounds test also drops non-finite points
     inside = mask.to(torch.bool) & ((points >= lower) & (points <= upper)).all(-1)
-    batch, _ = inside.nonzero(as_tuple=True)  # only the points that land in the grid are scattered
-    pts = points[inside]
+    batch, point = inside.nonzero(as_tuple=True)  # only the points that land in the grid are scattered
+    rows = batch * N + point
+    pts = points.reshape(-1, 3).index_select(0, rows)
     idx = ((pts - lower) / (upper - lower) * R).floor().long().clamp_(0, R - 1)  # (M, 3)
     voxel = (idx[:, 0] * R + idx[:, 1]) * R + idx[:, 2]  # (M,)
-    values = torch.cat([pts, colours[inside], torch.ones(len(pts), 1, device=device)], dim=-1)  # (M, 7)
+    values = torch.cat([pts, colours.reshape(-1, 3).index_select(0, rows), torch.ones(len(pts), 1, device=device)], dim=-1)  # (M, 7)
     # channels 0-6 summed straight into the channel-first grid: element (b, c, v) at (b·10 + c)·R³ + v
     target = (batch * 10).unsqueeze(1) + torch.arange(7, device=device)  # (M, 7)
     grid = torch.zeros(B, 10, R, R, R, device=device)
