@@ -43,12 +43,18 @@ from dnact_rl.config import EncoderConfig
 NATIVE_CONV_LIMIT = 20480
 
 
+def _native_kernel_input(conv: nn.Conv3d | nn.ConvTranspose3d, x: Tensor) -> bool:
+    """Whether PyTorch would run ``conv(x)`` through its native CPU kernel although oneDNN is there: a small batch-1
+    float32 CPU input (:data:`NATIVE_CONV_LIMIT`) of a zero-padded conv, with oneDNN enabled."""
+    return (x.device.type == "cpu" and x.dtype == torch.float32 and conv.weight.dtype == torch.float32
+            and conv.padding_mode == "zeros" and isinstance(conv.padding, tuple) and x.dim() == 5
+            and x.shape[0] * x.shape[1] * x.shape[2] * x.shape[3] <= NATIVE_CONV_LIMIT
+            and torch.backends.mkldnn.is_available() and torch.backends.mkldnn.enabled)
+
+
 def conv3d(conv: nn.Conv3d, x: Tensor) -> Tensor:
     """``conv(x)``, through oneDNN for small batch-1 float32 CPU inputs (see :data:`NATIVE_CONV_LIMIT`)."""
-    if (x.device.type == "cpu" and x.dtype == torch.float32 and conv.weight.dtype == torch.float32
-            and conv.padding_mode == "zeros" and isinstance(conv.padding, tuple)
-            and x.shape[0] * x.shape[1] * x.shape[2] * x.shape[3] <= NATIVE_CONV_LIMIT
-            and torch.backends.mkldnn.is_available() and torch.backends.mkldnn.enabled and hasattr(torch, "mkldnn_convolution")):
+    if _native_kernel_input(conv, x) and hasattr(torch, "mkldnn_convolution"):
         return torch.mkldnn_convolution(x.contiguous(), conv.weight, conv.bias, list(conv.padding), list(conv.stride),
                                         list(conv.dilation), conv.groups)
     return conv(x)
@@ -76,12 +82,8 @@ def conv_transpose3d(conv: nn.ConvTranspose3d, x: Tensor, output_size: tuple[int
     """``conv(x, output_size)``, through oneDNN for the inputs PyTorch would send to its native kernel (batch-1 float32
     CPU, :data:`NATIVE_CONV_LIMIT`) when they are large enough to pay (:data:`ONEDNN_TRANSPOSED_MIN_VOXELS`) and no
     gradient is needed (oneDNN's op has no backward): the frozen encoder's forward in the actor and the v_s cache."""
-    if (ONEDNN_TRANSPOSED_AVAILABLE and not torch.is_grad_enabled() and x.device.type == "cpu"
-            and x.dtype == torch.float32 and conv.weight.dtype == torch.float32 and conv.padding_mode == "zeros"
-            and isinstance(conv.padding, tuple) and x.dim() == 5
-            and x.shape[0] * x.shape[1] * x.shape[2] * x.shape[3] <= NATIVE_CONV_LIMIT
-            and x.shape[2:].numel() >= ONEDNN_TRANSPOSED_MIN_VOXELS
-            and torch.backends.mkldnn.is_available() and torch.backends.mkldnn.enabled):
+    if (ONEDNN_TRANSPOSED_AVAILABLE and not torch.is_grad_enabled() and _native_kernel_input(conv, x)
+            and x.shape[2:].numel() >= ONEDNN_TRANSPOSED_MIN_VOXELS):
         k, s, p, d = conv.kernel_size, conv.stride, conv.padding, conv.dilation
         natural = [(n - 1) * si - 2 * pi + di * (ki - 1) + 1 for n, ki, si, pi, di in zip(x.shape[2:], k, s, p, d)]
         size = list(output_size)[-3:] if output_size is not None else [n + o for n, o in zip(natural, conv.output_padding)]
