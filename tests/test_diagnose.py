@@ -249,6 +249,22 @@ def test_cli_prints_the_table_and_writes_csv_and_png_for_fit_and_heldout(tmp_pat
     assert rc == 0 and doc["samples"] == {"fit": 6} and {r["task"] for r in doc["rows"]} == {"Synthetic-B-v0", "all"}
 
 
+def test_cli_rollouts_play_suite_episodes_with_the_expert_shadowing(tmp_path, small_checkpoint, capsys):
+    """``--rollouts`` without ``--demos``: the checkpoint's policy in the suite env, one summary row per task."""
+    from dnact_rl.cli import main
+
+    out = tmp_path / "shadow"
+    rc = main(["diagnose", "--checkpoint", str(small_checkpoint), "--rollouts", "1", "--tasks", "DNAct-TurnTap-v0",
+               "--seeds", "0", "--out", str(out), "--no-progress", "--json"])
+    doc = json.loads(capsys.readouterr().out)
+    assert rc == 0 and "rows" not in doc  # no stored keyframes were scored
+    (row,) = doc["rollouts"]["rows"]
+    assert row["task"] == "DNAct-TurnTap-v0" and row["episodes"] == 1
+    assert row["on_path"] + sum(sum(k.values()) for k in row["first_off"].values()) == 1
+    assert {"csv", "png", "md"} <= set(doc["rollouts"]["files"]) and (out / "rollouts.png").stat().st_size > 0
+    assert (out / "rollouts.md").read_text().count("TurnTap") == 1
+
+
 def test_train_stage_diagnostic_logs_heldout_metrics_and_the_png_to_its_run(tmp_path, small_checkpoint):
     from dnact_rl.pipeline import DIAGNOSE, HOLDOUT, diagnose_final
     from dnact_rl.tracking import MemoryLogger

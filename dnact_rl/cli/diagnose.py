@@ -4,6 +4,7 @@ Examples::
 
     dnact diagnose --checkpoint runs/tiny/train/dnact-KEY/run/checkpoints/step_003000 --demos runs/tiny/collect/tiny-KEY
     dnact diagnose --checkpoint CKPT --demos TRAIN_STORE --heldout HELDOUT_STORE --out runs/diag --json
+    dnact diagnose --checkpoint CKPT --rollouts 10      # + 10 validation episodes per task, the expert shadowing the policy
 """
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import sys
 from pathlib import Path
 
 from dnact_rl.cli.common import add_json_flag, emit_json
+from dnact_rl.cli.evaluate import _seeds
 
 #: sub-folders of a pipeline collect stage: the training store and the held-out store (``demos.holdout_*``)
 _STAGE_SPLITS = (("fit", "store"), ("heldout", "holdout"))
@@ -27,15 +29,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "variation's instruction: does the prediction move to its target?). Writes OUT/diagnosis.csv and "
                     "OUT/diagnosis.png.")
     p.add_argument("--checkpoint", required=True, type=Path, help="policy checkpoint folder (…/checkpoints/step_XXXXXX)")
-    p.add_argument("--demos", required=True, type=Path,
+    p.add_argument("--demos", type=Path, default=None,
                    help="demo store of the training keyframes (split 'fit'; a store folder named 'holdout' counts as "
-                        "'heldout'), or a pipeline collect stage folder holding store/ and holdout/")
+                        "'heldout'), or a pipeline collect stage folder holding store/ and holdout/ (required unless "
+                        "--rollouts is given)")
     p.add_argument("--heldout", type=Path, default=None, help="held-out demo store (split 'heldout')")
     p.add_argument("--tasks", nargs="+", default=None, metavar="TASK", help="env ids (default: the checkpoint's demos.tasks)")
     p.add_argument("--max-episodes", type=int, default=10, help="episodes per task and split (default 10; 0 = all)")
     p.add_argument("--out", type=Path, default=None, help="folder for diagnosis.csv / .png (default: runs/diagnose/<checkpoint name>)")
     p.add_argument("--no-simulate", action="store_true",
                    help="do not recompute missing candidate targets through the simulator (stores collected before they were cached)")
+    p.add_argument("--rollouts", type=int, default=0, metavar="EPISODES",
+                   help="also play EPISODES episodes per task (the evaluation protocol's, --split) with the task's "
+                        "scripted expert shadowing the policy from the same states: where each episode first leaves "
+                        "the expert's keyframes (OUT/rollouts.{md,csv,png}; docs/diagnose.md)")
+    p.add_argument("--split", choices=("validation", "test"), default="validation",
+                   help="episodes of --rollouts (default validation: decisions are made there)")
+    p.add_argument("--seeds", type=_seeds, default=None, help="--rollouts: evaluation seeds, e.g. 0,1 (default: the checkpoint's eval.seeds)")
+    p.add_argument("--trans-tol", type=float, default=3.0, help="--rollouts: cm beyond which a keyframe is off (default 3)")
+    p.add_argument("--rot-tol", type=float, default=10.0, help="--rollouts: degrees beyond which a keyframe is off (default 10)")
+    p.add_argument("--no-progress", action="store_true")
     add_json_flag(p, "the summary rows")
     p.set_defaults(func=_diagnose)
 
@@ -58,19 +71,57 @@ def resolve_splits(demos: Path, heldout: Path | None) -> dict[str, Path]:
 
 def _diagnose(args: argparse.Namespace) -> int:
     from dnact_rl.diagnose import DiagnoseError, diagnose_checkpoint, format_table
+    from dnact_rl.diagnose.rollouts import format_shadow
 
     out = args.out if args.out is not None else Path("runs/diagnose") / args.checkpoint.name
     if args.max_episodes < 0:
         raise DiagnoseError(f"--max-episodes must be >= 0 (0 = all), got {args.max_episodes}")
-    splits = resolve_splits(args.demos, args.heldout)
-    res = diagnose_checkpoint(args.checkpoint, splits, tasks=args.tasks, max_episodes=args.max_episodes or None,
-                              out_dir=out, simulate=not args.no_simulate)
+    if args.rollouts < 0 or args.rollouts > 1000:
+        raise DiagnoseError(f"--rollouts must be in [0, 1000] episodes per task, got {args.rollouts}")
+    if args.trans_tol <= 0 or args.rot_tol <= 0:
+        raise DiagnoseError(f"--trans-tol and --rot-tol must be > 0, got {args.trans_tol} and {args.rot_tol}")
+    if args.demos is None and not args.rollouts:
+        raise DiagnoseError("give --demos (stored keyframes), --rollouts EPISODES, or both")
+    if not args.checkpoint.is_dir():
+        raise DiagnoseError(f"checkpoint folder {args.checkpoint} does not exist")
+    doc: dict = {}
+    text: list[str] = []
+    if args.demos is not None:
+        splits = resolve_splits(args.demos, args.heldout)
+        res = diagnose_checkpoint(args.checkpoint, splits, tasks=args.tasks, max_episodes=args.max_episodes or None,
+                                  out_dir=out, simulate=not args.no_simulate)
+        doc |= {"rows": res.rows, "files": {k: str(v) for k, v in res.files.items()},
+                "samples": res.samples, "simulated_candidates": res.simulated}
+        sizes = ", ".join(f"{k}: {v} keyframe samples" for k, v in res.samples.items())
+        text += [format_table(res.rows),
+                 f"{sizes}; candidates recomputed through the simulator for {len(res.simulated)} episode(s)",
+                 f"written: {', '.join(str(p) for p in res.files.values())}"]
+    if args.rollouts:
+        rows, files = _shadowed(args, out)
+        doc["rollouts"] = {"rows": rows, "files": {k: str(v) for k, v in files.items()}}
+        text += [format_shadow(rows), f"written: {', '.join(str(p) for p in files.values())}"]
     if args.json:
-        emit_json(args, {"rows": res.rows, "files": {k: str(v) for k, v in res.files.items()},
-                         "samples": res.samples, "simulated_candidates": res.simulated})
+        emit_json(args, doc)
         return 0
-    sys.stdout.write(format_table(res.rows) + "\n")
-    sizes = ", ".join(f"{k}: {v} keyframe samples" for k, v in res.samples.items())
-    sys.stdout.write(f"{sizes}; candidates recomputed through the simulator for {len(res.simulated)} episode(s)\n")
-    sys.stdout.write(f"written: {', '.join(str(p) for p in res.files.values())}\n")
+    sys.stdout.write("\n".join(text) + "\n")
     return 0
+
+
+def _shadowed(args: argparse.Namespace, out: Path) -> tuple[list[dict], dict[str, Path]]:
+    """``--rollouts``: the checkpoint's policy played with the expert shadowing it; the summary rows and files."""
+    from dnact_rl.diagnose.rollouts import format_shadow, plot_shadow, shadow_rollouts, summarise_shadow, write_shadow_csv
+    from dnact_rl.evaluation.protocol import default_tasks
+    from dnact_rl.train import load_policy
+    from storage.atomic import atomic_write_text
+
+    actor, cfg = load_policy(args.checkpoint)
+    tasks = list(args.tasks) if args.tasks else default_tasks(cfg)
+    episodes = shadow_rollouts(actor, cfg, tasks, args.split, episodes=args.rollouts, seeds=args.seeds,
+                               progress=not args.no_progress)
+    rows = summarise_shadow(episodes, args.trans_tol, args.rot_tol)
+    title = (f"{args.checkpoint.name}: {args.rollouts} {args.split} episodes per task, the expert shadowing "
+             f"(off: > {args.trans_tol:g} cm, > {args.rot_tol:g}°, or another gripper / collision flag)")
+    files = {"csv": write_shadow_csv(episodes, out / "rollouts.csv"), "png": plot_shadow(rows, out / "rollouts.png", title)}
+    atomic_write_text(out / "rollouts.md", f"{title}\n\n{format_shadow(rows)}\n")
+    files["md"] = out / "rollouts.md"
+    return rows, files
