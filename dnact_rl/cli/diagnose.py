@@ -109,15 +109,24 @@ def _diagnose(args: argparse.Namespace) -> int:
 
 def _shadowed(args: argparse.Namespace, out: Path) -> tuple[list[dict], dict[str, Path]]:
     """``--rollouts``: the checkpoint's policy played with the expert shadowing it; the summary rows and files."""
+    import torch
+
     from dnact_rl.diagnose.rollouts import format_shadow, plot_shadow, shadow_rollouts, summarise_shadow, write_shadow_csv
     from dnact_rl.evaluation.protocol import default_tasks
     from dnact_rl.train import load_policy
     from storage.atomic import atomic_write_text
 
-    actor, cfg = load_policy(args.checkpoint)
-    tasks = list(args.tasks) if args.tasks else default_tasks(cfg)
-    episodes = shadow_rollouts(actor, cfg, tasks, args.split, episodes=args.rollouts, seeds=args.seeds,
-                               progress=not args.no_progress)
+    # one intra-op thread, as the evaluation's worker processes play (dnact_rl.runtime): the same arithmetic, so a
+    # shadowed episode is the episode `dnact evaluate` plays (rollouts diverge on rounding-level differences)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        actor, cfg = load_policy(args.checkpoint)
+        tasks = list(args.tasks) if args.tasks else default_tasks(cfg)
+        episodes = shadow_rollouts(actor, cfg, tasks, args.split, episodes=args.rollouts, seeds=args.seeds,
+                                   progress=not args.no_progress)
+    finally:
+        torch.set_num_threads(threads)
     rows = summarise_shadow(episodes, args.trans_tol, args.rot_tol)
     title = (f"{args.checkpoint.name}: {args.rollouts} {args.split} episodes per task, the expert shadowing "
              f"(off: > {args.trans_tol:g} cm, > {args.rot_tol:g}°, or another gripper / collision flag)")

@@ -179,3 +179,40 @@ def test_point_vote_translation_stays_float32_under_bf16_autocast():
         half = head(*args)
     assert half[0].dtype == torch.float32 and half[4].dtype == torch.float32
     assert torch.allclose(half[0], full[0], atol=5e-3)  # metres: the points stay float32, only the offsets round
+
+
+def test_rotation_harmonics_give_smooth_logits_of_the_same_shape_from_few_coefficients():
+    from dnact_rl.modules.q_heads import DiscreteActionHead
+
+    torch.manual_seed(0)
+    bins, k = 72, 3
+    plain, smooth = DiscreteActionHead(16, 32, bins), DiscreteActionHead(16, 32, bins, harmonics=k)
+    x = torch.randn(5, 16)
+    (q0, o0, c0), (q1, o1, c1) = plain(x), smooth(x)
+    assert q0.shape == q1.shape == (5, 3, bins) and o1.shape == c1.shape == (5, 2)
+    assert smooth.mlp[-1].out_features == 3 * 2 * k + 4 < plain.mlp[-1].out_features
+    # a sum of K harmonics: its change from one bin to the next is bounded by the derivative, K * sum|coefficients| * 2π/R
+    coeffs = smooth.mlp(x)[..., : 3 * 2 * k].unflatten(-1, (3, 2 * k))
+    step = (q1 - q1.roll(1, dims=-1)).abs().amax(-1)
+    assert torch.all(step <= k * coeffs.abs().sum(-1) * (2 * torch.pi / bins) + 1e-5)
+    # the basis is a function of (K, R): not in the state dict, so checkpoints hold only the learned weights
+    assert "basis" not in dict(smooth.state_dict()) and any(n.endswith("basis") for n, _ in smooth.named_buffers())
+    loss = q1.logsumexp(-1).sum()
+    loss.backward()
+    assert smooth.mlp[0].weight.grad is not None and smooth.mlp[0].weight.grad.abs().sum() > 0
+
+
+def test_rotation_harmonics_are_float32_under_bf16_autocast_and_out_of_range_values_are_named():
+    from dnact_rl.config import ConfigError, make_config
+    from dnact_rl.modules.q_heads import DiscreteActionHead
+
+    head = DiscreteActionHead(16, 32, 72, harmonics=2)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        q, _, _ = head(torch.randn(3, 16))
+    assert q.dtype == torch.float32
+    with pytest.raises(ValueError, match="harmonics"):
+        DiscreteActionHead(16, 32, 72, harmonics=36)
+    for bad in (-1, 36, 1.5, True):
+        with pytest.raises(ConfigError, match="policy.rotation_harmonics"):
+            make_config("tiny", **{"policy.rotation_harmonics": bad})
+    assert make_config("tiny", **{"policy.rotation_harmonics": 3}).policy.rotation_harmonics == 3
