@@ -405,11 +405,7 @@ class PolicyConfig(_Section):
     instruction_whitening: bool = False  # LANG_EMB whitened over the distinct training instructions, for every consumer
     language_film: bool = False  # the instruction FiLM-modulates every point's feature in the point vote
     pooled_heads: bool = False  # rotation / open / collision also read the vote-pooled point feature
-    # departure (0 = one weight vector per rotation bin, the paper's): rotation logits as this many circular
-    # harmonics per Euler axis, shared by every bin (dnact_rl.modules.q_heads)
-    rotation_harmonics: int = 0
     _retired = {"relational_vote": False, "scene_tokens": 0}
-    _added = {"rotation_harmonics": 0}
 
     def __post_init__(self) -> None:
         _positive(self, "hidden_dim", "rotation_bins", "vote_offset")
@@ -421,9 +417,6 @@ class PolicyConfig(_Section):
                    f"needs policy.translation='point_vote' (it acts on the point vote; with 'mlp' set policy.{f}=false)",
                    getattr(self, f))
         _check(360 % self.rotation_bins == 0, "policy.rotation_bins", "must divide 360", self.rotation_bins)
-        _check(isinstance(self.rotation_harmonics, int) and not isinstance(self.rotation_harmonics, bool)
-               and 0 <= self.rotation_harmonics < self.rotation_bins // 2, "policy.rotation_harmonics",
-               f"must be an integer in [0, rotation_bins // 2 = {self.rotation_bins // 2})", self.rotation_harmonics)
 
 
 @dataclass

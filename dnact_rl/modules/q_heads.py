@@ -26,14 +26,6 @@ Language that selects (departures from the paper, flags the tiny preset turns on
   win the vote instead of reaching them only through the max-pooled v_f.
 * ``pooled_heads`` — the rotation / open / collision MLP also reads ``Σ_i w_i ReLU(h_i)``, the
   point features pooled with the vote's own weights: the features of the object the vote picked.
-
-Rotation logits as a few circular harmonics (``policy.rotation_harmonics = K > 0``, a departure; 0 at
-every preset unless measured): the last layer gives, per Euler axis, ``2K`` coefficients ``(a_k, b_k)`` and the
-logit of the bin at angle ``θ_r`` is ``Σ_k a_k cos(k θ_r) + b_k sin(k θ_r)``. With one weight vector per bin
-(the paper's) a bin's logit is learned from the training samples in or next to it; with K harmonics the
-angle is read from the features as a few smooth functions shared by every bin (K = 1: a von Mises
-distribution whose mean direction is a linear function of the features), so what a scene teaches
-about one angle carries over to the angles beside it. The same logits shape, loss and argmax decoding.
 """
 from __future__ import annotations
 
@@ -186,33 +178,18 @@ class PointVoteTranslationHead(nn.Module):
 
 
 class DiscreteActionHead(nn.Module):
-    """Shared MLP for Q_rot (..., 3, R), Q_open (..., 2) and Q_collision (..., 2) from v_f (..., D_f).
+    """Shared MLP for Q_rot (..., 3, R), Q_open (..., 2) and Q_collision (..., 2) from v_f (..., D_f)."""
 
-    ``harmonics = K > 0``: the rotation logits of each axis are ``2K`` coefficients times the fixed basis
-    ``[cos(k θ_r), sin(k θ_r)]_{k=1..K}`` (2K, R) of the bin angles ``θ_r = 2π r / R`` (module docstring).
-    """
-
-    def __init__(self, in_dim: int, hidden_dim: int, rotation_bins: int, harmonics: int = 0) -> None:
+    def __init__(self, in_dim: int, hidden_dim: int, rotation_bins: int) -> None:
         super().__init__()
-        if not 0 <= harmonics < rotation_bins // 2:
-            raise ValueError(f"harmonics must be in [0, rotation_bins // 2 = {rotation_bins // 2}), got {harmonics}")
-        self.rotation_bins, self.harmonics = rotation_bins, int(harmonics)
-        self.rot_dim = 2 * harmonics if harmonics else rotation_bins  # per axis
-        self.mlp = _mlp(in_dim, hidden_dim, 3 * self.rot_dim + 4)
-        if harmonics:
-            theta = torch.arange(rotation_bins, dtype=torch.float64) * (2 * torch.pi / rotation_bins)
-            k = torch.arange(1, harmonics + 1, dtype=torch.float64).unsqueeze(1)
-            basis = torch.cat([torch.cos(k * theta), torch.sin(k * theta)])  # (2K, R)
-            self.register_buffer("basis", basis.to(torch.float32), persistent=False)  # a function of (K, R): not saved
+        self.rotation_bins = rotation_bins
+        self.mlp = _mlp(in_dim, hidden_dim, 3 * rotation_bins + 4)
 
     def forward(self, fused: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         out = self.mlp(fused)
-        n = 3 * self.rot_dim
-        q_rot = out[..., :n].unflatten(-1, (3, self.rot_dim))
-        if self.harmonics:  # (..., 3, 2K) @ (2K, R) -> (..., 3, R), in float32 (bf16 would blur neighbouring bins)
-            with torch.autocast(q_rot.device.type, enabled=False):
-                q_rot = q_rot.float() @ self.basis
-        return q_rot, out[..., n: n + 2], out[..., n + 2:]
+        R = self.rotation_bins
+        q_rot = out[..., : 3 * R].unflatten(-1, (3, R))
+        return q_rot, out[..., 3 * R: 3 * R + 2], out[..., 3 * R + 2:]
 
 
 class PolicyMLP(nn.Module):
@@ -227,12 +204,11 @@ class PolicyMLP(nn.Module):
         vote_offset: largest offset (m) a point may propose.
         film_dim: L of the instruction code that FiLM-modulates the vote (0 = none).
         pooled_heads: the rotation / open / collision MLP also reads the vote-pooled point feature.
-        rotation_harmonics: rotation logits as this many circular harmonics per axis (0 = one weight vector per bin).
     """
 
     def __init__(self, in_dim: int, hidden_dim: int, rotation_bins: int, bounds: Sequence[Sequence[float]],
                  translation: str = "mlp", point_dim: int = 0, semantic_dim: int = 0, vote_offset: float = 0.1,
-                 film_dim: int = 0, pooled_heads: bool = False, rotation_harmonics: int = 0) -> None:
+                 film_dim: int = 0, pooled_heads: bool = False) -> None:
         super().__init__()
         if translation not in ("mlp", "point_vote"):
             raise ValueError(f"translation must be 'mlp' or 'point_vote', got {translation!r}")
@@ -244,8 +220,7 @@ class PolicyMLP(nn.Module):
             self.translation = TranslationHead(in_dim, hidden_dim, bounds)
         else:
             self.translation = PointVoteTranslationHead(in_dim, 3 + point_dim + semantic_dim, hidden_dim, vote_offset, film_dim)
-        self.discrete = DiscreteActionHead(in_dim + (hidden_dim if pooled_heads else 0), hidden_dim, rotation_bins,
-                                           rotation_harmonics)
+        self.discrete = DiscreteActionHead(in_dim + (hidden_dim if pooled_heads else 0), hidden_dim, rotation_bins)
 
     def forward(self, fused: Tensor, xyz: Tensor | None = None, point_rgb: Tensor | None = None,
                 point_features: Tensor | None = None, semantic_features: Tensor | None = None,
