@@ -179,3 +179,62 @@ def test_point_vote_translation_stays_float32_under_bf16_autocast():
         half = head(*args)
     assert half[0].dtype == torch.float32 and half[4].dtype == torch.float32
     assert torch.allclose(half[0], full[0], atol=5e-3)  # metres: the points stay float32, only the offsets round
+
+
+def _slab(yaw_deg: float, centre=(0.1, -0.05), n: int = 60) -> torch.Tensor:
+    """Points on a 12 x 5 cm slab 1-2 cm above the table, turned by ``yaw_deg`` about z: (n, 3)."""
+    g = torch.Generator().manual_seed(0)
+    local = torch.rand(n, 3, generator=g) * torch.tensor([0.12, 0.05, 0.01]) - torch.tensor([0.06, 0.025, -0.01])
+    a = torch.tensor(yaw_deg * torch.pi / 180)
+    rot = torch.stack([torch.stack([a.cos(), -a.sin(), a * 0]), torch.stack([a.sin(), a.cos(), a * 0]), torch.tensor([0.0, 0.0, 1.0])])
+    return local @ rot.T + torch.tensor([*centre, 0.0])
+
+
+def test_local_patch_sees_an_objects_turn_and_ignores_points_outside_its_window():
+    from dnact_rl.modules.q_heads import LocalPatch
+
+    torch.manual_seed(0)
+    patch = LocalPatch(feature_dim=5, out_dim=16, cells=8).eval()
+    centre = torch.tensor([[0.1, -0.05, 0.12]])  # a pre-grasp 10 cm above the slab
+    feats = torch.rand(1, 60, 5)
+    a = patch(_slab(0.0)[None], feats, centre)
+    b = patch(_slab(60.0)[None], feats, centre)
+    assert a.shape == (1, 16) and not torch.allclose(a, b)
+    # points beyond the window, on the table, or above the centre's band do not change the image
+    far = torch.tensor([[[0.5, 0.3, 0.05], [0.1, -0.05, 0.002], [0.1, -0.05, 0.3]]])
+    c = patch(torch.cat([_slab(0.0)[None], far], 1), torch.cat([feats, torch.rand(1, 3, 5)], 1), centre)
+    torch.testing.assert_close(a, c)
+    empty = patch(torch.tensor([[[0.9, 0.9, 0.5]]]), torch.rand(1, 1, 5), centre)
+    assert torch.isfinite(empty).all()
+    lead = patch(_slab(0.0).expand(2, 3, 60, 3), feats.expand(2, 3, 60, 5), centre.expand(2, 3, 3))
+    assert lead.shape == (2, 3, 16)
+    torch.testing.assert_close(lead[1, 2], a[0])
+    with pytest.raises(ValueError, match="expected xyz"):
+        patch(_slab(0.0)[None], torch.rand(1, 60, 4), centre)
+
+
+def test_rotation_patch_feeds_the_rotation_head_and_its_gradients():
+    torch.manual_seed(0)
+    plain = PolicyMLP(16, 32, 72, BOUNDS, translation="point_vote", point_dim=8, semantic_dim=4)
+    head = PolicyMLP(16, 32, 72, BOUNDS, translation="point_vote", point_dim=8, semantic_dim=4, rotation_patch=6)
+    assert plain.patch is None and head.patch is not None
+    xyz = torch.cat([_slab(30.0), torch.rand(40, 3) * 0.4])[None]
+    rgb, vp, vs = torch.rand(1, 100, 3), torch.randn(1, 100, 8), torch.randn(1, 100, 4)
+    q_trans, q_rot, q_open, q_col, logits = head(torch.randn(1, 16), xyz, rgb, vp, vs)
+    assert q_rot.shape == (1, 3, 72) and q_trans.shape == (1, 3)
+    q_rot.logsumexp(-1).sum().backward()
+    assert head.patch.cell.weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="rotation patch"):
+        PolicyMLP(16, 32, 72, BOUNDS, rotation_patch=6)
+
+
+def test_rotation_patch_config_is_validated_and_off_by_default():
+    from dnact_rl.config import ConfigError, make_config
+
+    assert make_config("tiny").policy.rotation_patch == 0 == make_config("paper-tasks").policy.rotation_patch
+    assert make_config("tiny", **{"policy.rotation_patch": 8}).policy.rotation_patch == 8
+    for bad in (-1, 33, 2.5, True):
+        with pytest.raises(ConfigError, match="policy.rotation_patch"):
+            make_config("tiny", **{"policy.rotation_patch": bad})
+    with pytest.raises(ConfigError, match="policy.rotation_patch"):
+        make_config("paper", **{"policy.rotation_patch": 8})  # the paper preset's translation MLP has no vote
