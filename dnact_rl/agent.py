@@ -172,7 +172,7 @@ class DNActModel(nn.Module):
                                translation=cfg.policy.translation, point_dim=cfg.pointnext.width,
                                semantic_dim=semantic_dim, vote_offset=cfg.policy.vote_offset,
                                film_dim=self.language_embed_dim if cfg.policy.language_film else 0,
-                               pooled_heads=cfg.policy.pooled_heads, rotation_patch=cfg.policy.rotation_patch)
+                               pooled_heads=cfg.policy.pooled_heads)
         self.noise_predictor = ConditionalUnet1D(ACTION_DIM, cfg.fusion.fused_dim, cfg.diffusion) if cfg.variant.use_diffusion else None
         horizon = cfg.demos.action_seq_len
         if self.noise_predictor is not None and horizon % self.noise_predictor.horizon_multiple:

@@ -405,20 +405,14 @@ class PolicyConfig(_Section):
     instruction_whitening: bool = False  # LANG_EMB whitened over the distinct training instructions, for every consumer
     language_film: bool = False  # the instruction FiLM-modulates every point's feature in the point vote
     pooled_heads: bool = False  # rotation / open / collision also read the vote-pooled point feature
-    # departure (0 = off): rotation / open / collision also read the points' colours and v_s around the voted
-    # translation as a rotation_patch x rotation_patch (x 2 heights) image in world axes (q_heads.LocalPatch)
-    rotation_patch: int = 0
     _retired = {"relational_vote": False, "scene_tokens": 0}
-    _added = {"rotation_patch": 0}
 
     def __post_init__(self) -> None:
         _positive(self, "hidden_dim", "rotation_bins", "vote_offset")
         _check(self.translation in ("mlp", "point_vote"), "policy.translation", "must be 'mlp' or 'point_vote'", self.translation)
         for f in ("instruction_whitening", "language_film", "pooled_heads"):
             _check(isinstance(getattr(self, f), bool), f"policy.{f}", "must be a bool", getattr(self, f))
-        _check(isinstance(self.rotation_patch, int) and not isinstance(self.rotation_patch, bool) and 0 <= self.rotation_patch <= 32,
-               "policy.rotation_patch", "must be an integer in [0, 32] (cells per side; 0 = off)", self.rotation_patch)
-        for f in ("language_film", "pooled_heads", "rotation_patch"):
+        for f in ("language_film", "pooled_heads"):
             _check(not getattr(self, f) or self.translation == "point_vote", f"policy.{f}",
                    f"needs policy.translation='point_vote' (it acts on the point vote; with 'mlp' set policy.{f}=false)",
                    getattr(self, f))

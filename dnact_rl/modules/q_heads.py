@@ -177,55 +177,6 @@ class PointVoteTranslationHead(nn.Module):
         return h.reshape(*lead, N, self.hidden_dim)
 
 
-class LocalPatch(nn.Module):
-    """The points around a location as a small image in world axes, for the rotation head (``policy.rotation_patch``).
-
-    ``xyz (..., N, 3), features (..., N, F), centre (..., 3) → (..., out_dim)``: the points above the table
-    (world z > ``table_height``) within ±``half_width`` of the centre in x and y fall into ``cells × cells`` columns
-    and two height bands relative to it, ``[−depth, −split)`` (an object below a pre-grasp) and ``[−split, +split]``
-    (at the centre's height); each of the ``2·cells²`` cells holds ``log(1 + count)`` and the mean feature of its
-    points (zeros when empty), a shared linear map takes it to ``cell_dim``, and the flattened image goes through a
-    linear layer, LayerNorm and ReLU. No learned point feature enters: an object's outline and colours around the
-    voted translation, laid out in fixed axes, from which a linear read-out recovers the object's yaw on held-out
-    scenes (docs/paper-tasks.md "Where the rollouts leave the expert"). Not differentiable in ``centre``.
-    """
-
-    def __init__(self, feature_dim: int, out_dim: int, cells: int = 8, half_width: float = 0.08, depth: float = 0.2,
-                 split: float = 0.05, table_height: float = 0.01, cell_dim: int = 4) -> None:
-        super().__init__()
-        if cells <= 0 or half_width <= 0 or not 0 < split < depth:
-            raise ValueError(f"LocalPatch needs cells > 0, half_width > 0 and 0 < split < depth, got {cells}, "
-                             f"{half_width}, {split}, {depth}")
-        self.feature_dim, self.cells = int(feature_dim), int(cells)
-        self.half_width, self.depth, self.split, self.table_height = float(half_width), float(depth), float(split), float(table_height)
-        self.cell = nn.Linear(feature_dim + 1, cell_dim)
-        self.out = nn.Sequential(nn.Linear(2 * cells * cells * cell_dim, out_dim), nn.LayerNorm(out_dim), nn.ReLU(inplace=True))
-
-    def forward(self, xyz: Tensor, features: Tensor, centre: Tensor) -> Tensor:
-        lead, N = xyz.shape[:-2], xyz.shape[-2]
-        if xyz.shape[-1] != 3 or features.shape != (*xyz.shape[:-1], self.feature_dim) or centre.shape != (*lead, 3):
-            raise ValueError(f"expected xyz (..., N, 3), features (..., N, {self.feature_dim}) and centre (..., 3), got "
-                             f"{tuple(xyz.shape)}, {tuple(features.shape)}, {tuple(centre.shape)}")
-        c, n_cells = self.cells, 2 * self.cells * self.cells
-        with torch.autocast(xyz.device.type, enabled=False):
-            p = xyz.reshape(-1, N, 3).float()
-            rel = p - centre.reshape(-1, 1, 3).detach().float()
-            ij = torch.floor((rel[..., :2] + self.half_width) * (c / (2 * self.half_width))).long()  # (B, N, 2)
-            band = (rel[..., 2] >= -self.split).long()  # 0: below the centre, 1: at its height
-            inside = ((ij >= 0) & (ij < c)).all(-1) & (rel[..., 2] >= -self.depth) & (rel[..., 2] <= self.split) \
-                & (p[..., 2] > self.table_height)
-            B = p.shape[0]
-            cell = (band * c + ij[..., 0]) * c + ij[..., 1] + torch.arange(B, device=p.device).unsqueeze(1) * n_cells
-            rows = inside.reshape(-1).nonzero().squeeze(1)
-            f = torch.cat([features.reshape(B * N, -1).float().index_select(0, rows),
-                           torch.ones(rows.shape[0], 1, device=p.device)], -1)
-            sums = torch.zeros(B * n_cells, self.feature_dim + 1, device=p.device).index_add_(0, cell.reshape(-1).index_select(0, rows), f)
-            count = sums[:, -1:]
-            image = torch.cat([sums[:, :-1] / count.clamp_min(1.0), torch.log1p(count)], -1)  # (B * n_cells, F + 1)
-        h = self.cell(image.to(self.cell.weight.dtype)).reshape(B, -1)
-        return self.out(h).reshape(*lead, -1)
-
-
 class DiscreteActionHead(nn.Module):
     """Shared MLP for Q_rot (..., 3, R), Q_open (..., 2) and Q_collision (..., 2) from v_f (..., D_f)."""
 
@@ -253,28 +204,23 @@ class PolicyMLP(nn.Module):
         vote_offset: largest offset (m) a point may propose.
         film_dim: L of the instruction code that FiLM-modulates the vote (0 = none).
         pooled_heads: the rotation / open / collision MLP also reads the vote-pooled point feature.
-        rotation_patch: that MLP also reads :class:`LocalPatch` (this many cells per side) of the points' colours and
-            v_s around the voted translation (0 = not).
     """
 
     def __init__(self, in_dim: int, hidden_dim: int, rotation_bins: int, bounds: Sequence[Sequence[float]],
                  translation: str = "mlp", point_dim: int = 0, semantic_dim: int = 0, vote_offset: float = 0.1,
-                 film_dim: int = 0, pooled_heads: bool = False, rotation_patch: int = 0) -> None:
+                 film_dim: int = 0, pooled_heads: bool = False) -> None:
         super().__init__()
         if translation not in ("mlp", "point_vote"):
             raise ValueError(f"translation must be 'mlp' or 'point_vote', got {translation!r}")
-        if translation == "mlp" and (film_dim or pooled_heads or rotation_patch):
-            raise ValueError("language FiLM, pooled heads and the rotation patch need translation='point_vote' (they act on the vote)")
+        if translation == "mlp" and (film_dim or pooled_heads):
+            raise ValueError("language FiLM and pooled heads need translation='point_vote' (they act on the vote)")
         self.in_dim, self.mode, self.semantic_dim = in_dim, translation, semantic_dim
         self.film_dim, self.pooled_heads = int(film_dim), bool(pooled_heads)
         if translation == "mlp":
             self.translation = TranslationHead(in_dim, hidden_dim, bounds)
         else:
             self.translation = PointVoteTranslationHead(in_dim, 3 + point_dim + semantic_dim, hidden_dim, vote_offset, film_dim)
-        # the points' colours and v_s around the voted translation (rotation_patch = cells per side; 0 = none)
-        self.patch = LocalPatch(3 + semantic_dim, hidden_dim, cells=rotation_patch) if rotation_patch else None
-        extra = (hidden_dim if pooled_heads else 0) + (hidden_dim if rotation_patch else 0)
-        self.discrete = DiscreteActionHead(in_dim + extra, hidden_dim, rotation_bins)
+        self.discrete = DiscreteActionHead(in_dim + (hidden_dim if pooled_heads else 0), hidden_dim, rotation_bins)
 
     def forward(self, fused: Tensor, xyz: Tensor | None = None, point_rgb: Tensor | None = None,
                 point_features: Tensor | None = None, semantic_features: Tensor | None = None,
@@ -293,9 +239,5 @@ class PolicyMLP(nn.Module):
                 raise ValueError(f"point_vote translation built with semantic_dim={self.semantic_dim} needs semantic_features (got None)")
             parts.append(semantic_features.to(point_features.dtype))
         q_trans, pooled, logits = self.translation(fused, xyz, torch.cat(parts, dim=-1), lang)
-        head_in = [fused, pooled] if self.pooled_heads else [fused]
-        if self.patch is not None:
-            raw = [point_rgb, semantic_features] if self.semantic_dim else [point_rgb]
-            head_in.append(self.patch(xyz, torch.cat([r.to(torch.float32) for r in raw], dim=-1), q_trans).to(fused.dtype))
-        q_rot, q_open, q_collision = self.discrete(torch.cat(head_in, dim=-1) if len(head_in) > 1 else fused)
+        q_rot, q_open, q_collision = self.discrete(torch.cat([fused, pooled], dim=-1) if self.pooled_heads else fused)
         return q_trans, q_rot, q_open, q_collision, logits
