@@ -116,8 +116,8 @@ def _shadowed(args: argparse.Namespace, out: Path) -> tuple[list[dict], dict[str
     from dnact_rl.train import load_policy
     from storage.atomic import atomic_write_text
 
-    # one intra-op thread, as the evaluation's worker processes play (dnact_rl.runtime): the same arithmetic, so a
-    # shadowed episode is the episode `dnact evaluate` plays (rollouts diverge on rounding-level differences)
+    # one intra-op thread, as the evaluation's worker processes play (dnact_rl.runtime): the same arithmetic; the
+    # outcomes are still another sample of the same scenes, not a replay (docs/diagnose.md)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
