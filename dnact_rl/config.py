@@ -405,7 +405,7 @@ class PolicyConfig(_Section):
     instruction_whitening: bool = False  # LANG_EMB whitened over the distinct training instructions, for every consumer
     language_film: bool = False  # the instruction FiLM-modulates every point's feature in the point vote
     pooled_heads: bool = False  # rotation / open / collision also read the vote-pooled point feature
-    _retired = {"relational_vote": False, "scene_tokens": 0}
+    _retired = {"relational_vote": False, "scene_tokens": 0, "rotation_harmonics": 0, "rotation_patch": 0}
 
     def __post_init__(self) -> None:
         _positive(self, "hidden_dim", "rotation_bins", "vote_offset")
