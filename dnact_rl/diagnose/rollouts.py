@@ -94,14 +94,13 @@ class ShadowEpisode:
 
 
 def quaternion_angle_deg(q1: np.ndarray, q2: np.ndarray) -> float:
-    """Geodesic angle between two unit quaternions (wxyz, either sign), degrees."""
-    a = np.asarray(q1, dtype=np.float64)
-    b = np.asarray(q2, dtype=np.float64)
-    na, nb = np.linalg.norm(a), np.linalg.norm(b)
-    if na == 0 or nb == 0:
-        raise DiagnoseError(f"zero quaternion in a keyframe action: {a} / {b}")
-    d = min(1.0, abs(float(a @ b)) / (na * nb))
-    return float(np.degrees(2.0 * np.arccos(d)))
+    """Geodesic angle between two quaternions (wxyz, either sign), degrees: :func:`dnact_rl.geometry.rotation_angle`,
+    with a zero quaternion (no rotation at all) named instead of a NaN."""
+    from dnact_rl.geometry import rotation_angle
+
+    if not (np.linalg.norm(q1) > 0 and np.linalg.norm(q2) > 0):
+        raise DiagnoseError(f"zero quaternion in a keyframe action: {q1} / {q2}")
+    return float(np.degrees(rotation_angle(q1, q2)))
 
 
 class ExpertShadow(TensorDictModuleBase):
@@ -120,13 +119,12 @@ class ExpertShadow(TensorDictModuleBase):
         self.out_keys = list(getattr(policy, "out_keys", [keys.ACTION]))
         self.records: dict[tuple[int, int], tuple[np.ndarray, np.ndarray | None]] = {}
         self._env: Any = None
-        self._task_env: Any = None
         self._expert: Any = None
         self._episode: int | None = None
 
     def bind_env(self, env: Any) -> None:
-        """Shadow the expert of ``env`` (its task env is looked up at the first call, after reset)."""
-        self._env, self._task_env, self._expert, self._episode = env, None, None, None
+        """Shadow the expert of ``env`` (its task env is looked up at each episode's first call, after reset)."""
+        self._env, self._expert, self._episode = env, None, None
         if hasattr(self.policy, "bind_env"):  # a policy that reads the env itself (the oracle)
             self.policy.bind_env(env)
 
@@ -147,8 +145,7 @@ class ExpertShadow(TensorDictModuleBase):
             self.records[key] = (action, self.records[key][1])
             return out
         if index == 0 or episode != self._episode or self._expert is None:
-            self._task_env = _find_task_env(self._env)
-            self._expert = iter(self._task_env.expert_keyframes())
+            self._expert = iter(_find_task_env(self._env).expert_keyframes())
             self._episode = episode
         try:
             expert = np.asarray(next(self._expert), dtype=np.float32).reshape(9)
