@@ -4,9 +4,10 @@ Prints, in one run (all numbers measured here, medians over ``--repeats``):
 
 0. **the throughput levers** (issue 22): the cached training step and the full actor of the preset as it was
    before them (:data:`LEVERS_OFF`) against the preset as it is now, built from the same seed and alternated in
-   this process. Goal: the new step ≥ 2× faster (CPU time), the new actor ≤ 15 ms. Beside them, the frozen encoder's
-   batch-1 forward with its large transposed convs through PyTorch's native kernel and through oneDNN (both actors
-   run the latter).
+   this process. Goal: the new step ≥ 2× faster (CPU time), the new actor ≤ 15 ms (the old actor runs the frozen
+   encoder as its module, the new one its folded inference form, ``voxel_unet3d.FoldedUNet3D``). Beside them, the
+   frozen encoder's batch-1 forward with its large transposed convs through PyTorch's native kernel and through oneDNN
+   (both as modules), and in its folded form from channels-last voxels.
 1. **train step** (sample-free: forward + backward + Adam on one batch of ``train.batch_size``)
    reading cached ``SEMANTIC_FEATURES`` vs recomputing them every step through the frozen
    3D encoder (voxelise the full observation, 3D UNet, trilinear sampling) — the
@@ -208,6 +209,9 @@ def levers_ab(old_cfg, new_cfg, device: torch.device, repeats: int, rounds: int 
     for name, cfg in (("old", old_cfg), ("new", new_cfg)):
         encoder, model, opt, loss, batch, cached = _parts(cfg, device)
         actor = make_actor(cfg, encoder, model).eval()
+        for sem in actor.modules():  # the old actor's encoder as the module itself, not its folded inference form
+            if isinstance(sem, SemanticFeatures):
+                sem.fold = name == "new"
         obs = batch[0].select(K.POINT_MAP, K.POINT_MASK, K.RGB, K.PROPRIO, K.LANG_EMB)
         runs[name] = (lambda lo=loss, o=opt, c=cached: train_step(lo, o, c),
                       torch.no_grad()(lambda a=actor, ob=obs: a(ob.clone())))
@@ -219,27 +223,35 @@ def levers_ab(old_cfg, new_cfg, device: torch.device, repeats: int, rounds: int 
     return {k: (statistics.median(v["old"]), statistics.median(v["new"])) for k, v in times.items()}
 
 
-def encoder_ab(cfg, device: torch.device, repeats: int, rounds: int = 6) -> tuple[float, float]:
+def encoder_ab(cfg, device: torch.device, repeats: int, rounds: int = 6) -> tuple[float, float, float | None]:
     """Median batch-1 forward of the frozen 3D encoder of ``cfg`` (eval mode, no autograd: the actor's and the v_s
-    cache's) with its large transposed convs through PyTorch's native kernel (as before) and through oneDNN
-    (``voxel_unet3d.conv_transpose3d``), alternated over ``rounds``: ``(native, onednn)`` in seconds of :data:`_clock`."""
+    cache's) as a module with its large transposed convs through PyTorch's native kernel (as before) and through
+    oneDNN (``voxel_unet3d.conv_transpose3d``), and in its folded inference form (``voxel_unet3d.FoldedUNet3D``, from
+    channels-last voxels; ``None`` where it cannot run), alternated over ``rounds``: ``(native, onednn, folded)`` in
+    seconds of :data:`_clock`."""
     from dnact_rl.modules import voxel_unet3d
 
     torch.manual_seed(0)
     encoder = VoxelUNet3D(cfg.encoder).to(device).eval()
     R = cfg.voxel.resolution
     voxels = torch.rand(1, encoder.in_channels, R, R, R, device=device)
-    times: dict[bool, list[float]] = {False: [], True: []}
+    can_fold = voxel_unet3d.ONEDNN_POINTWISE_AVAILABLE and device.type == "cpu"
+    folded = voxel_unet3d.FoldedUNet3D(encoder) if can_fold else None
+    voxels_last = voxels.contiguous(memory_format=torch.channels_last_3d)
+    times: dict[str, list[float]] = {"native": [], "onednn": [], "folded": []}
     on = voxel_unet3d.ONEDNN_TRANSPOSED_AVAILABLE
     try:
         with torch.no_grad():
             for _ in range(rounds):
                 for onednn in (False, True):
                     voxel_unet3d.ONEDNN_TRANSPOSED_AVAILABLE = onednn and on
-                    times[onednn].append(_median_time(lambda: encoder(voxels), repeats))
+                    times["onednn" if onednn else "native"].append(_median_time(lambda: encoder(voxels), repeats))
+                if folded is not None:
+                    times["folded"].append(_median_time(lambda: folded(voxels_last), repeats))
     finally:
         voxel_unet3d.ONEDNN_TRANSPOSED_AVAILABLE = on
-    return statistics.median(times[False]), statistics.median(times[True])
+    return (statistics.median(times["native"]), statistics.median(times["onednn"]),
+            statistics.median(times["folded"]) if folded is not None else None)
 
 
 def _overrides(pairs: list[str]) -> dict:
@@ -317,9 +329,11 @@ def main(argv: list[str] | None = None) -> int:
           f"({autocast_dtype(cfg.train.precision, device.type)[1]})")
     print(f"  cached train step   old {s_old * 1e3:8.1f} ms   new {s_new * 1e3:8.1f} ms   {s_old / s_new:5.2f} x   (goal >= 2x)")
     print(f"  full actor          old {a_old * 1e3:8.1f} ms   new {a_new * 1e3:8.1f} ms   {a_old / a_new:5.2f} x   (goal: new <= 15 ms)")
-    e_old, e_new = encoder_ab(cfg, device, args.repeats)
-    print(f"  frozen 3D encoder, batch 1 (in both actors): transposed convs native {e_old * 1e3:.1f} ms, oneDNN "
-          f"{e_new * 1e3:.1f} ms, {e_old / e_new:.2f} x")
+    e_old, e_new, e_fold = encoder_ab(cfg, device, args.repeats)
+    folded_text = (f"; folded (BatchNorm in the weights, fused oneDNN blocks, channels-last) {e_fold * 1e3:.1f} ms, "
+                   f"{e_new / e_fold:.2f} x the module" if e_fold is not None else "; no folded form on this device")
+    print(f"  frozen 3D encoder, batch 1: as a module, transposed convs native {e_old * 1e3:.1f} ms, oneDNN "
+          f"{e_new * 1e3:.1f} ms, {e_old / e_new:.2f} x{folded_text}")
     if args.workdir:
         old_real = old_cfg.replace(**({"train.threads": THREADS_BEFORE[args.preset]} if args.preset in THREADS_BEFORE else {}))
         old_r, new_r = real_train_rates(cfg, old_real, args.workdir, max(args.train_steps, 50))

@@ -85,21 +85,43 @@ class SemanticFeatures(nn.Module):
     mode (BatchNorm statistics frozen) whatever ``train()`` is called with, its parameters
     never require grad, and the forward runs under ``torch.no_grad``. This is both the
     online path and the recompute path used with augmentation; :func:`dnact_rl.train.compute_semantic_features`
-    runs the very same module once per keyframe sample to build the cache.
+    runs the very same module once per keyframe sample to build the cache. On the CPU the encoder runs in its folded
+    inference form (:class:`dnact_rl.modules.voxel_unet3d.FoldedUNet3D`: BatchNorm folded in, fused oneDNN blocks,
+    channels-last voxels), the same function up to float32 rounding; ``fold=False`` keeps the module itself.
 
     Forward: ``point_map (..., C, H, W, 3), point_mask (..., C, H, W), rgb (..., C, H, W, 3),
     points (..., N, 3) → v_s (..., N, D_s)``.
     """
 
-    def __init__(self, encoder: nn.Module, bounds: Sequence[Sequence[float]], resolution: int, chunk: int = 4) -> None:
+    def __init__(self, encoder: nn.Module, bounds: Sequence[Sequence[float]], resolution: int, chunk: int = 4,
+                 fold: bool = True) -> None:
         super().__init__()
         self.encoder = encoder
+        self.fold = bool(fold)  # False: always the encoder module itself (the reference the folded form is tested on)
         for p in self.encoder.parameters():
             p.requires_grad_(False)
         self.encoder.eval()
         self.bounds = tuple(tuple(float(v) for v in b) for b in bounds)
         self.resolution, self.chunk = int(resolution), int(chunk)
         self.out_dim = int(getattr(encoder, "out_channels"))
+        # the encoder's inference form (voxel_unet3d.FoldedUNet3D) and the weights it was folded from: built on first
+        # use, rebuilt when any weight changes (load_state_dict, .to); a plain attribute, outside the state dict
+        self._folded: tuple[tuple, nn.Module] | None = None
+
+    def _inference_encoder(self, grid_device: torch.device) -> nn.Module | None:
+        """The folded encoder where it runs (a float32 VoxelUNet3D on the CPU, oneDNN's fused ops), else ``None``."""
+        from dnact_rl.modules.voxel_unet3d import ONEDNN_POINTWISE_AVAILABLE, FoldedUNet3D, VoxelUNet3D
+
+        if not (self.fold and ONEDNN_POINTWISE_AVAILABLE and isinstance(self.encoder, VoxelUNet3D) and grid_device.type == "cpu"
+                and torch.backends.mkldnn.is_available() and torch.backends.mkldnn.enabled):
+            return None
+        tensors = [*self.encoder.parameters(), *self.encoder.buffers()]
+        if any(t.device.type != "cpu" or (t.is_floating_point() and t.dtype != torch.float32) for t in tensors):
+            return None
+        key = tuple((t.data_ptr(), t._version) for t in tensors)
+        if self._folded is None or self._folded[0] != key:
+            self._folded = (key, FoldedUNet3D(self.encoder))
+        return self._folded[1]
 
     def train(self, mode: bool = True) -> "SemanticFeatures":
         super().train(mode)
@@ -120,10 +142,13 @@ class SemanticFeatures(nn.Module):
         mk = point_mask.reshape(-1, *point_mask.shape[-3:])
         cl = rgb.reshape(-1, *rgb.shape[-4:])
         pts = points.reshape(-1, N, 3)
+        folded = self._inference_encoder(pm.device)
+        encoder = self.encoder if folded is None else folded
         out = []
         for s in range(0, pts.shape[0], self.chunk):
-            grid = voxelize_observation(pm[s:s + self.chunk], mk[s:s + self.chunk], cl[s:s + self.chunk], self.bounds, self.resolution)
-            volume = self.encoder(grid)
+            grid = voxelize_observation(pm[s:s + self.chunk], mk[s:s + self.chunk], cl[s:s + self.chunk], self.bounds,
+                                        self.resolution, channels_last=folded is not None)
+            volume = encoder(grid)
             out.append(sample_volume(volume, pts[s:s + self.chunk].to(volume.dtype), self.bounds))
         return torch.cat(out).reshape(*lead, N, -1)
 

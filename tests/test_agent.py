@@ -160,3 +160,36 @@ def test_actor_drives_the_torchrl_env():
         assert env.action_spec.is_in(td[K.ACTION][0])
     finally:
         env.close()
+
+
+def test_semantic_features_read_the_folded_encoder_and_refold_after_new_weights():
+    """On the CPU v_s comes from the encoder's folded inference form (voxel_unet3d.FoldedUNet3D) — the same v_s as the
+    encoder itself up to rounding — built once and rebuilt when the encoder's weights change (load_state_dict)."""
+    from dnact_rl.agent import SemanticFeatures
+    from dnact_rl.modules import voxel_unet3d
+    if not voxel_unet3d.ONEDNN_POINTWISE_AVAILABLE:
+        pytest.skip("this torch build has no oneDNN fused convs")
+    cfg = make_config("smoke")
+    torch.manual_seed(0)
+    encoder = VoxelUNet3D(cfg.encoder)
+    sem = SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution)
+    obs = _obs(cfg, 2)
+    points = torch.rand(2, 64, 3) * 0.3
+    args = (obs[K.POINT_MAP], obs[K.POINT_MASK], obs[K.RGB], points)
+    folded = sem(*args)
+    first = sem._folded[1]
+    assert isinstance(first, voxel_unet3d.FoldedUNet3D) and "_folded" not in dict(sem.named_modules())
+    sem(*args)
+    assert sem._folded[1] is first  # not refolded while the weights stay
+    plain = SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution, fold=False)
+    torch.testing.assert_close(folded, plain(*args), atol=1e-5, rtol=1e-4)  # the encoder module's own v_s
+    assert plain._folded is None
+    other = VoxelUNet3D(cfg.encoder)
+    with torch.no_grad():
+        for m in other.modules():
+            if isinstance(m, torch.nn.BatchNorm3d):
+                m.running_var.fill_(4.0)
+    encoder.load_state_dict(other.state_dict())
+    refolded = sem(*args)
+    assert sem._folded[1] is not first and not torch.allclose(refolded, folded)
+    assert set(sem.state_dict()) == {f"encoder.{k}" for k in encoder.state_dict()}

@@ -43,7 +43,8 @@ def as_bounds(bounds: BoundsLike, device: torch.device | None = None, dtype: tor
     return b
 
 
-def voxelize(points: Tensor, rgb: Tensor, mask: Tensor | None, bounds: BoundsLike, resolution: int) -> Tensor:
+def voxelize(points: Tensor, rgb: Tensor, mask: Tensor | None, bounds: BoundsLike, resolution: int,
+             channels_last: bool = False) -> Tensor:
     """Average points and colours into a ``resolution³`` grid with 10 channels.
 
     Args:
@@ -52,6 +53,8 @@ def voxelize(points: Tensor, rgb: Tensor, mask: Tensor | None, bounds: BoundsLik
         mask: (B, N) bool, True for valid points; ``None`` = all valid.
         bounds: workspace ``((x0, y0, z0), (x1, y1, z1))`` in metres (``cfg.env.bounds``).
         resolution: R voxels per axis (``cfg.voxel.resolution``).
+        channels_last: the same values in ``torch.channels_last_3d`` memory (a voxel's 10 channels adjacent), the
+            layout :class:`dnact_rl.modules.voxel_unet3d.FoldedUNet3D` runs in; channel-first otherwise.
 
     Returns:
         (B, 10, R, R, R) float32 grid, channel layout in the module docstring.
@@ -82,10 +85,15 @@ def voxelize(points: Tensor, rgb: Tensor, mask: Tensor | None, bounds: BoundsLik
     idx = ((pts - lower) / (upper - lower) * R).floor().long().clamp_(0, R - 1)  # (M, 3)
     voxel = (idx[:, 0] * R + idx[:, 1]) * R + idx[:, 2]  # (M,)
     values = torch.cat([pts, colours.reshape(-1, 3).index_select(0, rows), torch.ones(len(pts), 1, device=device)], dim=-1)  # (M, 7)
-    # channels 0-6 summed straight into the channel-first grid: element (b, c, v) at (b·10 + c)·R³ + v
-    target = (batch * 10).unsqueeze(1) + torch.arange(7, device=device)  # (M, 7)
-    grid = torch.zeros(B, 10, R, R, R, device=device)
-    grid.view(-1).index_add_(0, (target * R ** 3 + voxel.unsqueeze(1)).reshape(-1), values.reshape(-1))
+    channel = torch.arange(7, device=device)
+    if channels_last:  # element (b, v, c) at (b·R³ + v)·10 + c, seen as (B, 10, R, R, R)
+        flat = ((batch * R ** 3 + voxel) * 10).unsqueeze(1) + channel
+        grid = torch.empty(B, 10, R, R, R, device=device, memory_format=torch.channels_last_3d).zero_()
+    else:  # element (b, c, v) at (b·10 + c)·R³ + v
+        flat = ((batch * 10).unsqueeze(1) + channel) * R ** 3 + voxel.unsqueeze(1)
+        grid = torch.zeros(B, 10, R, R, R, device=device)
+    # channels 0-6 summed straight into the grid's memory (M, 7)
+    grid.as_strided((grid.numel(),), (1,)).index_add_(0, flat.reshape(-1), values.reshape(-1))
     count = grid[:, 6:7]
     grid[:, :6] /= count.clamp_min(1.0)
     grid[:, 6:7] = count > 0
@@ -96,14 +104,15 @@ def voxelize(points: Tensor, rgb: Tensor, mask: Tensor | None, bounds: BoundsLik
     return grid
 
 
-def voxelize_observation(point_map: Tensor, point_mask: Tensor, rgb: Tensor, bounds: BoundsLike, resolution: int) -> Tensor:
+def voxelize_observation(point_map: Tensor, point_mask: Tensor, rgb: Tensor, bounds: BoundsLike, resolution: int,
+                         channels_last: bool = False) -> Tensor:
     """Voxelise every valid pixel of all cameras of a keyframe observation.
 
     Args:
         point_map: (..., C, H, W, 3) world xyz per pixel (``keys.POINT_MAP``).
         point_mask: (..., C, H, W) bool (``keys.POINT_MASK``).
         rgb: (..., C, H, W, 3) uint8 or float in [0, 1] (``keys.RGB``).
-        bounds, resolution: as :func:`voxelize`.
+        bounds, resolution, channels_last: as :func:`voxelize`.
 
     Returns:
         (..., 10, R, R, R) grid (the leading shape of the inputs, without C, H, W).
@@ -118,5 +127,6 @@ def voxelize_observation(point_map: Tensor, point_mask: Tensor, rgb: Tensor, bou
     pts = point_map.reshape(-1, point_map.shape[-4:-1].numel(), 3)
     cols = rgb.reshape(pts.shape)
     msk = point_mask.reshape(pts.shape[:2])
-    grid = voxelize(pts, cols, msk, bounds, resolution)
-    return grid.reshape(*lead, *grid.shape[1:])
+    grid = voxelize(pts, cols, msk, bounds, resolution, channels_last)
+    # one leading dim: the grid itself (a reshape would restride its batch dim when it is 1, and oneDNN would copy it)
+    return grid if len(lead) == 1 else grid.reshape(*lead, *grid.shape[1:])

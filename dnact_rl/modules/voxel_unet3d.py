@@ -29,6 +29,7 @@ resolution works (odd sizes: 100 → 50 → 25 → 13 → 7 and back).
 from __future__ import annotations
 
 import math
+from typing import Sequence
 
 import torch
 from torch import Tensor, nn
@@ -78,17 +79,25 @@ def _has_mkldnn_op(name: str) -> bool:
 ONEDNN_TRANSPOSED_AVAILABLE = _has_mkldnn_op("_convolution_transpose_pointwise")
 
 
+def _output_padding(x: Tensor, output_size: Sequence[int], kernel: Sequence[int], stride: Sequence[int],
+                    padding: Sequence[int], dilation: Sequence[int]) -> list[int] | None:
+    """The output padding that gives a transposed conv of ``x`` the spatial ``output_size``, or ``None`` where
+    ConvTranspose3d would refuse that size."""
+    natural = [(n - 1) * s - 2 * p + d * (k - 1) + 1 for n, k, s, p, d in zip(x.shape[2:], kernel, stride, padding, dilation)]
+    extra = [int(o) - n for o, n in zip(list(output_size)[-3:], natural)]
+    return extra if all(0 <= e < max(s, d) for e, s, d in zip(extra, stride, dilation)) else None
+
+
 def conv_transpose3d(conv: nn.ConvTranspose3d, x: Tensor, output_size: tuple[int, ...] | None = None) -> Tensor:
     """``conv(x, output_size)``, through oneDNN for the inputs PyTorch would send to its native kernel (batch-1 float32
     CPU, :data:`NATIVE_CONV_LIMIT`) when they are large enough to pay (:data:`ONEDNN_TRANSPOSED_MIN_VOXELS`) and no
     gradient is needed (oneDNN's op has no backward): the frozen encoder's forward in the actor and the v_s cache."""
     if (ONEDNN_TRANSPOSED_AVAILABLE and not torch.is_grad_enabled() and _native_kernel_input(conv, x)
             and x.shape[2:].numel() >= ONEDNN_TRANSPOSED_MIN_VOXELS):
-        k, s, p, d = conv.kernel_size, conv.stride, conv.padding, conv.dilation
-        natural = [(n - 1) * si - 2 * pi + di * (ki - 1) + 1 for n, ki, si, pi, di in zip(x.shape[2:], k, s, p, d)]
-        size = list(output_size)[-3:] if output_size is not None else [n + o for n, o in zip(natural, conv.output_padding)]
-        extra = [int(o) - n for o, n in zip(size, natural)]
-        if all(0 <= e < max(si, di) for e, si, di in zip(extra, s, d)):  # what nn.ConvTranspose3d accepts
+        s, p, d = conv.stride, conv.padding, conv.dilation
+        extra = (list(conv.output_padding) if output_size is None
+                 else _output_padding(x, output_size, conv.kernel_size, s, p, d))
+        if extra is not None:  # what nn.ConvTranspose3d accepts
             return torch.ops.mkldnn._convolution_transpose_pointwise(x.contiguous(), conv.weight, conv.bias, list(p), extra,
                                                                       list(s), list(d), conv.groups, "none", [], "")
     return conv(x, output_size=output_size)
@@ -174,3 +183,83 @@ class VoxelUNet3D(nn.Module):
 def count_parameters(module: nn.Module) -> int:
     """Number of trainable + frozen parameters (BatchNorm running statistics are buffers, not counted)."""
     return sum(p.numel() for p in module.parameters())
+
+
+#: whether this torch build has oneDNN's fused convolution ops (x86 builds do)
+ONEDNN_POINTWISE_AVAILABLE = ONEDNN_TRANSPOSED_AVAILABLE and _has_mkldnn_op("_convolution_pointwise")
+
+
+class FoldedUNet3D(nn.Module):
+    """The frozen encoder's inference form: a :class:`VoxelUNet3D` in eval mode with every BatchNorm folded into its
+    conv's weight and bias (once, when built) and every block one oneDNN op with its LeakyReLU fused, in
+    ``torch.channels_last_3d`` memory. The same function as ``unet.eval()`` up to float32 rounding; no autograd (the
+    weights are buffers, the ops have no backward), CPU float32 only (:data:`ONEDNN_POINTWISE_AVAILABLE`).
+
+    Where the actor's ~19 ms went (the 32³ encoder 8–10 ms of it): per block a conv, a BatchNorm pass and a LeakyReLU
+    pass over the whole volume, and the first conv's 10-channel channel-first input at half oneDNN's channels-last
+    rate; the folding itself costs nothing per call, unlike folding inside the forward.
+
+    Forward: ``voxels (B, C_in, X, Y, Z)`` (channels-last memory is fastest: :func:`dnact_rl.data.voxelize.voxelize`
+    with ``channels_last=True``) ``→ (B, out_channels, X, Y, Z)`` in channels-last memory.
+    """
+
+    _BLOCKS = ("conv0", "conv1", "conv2", "conv3", "conv4", "conv5", "conv6", "conv7", "conv8", "conv9", "conv10",
+               "conv11", "conv13", "conv15", "conv17", "conv19")
+
+    def __init__(self, unet: VoxelUNet3D) -> None:
+        super().__init__()
+        if not isinstance(unet, VoxelUNet3D):
+            raise TypeError(f"expected a VoxelUNet3D, got {type(unet).__name__}")
+        self.in_channels, self.out_channels = unet.in_channels, unet.out_channels
+        # per block: transposed, kernel, stride, padding, dilation, groups, output padding, LeakyReLU slope
+        self.blocks: dict[str, tuple] = {}
+        with torch.no_grad():
+            for name in self._BLOCKS:
+                block: ConvBlock3d = getattr(unet, name)
+                norm = block.norm
+                scale = norm.weight / torch.sqrt(norm.running_var + norm.eps)
+                axis = 1 if block.transposed else 0  # ConvTranspose3d weights are (C_in, C_out, k, k, k)
+                shape = [1] * block.conv.weight.dim()
+                shape[axis] = -1
+                bias = block.conv.bias if block.conv.bias is not None else torch.zeros_like(norm.running_mean)
+                self.register_buffer(f"{name}_weight", (block.conv.weight * scale.reshape(shape)).contiguous(), persistent=False)
+                self.register_buffer(f"{name}_bias", (bias - norm.running_mean) * scale + norm.bias, persistent=False)
+                c = block.conv
+                self.blocks[name] = (block.transposed, list(c.kernel_size), list(c.stride), list(c.padding), list(c.dilation),
+                                     c.groups, list(getattr(c, "output_padding", (0, 0, 0))), float(block.act.negative_slope))
+            self.register_buffer("out_weight", unet.conv_out.weight.detach().clone(), persistent=False)
+            self.register_buffer("out_bias", unet.conv_out.bias.detach().clone(), persistent=False)
+
+    def _block(self, name: str, x: Tensor, output_size: Sequence[int] | None = None) -> Tensor:
+        transposed, kernel, stride, padding, dilation, groups, output_padding, slope = self.blocks[name]
+        w, b = getattr(self, f"{name}_weight"), getattr(self, f"{name}_bias")
+        x = x if x.is_contiguous(memory_format=torch.channels_last_3d) else x.contiguous(memory_format=torch.channels_last_3d)
+        if not transposed:
+            return torch.ops.mkldnn._convolution_pointwise(x, w, b, padding, stride, dilation, groups, "leaky_relu", [slope], "")
+        extra = output_padding if output_size is None else _output_padding(x, output_size, kernel, stride, padding, dilation)
+        if extra is None:
+            raise ValueError(f"output size {tuple(output_size)} is not reachable from {tuple(x.shape)} by {name}")
+        return torch.ops.mkldnn._convolution_transpose_pointwise(x, w, b, padding, extra, stride, dilation, groups,
+                                                                  "leaky_relu", [slope], "")
+
+    @torch.no_grad()
+    def forward(self, voxels: Tensor) -> Tensor:
+        """voxels (B, C_in, X, Y, Z) → volume feature (B, out_channels, X, Y, Z), channels-last memory."""
+        if voxels.dim() != 5 or voxels.shape[1] != self.in_channels:
+            raise ValueError(f"expected voxels of shape (B, {self.in_channels}, X, Y, Z), got {tuple(voxels.shape)}")
+        if voxels.device.type != "cpu" or voxels.dtype != torch.float32:
+            raise ValueError(f"FoldedUNet3D runs float32 CPU tensors, got {voxels.dtype} on {voxels.device}")
+        f = self._block
+        conv0 = f("conv0", voxels)
+        conv2 = f("conv2", f("conv1", conv0))
+        conv4 = f("conv4", f("conv3", conv2))
+        conv6 = f("conv6", f("conv5", conv4))
+        conv8 = f("conv8", f("conv7", conv6))
+        x = f("conv10", f("conv9", conv8))
+        x = conv8 + f("conv11", x)
+        x = conv6 + f("conv13", x, conv6.shape[2:])
+        x = conv4 + f("conv15", x, conv4.shape[2:])
+        x = conv2 + f("conv17", x, conv2.shape[2:])
+        x = conv0 + f("conv19", x, conv0.shape[2:])
+        return torch.ops.mkldnn._convolution_pointwise(x, self.out_weight, self.out_bias, [0, 0, 0], [1, 1, 1], [1, 1, 1],
+                                                       1, "none", [], "")

@@ -89,3 +89,19 @@ def test_bad_inputs_raise_clear_errors(points, rgb, mask, match):
 def test_bad_bounds_raise():
     with pytest.raises(ValueError, match="lower < upper"):
         voxelize(torch.zeros(1, 2, 3), torch.zeros(1, 2, 3), None, ((0, 0, 0), (1, -1, 1)), 4)
+
+
+@pytest.mark.parametrize("lead", [(1,), (3,), (2, 2)])
+def test_channels_last_grid_holds_the_same_values_in_channels_last_memory(lead):
+    """``channels_last=True``: the values of the channel-first grid, each voxel's 10 channels adjacent in memory —
+    with a batch of 1 too, whose batch stride oneDNN reads (a restrided size-1 dim made it copy the grid)."""
+    g = torch.Generator().manual_seed(2)
+    point_map = torch.rand(*lead, 2, 4, 5, 3, generator=g) - torch.tensor([0.5, 0.5, 0.0])
+    mask = torch.rand(*lead, 2, 4, 5, generator=g) > 0.3
+    rgb = torch.randint(0, 256, (*lead, 2, 4, 5, 3), generator=g, dtype=torch.uint8)
+    first = voxelize_observation(point_map, mask, rgb, BOUNDS, 6)
+    last = voxelize_observation(point_map, mask, rgb, BOUNDS, 6, channels_last=True)
+    assert torch.equal(first, last) and first.is_contiguous()
+    assert last.stride()[-4:] == (1, 10 * 36, 60, 10)  # channel, x, y, z: a voxel's channels adjacent
+    if len(lead) == 1:  # the batch stride oneDNN sees too: 10·R³
+        assert last.stride()[0] == 10 * 6 ** 3 and last.is_contiguous(memory_format=torch.channels_last_3d)

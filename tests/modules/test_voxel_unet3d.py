@@ -113,3 +113,45 @@ def test_eval_forward_without_autograd_matches_the_autograd_forward():
     with torch.no_grad():
         fast = encoder(x)
     torch.testing.assert_close(fast, encoder(x).detach(), atol=1e-5, rtol=1e-4)
+
+
+def _with_running_statistics(encoder: VoxelUNet3D, seed: int = 0) -> VoxelUNet3D:
+    """Non-trivial BatchNorm statistics and affine parameters (a fresh BatchNorm folds to the identity)."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for m in encoder.modules():
+            if isinstance(m, torch.nn.BatchNorm3d):
+                m.running_mean.copy_(torch.rand(m.num_features, generator=g) - 0.5)
+                m.running_var.copy_(0.5 + 1.5 * torch.rand(m.num_features, generator=g))
+                m.weight.copy_(0.5 + torch.rand(m.num_features, generator=g))
+                m.bias.copy_(0.4 * torch.rand(m.num_features, generator=g) - 0.2)
+    return encoder.eval()
+
+
+@pytest.mark.skipif(not voxel_unet3d.ONEDNN_POINTWISE_AVAILABLE, reason="this torch build has no oneDNN fused convs")
+@pytest.mark.parametrize("shape", [(1, 32, 32, 32), (2, 17, 17, 17), (1, 20, 13, 9)])
+def test_folded_encoder_computes_the_eval_encoder(shape):
+    """FoldedUNet3D = the eval-mode encoder up to float32 rounding, at odd sizes too (the transposed convs' output
+    padding), from channel-first or channels-last input; its output is channels-last; it holds no parameters."""
+    torch.manual_seed(0)
+    encoder = _with_running_statistics(VoxelUNet3D(tiny_config().encoder))
+    folded = voxel_unet3d.FoldedUNet3D(encoder)
+    x = torch.rand(shape[0], 10, *shape[1:])
+    with torch.no_grad():
+        reference = encoder(x)
+    for inp in (x, x.contiguous(memory_format=torch.channels_last_3d)):
+        out = folded(inp)
+        assert out.shape == reference.shape and out.is_contiguous(memory_format=torch.channels_last_3d)
+        torch.testing.assert_close(out, reference, atol=1e-5, rtol=1e-4)
+    assert list(folded.parameters()) == [] and folded.state_dict() == {}
+
+
+@pytest.mark.skipif(not voxel_unet3d.ONEDNN_POINTWISE_AVAILABLE, reason="this torch build has no oneDNN fused convs")
+def test_folded_encoder_refuses_what_it_cannot_run():
+    folded = voxel_unet3d.FoldedUNet3D(VoxelUNet3D(tiny_config().encoder).eval())
+    with pytest.raises(ValueError, match="float32 CPU"):
+        folded(torch.rand(1, 10, 8, 8, 8, dtype=torch.float64))
+    with pytest.raises(ValueError, match="expected voxels"):
+        folded(torch.rand(1, 9, 8, 8, 8))
+    with pytest.raises(TypeError, match="VoxelUNet3D"):
+        voxel_unet3d.FoldedUNet3D(torch.nn.Conv3d(10, 4, 1))
