@@ -160,21 +160,18 @@ class PointEncoder(nn.Module):
     Forward: ``points (..., N, 3), point_rgb (..., N, 3) → v_p (..., N, D_p)``.
     """
 
-    def __init__(self, pointnext: PointNeXt, bounds: Sequence[Sequence[float]], absolute_xy: bool = True) -> None:
+    def __init__(self, pointnext: PointNeXt, bounds: Sequence[Sequence[float]]) -> None:
         super().__init__()
         self.pointnext = pointnext
         b = torch.as_tensor(bounds, dtype=torch.float32)
         self.register_buffer("centre", (b[0] + b[1]) / 2, persistent=False)
         self.register_buffer("half_extent", (b[1] - b[0]) / 2, persistent=False)
-        # 1 on the position channels the stem reads; 0 on x and y with ``absolute_xy=False`` (pointnext.absolute_xy)
-        self.register_buffer("position_mask", torch.tensor([1.0, 1.0, 1.0] if absolute_xy else [0.0, 0.0, 1.0]), persistent=False)
 
     def forward(self, points: Tensor, point_rgb: Tensor, plan: Mapping[str, Tensor] | None = None) -> Tensor:
         """``plan``: the points' neighbour indices computed beforehand (``keys.POINT_PLAN``), else searched here."""
         if point_rgb.shape != points.shape:
             raise ValueError(f"expected point_rgb of shape {tuple(points.shape)} (like points), got {tuple(point_rgb.shape)}")
-        position = (points - self.centre) / self.half_extent * self.position_mask
-        feats = torch.cat([point_rgb.to(points.dtype), position], dim=-1)
+        feats = torch.cat([point_rgb.to(points.dtype), (points - self.centre) / self.half_extent], dim=-1)
         return self.pointnext(points, feats, plan)
 
 
@@ -193,7 +190,7 @@ class DNActModel(nn.Module):
         semantic_dim = (cfg.encoder.out_channels if semantic_dim is None else semantic_dim) if use_vs else 0
         self.language_embed_dim = cfg.features.language_embed_dim if language_embed_dim is None else language_embed_dim
         self.semantic_dim = semantic_dim
-        self.point_encoder = PointEncoder(PointNeXt(cfg.pointnext, in_dim=6), cfg.env.bounds, cfg.pointnext.absolute_xy)
+        self.point_encoder = PointEncoder(PointNeXt(cfg.pointnext, in_dim=6), cfg.env.bounds)
         self.fusion = FusionDecoder(cfg.fusion, semantic_dim, cfg.pointnext.width, self.language_embed_dim, PROPRIO_DIM)
         self.instruction_whitening = InstructionWhitening(self.language_embed_dim) if cfg.policy.instruction_whitening else None
         self.heads = PolicyMLP(cfg.fusion.fused_dim, cfg.policy.hidden_dim, cfg.policy.rotation_bins, cfg.env.bounds,

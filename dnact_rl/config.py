@@ -338,17 +338,12 @@ class PointNeXtConfig(_Section):
     # above_height (world z, m; table top z = 0), so the objects are not outnumbered by the table
     above_table_fraction: float = 0.0
     above_height: float = 0.01
-    # lever (True at every preset): False hands the stem the points' height but not their table-plane x, y, so
-    # what PointNeXt computes about a point depends on its neighbourhood, not on where in the workspace it lies
-    absolute_xy: bool = True
-    _retired = {"salient_colour": 0.0}
-    _added = {"absolute_xy": True}
+    _retired = {"salient_colour": 0.0, "absolute_xy": True}
 
     def __post_init__(self) -> None:
         _positive(self, "num_points", "width", "num_stages", "stride", "radius", "num_neighbors", "blocks_per_stage")
         _check(isinstance(self.above_table_fraction, (int, float)) and 0.0 <= self.above_table_fraction <= 1.0,
                "pointnext.above_table_fraction", "must be in [0, 1]", self.above_table_fraction)
-        _check(isinstance(self.absolute_xy, bool), "pointnext.absolute_xy", "must be a bool", self.absolute_xy)
 
 
 @dataclass

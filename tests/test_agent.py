@@ -193,21 +193,3 @@ def test_semantic_features_read_the_folded_encoder_and_refold_after_new_weights(
     refolded = sem(*args)
     assert sem._folded[1] is not first and not torch.allclose(refolded, folded)
     assert set(sem.state_dict()) == {f"encoder.{k}" for k in encoder.state_dict()}
-
-
-@pytest.mark.parametrize("absolute_xy", [True, False])
-def test_point_encoder_sees_the_table_plane_position_only_with_absolute_xy(absolute_xy):
-    """``pointnext.absolute_xy=False``: v_p is unchanged when the whole cloud slides in x and y (not in z)."""
-    from dnact_rl.agent import PointEncoder
-    from dnact_rl.modules.pointnext import PointNeXt
-    cfg = make_config("smoke", **{"pointnext.absolute_xy": absolute_xy})
-    torch.manual_seed(0)
-    enc = PointEncoder(PointNeXt(cfg.pointnext, in_dim=6), cfg.env.bounds, cfg.pointnext.absolute_xy).eval()
-    g = torch.Generator().manual_seed(1)
-    points, rgb = 0.3 * torch.rand(2, 128, 3, generator=g), torch.rand(2, 128, 3, generator=g)
-    with torch.no_grad():
-        v = enc(points, rgb)
-        slid = enc(points + torch.tensor([0.07, -0.05, 0.0]), rgb)
-        lifted = enc(points + torch.tensor([0.0, 0.0, 0.05]), rgb)
-    assert torch.allclose(v, slid, atol=1e-3) is (not absolute_xy)
-    assert not torch.allclose(v, lifted, atol=1e-3)  # the height is read either way

@@ -96,7 +96,8 @@ def test_cli_version_and_config_show():
 
 @pytest.mark.parametrize("section, field, off, on", [("policy", "relational_vote", False, True), ("policy", "scene_tokens", 0, 16),
                                                      ("policy", "rotation_harmonics", 0, 3), ("policy", "rotation_patch", 0, 8),
-                                                     ("pointnext", "salient_colour", 0.0, 0.4), ("render", "extra_views", 0, 21),
+                                                     ("pointnext", "salient_colour", 0.0, 0.4), ("pointnext", "absolute_xy", True, False),
+                                                     ("render", "extra_views", 0, 21),
                                                      ("train", "augment_recompute", True, False), ("demos", "intermediate_every", 0, 10),
                                                      ("pretrain", "lr_schedule", "constant", "cosine"), ("pretrain", "lr_min_ratio", 0.05, 0.1)])
 def test_a_retired_switch_loads_from_a_saved_config_only_when_off(section, field, off, on):
