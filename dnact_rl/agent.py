@@ -107,6 +107,12 @@ class SemanticFeatures(nn.Module):
         # the encoder's inference form (voxel_unet3d.FoldedUNet3D) and the weights it was folded from: built on first
         # use, rebuilt when any weight changes (load_state_dict, .to); a plain attribute, outside the state dict
         self._folded: tuple[tuple, nn.Module] | None = None
+        self._encoder_modules = tuple(encoder.modules())  # walked once: the key below runs on every forward
+
+    def _weights_key(self) -> tuple:
+        """(storage, version) of every encoder weight and buffer: changes with any in-place write, ``.to`` or load."""
+        return tuple((t.data_ptr(), t._version) for m in self._encoder_modules for d in (m._parameters, m._buffers)
+                     for t in d.values() if t is not None)
 
     def _inference_encoder(self, grid_device: torch.device) -> nn.Module | None:
         """The folded encoder where it runs (a float32 VoxelUNet3D on the CPU, oneDNN's fused ops), else ``None``."""
@@ -115,12 +121,13 @@ class SemanticFeatures(nn.Module):
         if not (self.fold and ONEDNN_POINTWISE_AVAILABLE and isinstance(self.encoder, VoxelUNet3D) and grid_device.type == "cpu"
                 and torch.backends.mkldnn.is_available() and torch.backends.mkldnn.enabled):
             return None
+        key = self._weights_key()
+        if self._folded is not None and self._folded[0] == key:
+            return self._folded[1]
         tensors = [*self.encoder.parameters(), *self.encoder.buffers()]
         if any(t.device.type != "cpu" or (t.is_floating_point() and t.dtype != torch.float32) for t in tensors):
             return None
-        key = tuple((t.data_ptr(), t._version) for t in tensors)
-        if self._folded is None or self._folded[0] != key:
-            self._folded = (key, FoldedUNet3D(self.encoder))
+        self._folded = (key, FoldedUNet3D(self.encoder))
         return self._folded[1]
 
     def train(self, mode: bool = True) -> "SemanticFeatures":
