@@ -122,6 +122,24 @@ class ConvBlock3d(nn.Module):
         return self.act(self.norm(x))
 
 
+def _unet_body(block, voxels: Tensor, check=None) -> Tensor:
+    """The UNet's wiring (the table above) up to ``conv_out``: ``block(name, x[, output_size])`` runs one ``convN``
+    (a module's block or a folded one); ``check(conv6, voxels)``, when given, before the 1/16 level."""
+    conv0 = block("conv0", voxels)
+    conv2 = block("conv2", block("conv1", conv0))
+    conv4 = block("conv4", block("conv3", conv2))
+    conv6 = block("conv6", block("conv5", conv4))
+    if check is not None:
+        check(conv6, voxels)
+    conv8 = block("conv8", block("conv7", conv6))
+    x = block("conv10", block("conv9", conv8))
+    x = conv8 + block("conv11", x)
+    x = conv6 + block("conv13", x, conv6.shape[2:])
+    x = conv4 + block("conv15", x, conv4.shape[2:])
+    x = conv2 + block("conv17", x, conv2.shape[2:])
+    return conv0 + block("conv19", x, conv0.shape[2:])
+
+
 class VoxelUNet3D(nn.Module):
     """3D UNet voxel encoder (paper Appendix): (B, 10, R, R, R) voxels → (B, out_channels, R, R, R).
 
@@ -159,24 +177,21 @@ class VoxelUNet3D(nn.Module):
         self.conv19 = ConvBlock3d(w1, w0, stride=2, transposed=True, negative_slope=s)
         self.conv_out = nn.Conv3d(w0, cfg.out_channels, kernel_size=1)
 
+    def _block(self, name: str, x: Tensor, output_size: Sequence[int] | None = None) -> Tensor:
+        block = getattr(self, name)
+        return block(x) if output_size is None else block(x, output_size=output_size)
+
+    @staticmethod
+    def _check_bottleneck(conv6: Tensor, voxels: Tensor) -> None:
+        if conv6.shape[0] * math.prod((n + 1) // 2 for n in conv6.shape[2:]) == 1:
+            raise ValueError(f"voxels of shape {tuple(voxels.shape)} leave one value per channel at the 1/16 level, which "
+                             "BatchNorm cannot normalise in training: use a batch > 1 or a resolution > 16")
+
     def forward(self, voxels: Tensor) -> Tensor:
         """voxels (B, C_in, X, Y, Z) → volume feature (B, out_channels, X, Y, Z)."""
         if voxels.dim() != 5 or voxels.shape[1] != self.in_channels:
             raise ValueError(f"expected voxels of shape (B, {self.in_channels}, X, Y, Z), got {tuple(voxels.shape)}")
-        conv0 = self.conv0(voxels)
-        conv2 = self.conv2(self.conv1(conv0))
-        conv4 = self.conv4(self.conv3(conv2))
-        conv6 = self.conv6(self.conv5(conv4))
-        if self.training and conv6.shape[0] * math.prod((n + 1) // 2 for n in conv6.shape[2:]) == 1:
-            raise ValueError(f"voxels of shape {tuple(voxels.shape)} leave one value per channel at the 1/16 level, which "
-                             "BatchNorm cannot normalise in training: use a batch > 1 or a resolution > 16")
-        conv8 = self.conv8(self.conv7(conv6))
-        x = self.conv10(self.conv9(conv8))
-        x = conv8 + self.conv11(x)
-        x = conv6 + self.conv13(x, output_size=conv6.shape[2:])
-        x = conv4 + self.conv15(x, output_size=conv4.shape[2:])
-        x = conv2 + self.conv17(x, output_size=conv2.shape[2:])
-        x = conv0 + self.conv19(x, output_size=conv0.shape[2:])
+        x = _unet_body(self._block, voxels, self._check_bottleneck if self.training else None)
         return self.conv_out(x)
 
 
@@ -249,17 +264,6 @@ class FoldedUNet3D(nn.Module):
             raise ValueError(f"expected voxels of shape (B, {self.in_channels}, X, Y, Z), got {tuple(voxels.shape)}")
         if voxels.device.type != "cpu" or voxels.dtype != torch.float32:
             raise ValueError(f"FoldedUNet3D runs float32 CPU tensors, got {voxels.dtype} on {voxels.device}")
-        f = self._block
-        conv0 = f("conv0", voxels)
-        conv2 = f("conv2", f("conv1", conv0))
-        conv4 = f("conv4", f("conv3", conv2))
-        conv6 = f("conv6", f("conv5", conv4))
-        conv8 = f("conv8", f("conv7", conv6))
-        x = f("conv10", f("conv9", conv8))
-        x = conv8 + f("conv11", x)
-        x = conv6 + f("conv13", x, conv6.shape[2:])
-        x = conv4 + f("conv15", x, conv4.shape[2:])
-        x = conv2 + f("conv17", x, conv2.shape[2:])
-        x = conv0 + f("conv19", x, conv0.shape[2:])
+        x = _unet_body(self._block, voxels)
         return torch.ops.mkldnn._convolution_pointwise(x, self.out_weight, self.out_bias, [0, 0, 0], [1, 1, 1], [1, 1, 1],
                                                        1, "none", [], "")
