@@ -5,9 +5,10 @@ Prints, in one run (all numbers measured here, medians over ``--repeats``):
 0. **the throughput levers** (issue 22): the cached training step and the full actor of the preset as it was
    before them (:data:`LEVERS_OFF`) against the preset as it is now, built from the same seed and alternated in
    this process. Goal: the new step ≥ 2× faster (CPU time), the new actor ≤ 15 ms (the old actor runs the frozen
-   encoder as its module, the new one its folded inference form, ``voxel_unet3d.FoldedUNet3D``). Beside them, the
-   frozen encoder's batch-1 forward with its large transposed convs through PyTorch's native kernel and through oneDNN
-   (both as modules), and in its folded form from channels-last voxels.
+   encoder as its module in float32, the new one its folded inference form, ``voxel_unet3d.FoldedUNet3D``, in the
+   arithmetic of ``train.encoder_precision``). Beside them, the frozen encoder's batch-1 forward with its large
+   transposed convs through PyTorch's native kernel and through oneDNN (both as modules), and in its folded form from
+   channels-last voxels, in float32 and in bfloat16.
 1. **train step** (sample-free: forward + backward + Adam on one batch of ``train.batch_size``)
    reading cached ``SEMANTIC_FEATURES`` vs recomputing them every step through the frozen
    3D encoder (voxelise the full observation, 3D UNet, trilinear sampling) — the
@@ -60,7 +61,7 @@ from tensordict import TensorDict  # noqa: E402
 
 from dnact_rl import keys as K  # noqa: E402
 from dnact_rl.agent import (ActionDecoder, DiffusionActionSampler, DNActModel, SemanticFeatures, head_in_keys, make_actor,  # noqa: E402
-                            make_network)
+                            make_network, semantic_features)
 from dnact_rl.config import PRESETS, make_config  # noqa: E402
 from dnact_rl.data.points import sample_points  # noqa: E402
 from dnact_rl.modules import point_kernels  # noqa: E402
@@ -72,7 +73,7 @@ from dnact_rl.train import make_optimizer, parameter_counts, train_policy, train
 
 #: the training-speed levers of issue 22 at the values that give the model and arithmetic from before them
 #: (``[0]`` compares the preset against itself with these)
-LEVERS_OFF = {"train.precision": "fp32", "train.point_views": 0}
+LEVERS_OFF = {"train.precision": "fp32", "train.point_views": 0, "train.encoder_precision": "fp32"}
 #: ``train.threads`` of the tiny preset before issue 22 (torch's default: one per core), for [4]
 THREADS_BEFORE = {"tiny": 0}
 
@@ -185,7 +186,7 @@ def _parts(cfg, device: torch.device, seed: int = 0):
     same inputs)."""
     torch.manual_seed(seed)
     encoder = VoxelUNet3D(cfg.encoder)
-    semantic = SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution).to(device)
+    semantic = semantic_features(cfg, encoder).to(device)
     model = DNActModel(cfg).to(device)
     batch = synthetic_batch(cfg, cfg.train.batch_size).to(device)
     with torch.no_grad():
@@ -223,12 +224,12 @@ def levers_ab(old_cfg, new_cfg, device: torch.device, repeats: int, rounds: int 
     return {k: (statistics.median(v["old"]), statistics.median(v["new"])) for k, v in times.items()}
 
 
-def encoder_ab(cfg, device: torch.device, repeats: int, rounds: int = 6) -> tuple[float, float, float | None]:
+def encoder_ab(cfg, device: torch.device, repeats: int, rounds: int = 6) -> tuple[float, float, float | None, float | None]:
     """Median batch-1 forward of the frozen 3D encoder of ``cfg`` (eval mode, no autograd: the actor's and the v_s
     cache's) as a module with its large transposed convs through PyTorch's native kernel (as before) and through
     oneDNN (``voxel_unet3d.conv_transpose3d``), and in its folded inference form (``voxel_unet3d.FoldedUNet3D``, from
-    channels-last voxels; ``None`` where it cannot run), alternated over ``rounds``: ``(native, onednn, folded)`` in
-    seconds of :data:`_clock`."""
+    channels-last voxels) in float32 and in bfloat16 (``None`` where they cannot run), alternated over ``rounds``:
+    ``(native, onednn, folded, folded_bf16)`` in seconds of :data:`_clock`."""
     from dnact_rl.modules import voxel_unet3d
 
     torch.manual_seed(0)
@@ -237,8 +238,9 @@ def encoder_ab(cfg, device: torch.device, repeats: int, rounds: int = 6) -> tupl
     voxels = torch.rand(1, encoder.in_channels, R, R, R, device=device)
     can_fold = voxel_unet3d.ONEDNN_POINTWISE_AVAILABLE and device.type == "cpu"
     folded = voxel_unet3d.FoldedUNet3D(encoder) if can_fold else None
+    folded_bf16 = voxel_unet3d.FoldedUNet3D(encoder, torch.bfloat16) if can_fold else None
     voxels_last = voxels.contiguous(memory_format=torch.channels_last_3d)
-    times: dict[str, list[float]] = {"native": [], "onednn": [], "folded": []}
+    times: dict[str, list[float]] = {"native": [], "onednn": [], "folded": [], "folded_bf16": []}
     on = voxel_unet3d.ONEDNN_TRANSPOSED_AVAILABLE
     try:
         with torch.no_grad():
@@ -248,10 +250,12 @@ def encoder_ab(cfg, device: torch.device, repeats: int, rounds: int = 6) -> tupl
                     times["onednn" if onednn else "native"].append(_median_time(lambda: encoder(voxels), repeats))
                 if folded is not None:
                     times["folded"].append(_median_time(lambda: folded(voxels_last), repeats))
+                    times["folded_bf16"].append(_median_time(lambda: folded_bf16(voxels_last), repeats))
     finally:
         voxel_unet3d.ONEDNN_TRANSPOSED_AVAILABLE = on
     return (statistics.median(times["native"]), statistics.median(times["onednn"]),
-            statistics.median(times["folded"]) if folded is not None else None)
+            statistics.median(times["folded"]) if folded is not None else None,
+            statistics.median(times["folded_bf16"]) if folded is not None else None)
 
 
 def _overrides(pairs: list[str]) -> dict:
@@ -326,12 +330,14 @@ def main(argv: list[str] | None = None) -> int:
     print(f"[0] throughput levers at {args.preset} ({torch.get_num_threads()} threads, {'CPU time' if args.cpu_time else 'wall-clock'}): "
           f"old = the preset with {changed or 'no lever changed'}, new = {cfg.train.precision} arithmetic, "
           f"train.point_views={cfg.train.point_views} "
-          f"({autocast_dtype(cfg.train.precision, device.type)[1]})")
+          f"({autocast_dtype(cfg.train.precision, device.type)[1]}), frozen encoder "
+          f"{autocast_dtype(cfg.train.encoder_precision, 'cpu', 'train.encoder_precision')[1].replace(' autocast', '')}")
     print(f"  cached train step   old {s_old * 1e3:8.1f} ms   new {s_new * 1e3:8.1f} ms   {s_old / s_new:5.2f} x   (goal >= 2x)")
     print(f"  full actor          old {a_old * 1e3:8.1f} ms   new {a_new * 1e3:8.1f} ms   {a_old / a_new:5.2f} x   (goal: new <= 15 ms)")
-    e_old, e_new, e_fold = encoder_ab(cfg, device, args.repeats)
+    e_old, e_new, e_fold, e_bf16 = encoder_ab(cfg, device, args.repeats)
     folded_text = (f"; folded (BatchNorm in the weights, fused oneDNN blocks, channels-last) {e_fold * 1e3:.1f} ms, "
-                   f"{e_new / e_fold:.2f} x the module" if e_fold is not None else "; no folded form on this device")
+                   f"{e_new / e_fold:.2f} x the module, in bf16 {e_bf16 * 1e3:.1f} ms ({e_fold / e_bf16:.2f} x float32 folded)"
+                   if e_fold is not None else "; no folded form on this device")
     print(f"  frozen 3D encoder, batch 1: as a module, transposed convs native {e_old * 1e3:.1f} ms, oneDNN "
           f"{e_new * 1e3:.1f} ms, {e_old / e_new:.2f} x{folded_text}")
     if args.workdir:
@@ -344,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.only_levers:
         return 0
     encoder, model, opt, loss_cached, batch, cached = _parts(cfg, device)
-    semantic = SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution).to(device)
+    semantic = semantic_features(cfg, encoder).to(device)
     counts = parameter_counts(cfg, model, encoder)
     B = cfg.train.batch_size
     print(f"preset {args.preset}: batch {B}, {cfg.pointnext.num_points} points, {len(cfg.env.camera_names)} cameras "

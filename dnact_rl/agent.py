@@ -21,6 +21,7 @@ policy MLP with the instruction FiLM and the vote-pooled heads).
 """
 from __future__ import annotations
 
+import logging
 from typing import Mapping, Sequence
 
 import torch
@@ -38,6 +39,8 @@ from dnact_rl.modules.q_heads import InstructionWhitening, PolicyMLP
 PROPRIO_DIM = 18
 #: D_a, size of a keyframe action (and of one step of ``keys.ACTION_SEQ``).
 ACTION_DIM = 9
+
+log = logging.getLogger(__name__)
 
 
 # ----------------------------------------------------------------------------- observation → points / v_s
@@ -87,17 +90,22 @@ class SemanticFeatures(nn.Module):
     online path and the recompute path used with augmentation; :func:`dnact_rl.train.compute_semantic_features`
     runs the very same module once per keyframe sample to build the cache. On the CPU the encoder runs in its folded
     inference form (:class:`dnact_rl.modules.voxel_unet3d.FoldedUNet3D`: BatchNorm folded in, fused oneDNN blocks,
-    channels-last voxels), the same function up to float32 rounding; ``fold=False`` keeps the module itself.
+    channels-last voxels), the same function up to float32 rounding; ``fold=False`` keeps the module itself;
+    ``dtype=torch.bfloat16`` runs that folded form in bfloat16 (v_s still float32; :func:`semantic_features` builds
+    this module with the config's ``train.encoder_precision``).
 
     Forward: ``point_map (..., C, H, W, 3), point_mask (..., C, H, W), rgb (..., C, H, W, 3),
     points (..., N, 3) → v_s (..., N, D_s)``.
     """
 
     def __init__(self, encoder: nn.Module, bounds: Sequence[Sequence[float]], resolution: int, chunk: int = 4,
-                 fold: bool = True) -> None:
+                 fold: bool = True, dtype: torch.dtype = torch.float32) -> None:
         super().__init__()
+        if dtype not in (torch.float32, torch.bfloat16):
+            raise ValueError(f"SemanticFeatures runs its encoder in float32 or bfloat16, got {dtype}")
         self.encoder = encoder
         self.fold = bool(fold)  # False: always the encoder module itself (the reference the folded form is tested on)
+        self.dtype = dtype  # the folded form's arithmetic (train.encoder_precision); the module itself runs float32
         for p in self.encoder.parameters():
             p.requires_grad_(False)
         self.encoder.eval()
@@ -127,7 +135,7 @@ class SemanticFeatures(nn.Module):
         tensors = [*self.encoder.parameters(), *self.encoder.buffers()]
         if any(t.device.type != "cpu" or (t.is_floating_point() and t.dtype != torch.float32) for t in tensors):
             return None
-        self._folded = (key, FoldedUNet3D(self.encoder))
+        self._folded = (key, FoldedUNet3D(self.encoder, self.dtype))
         return self._folded[1]
 
     def train(self, mode: bool = True) -> "SemanticFeatures":
@@ -327,9 +335,22 @@ def head_in_keys(cfg: DNActConfig) -> dict[str, str]:
     return keys
 
 
+def semantic_features(cfg: DNActConfig, encoder: nn.Module) -> SemanticFeatures:
+    """``encoder`` itself when it already is a :class:`SemanticFeatures`, else one around it with the config's
+    bounds, resolution and ``train.encoder_precision`` (resolved for the CPU, where the folded form runs; logged)."""
+    if isinstance(encoder, SemanticFeatures):
+        return encoder
+    from dnact_rl.runtime import autocast_dtype
+
+    dtype, why = autocast_dtype(cfg.train.encoder_precision, "cpu", "train.encoder_precision")
+    if dtype is not None:
+        log.info("frozen encoder arithmetic: %s", why)
+    return SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution, dtype=dtype or torch.float32)
+
+
 def semantic_module(cfg: DNActConfig, encoder: nn.Module) -> TensorDictModule:
     """:class:`SemanticFeatures` as a TensorDictModule: ``POINT_MAP, POINT_MASK, RGB, POINTS → SEMANTIC_FEATURES``."""
-    module = encoder if isinstance(encoder, SemanticFeatures) else SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution)
+    module = semantic_features(cfg, encoder)
     return TensorDictModule(module, in_keys=[K.POINT_MAP, K.POINT_MASK, K.RGB, K.POINTS], out_keys=[K.SEMANTIC_FEATURES])
 
 

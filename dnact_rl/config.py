@@ -463,7 +463,7 @@ class TrainConfig(_Section):
 
     _section = "train"
     _retired = {"augment_recompute": True}  # augmentation recomputes v_s on the moved scene
-    _added = {"precision": "fp32", "point_views": 0}
+    _added = {"precision": "fp32", "point_views": 0, "encoder_precision": "fp32"}
     batch_size: int = 32
     lr: float = 5e-4
     lr_schedule: str = "constant"  # paper: no scheduler; "cosine" decays lr to lr_min_ratio × lr at the last step
@@ -494,10 +494,17 @@ class TrainConfig(_Section):
     # device multiplies bfloat16 natively (CPU: avx512_bf16 or AMX; CUDA: compute capability >= 8), else fp32 —
     # decided when training starts and logged (dnact_rl.runtime.autocast_dtype)
     precision: str = "fp32"
+    # arithmetic of the frozen encoder wherever it runs for this policy (the v_s cache, the augmented copies' v_s, the
+    # actor; not pretraining): "fp32"; "bf16" (its folded oneDNN form, voxel_unet3d.FoldedUNet3D, in bfloat16 on the
+    # CPU, v_s returned in float32; float32 where that form does not run); "auto" = bf16 where the CPU multiplies
+    # bfloat16 natively — decided when the module is built and logged
+    encoder_precision: str = "fp32"
 
     def __post_init__(self) -> None:
         _positive(self, "batch_size", "lr", "iterations", "checkpoint_every", "log_every")
         _check(self.precision in ("fp32", "bf16", "auto"), "train.precision", "must be 'fp32', 'bf16' or 'auto'", self.precision)
+        _check(self.encoder_precision in ("fp32", "bf16", "auto"), "train.encoder_precision",
+               "must be 'fp32', 'bf16' or 'auto'", self.encoder_precision)
         _check(isinstance(self.threads, int) and not isinstance(self.threads, bool) and self.threads >= 0,
                "train.threads", "must be an int >= 0 (0 = torch's default)", self.threads)
         _non_negative(self, "weight_decay", "augment_translation", "augment_yaw_deg", "lr_min_ratio")

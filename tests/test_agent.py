@@ -193,3 +193,29 @@ def test_semantic_features_read_the_folded_encoder_and_refold_after_new_weights(
     refolded = sem(*args)
     assert sem._folded[1] is not first and not torch.allclose(refolded, folded)
     assert set(sem.state_dict()) == {f"encoder.{k}" for k in encoder.state_dict()}
+
+
+def test_semantic_features_follow_train_encoder_precision():
+    """semantic_features(cfg, encoder): train.encoder_precision picks the folded form's arithmetic ("bf16": v_s float32,
+    within bf16's rounding of the float32 v_s; "fp32": float32), an existing SemanticFeatures passes through, and a
+    dtype it cannot run is refused by name."""
+    from dnact_rl.agent import SemanticFeatures, semantic_features
+    from dnact_rl.modules import voxel_unet3d
+    cfg = make_config("smoke")
+    torch.manual_seed(0)
+    encoder = VoxelUNet3D(cfg.encoder)
+    fp32 = semantic_features(cfg, encoder)
+    bf16 = semantic_features(cfg.replace(**{"train.encoder_precision": "bf16"}), encoder)
+    assert fp32.dtype == torch.float32 and bf16.dtype == torch.bfloat16
+    assert semantic_features(cfg, bf16) is bf16
+    with pytest.raises(ValueError, match="float32 or bfloat16"):
+        SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution, dtype=torch.float16)
+    with pytest.raises(ValueError, match="train.encoder_precision"):
+        cfg.replace(**{"train.encoder_precision": "fp16"})
+    if not voxel_unet3d.ONEDNN_POINTWISE_AVAILABLE:
+        pytest.skip("this torch build has no oneDNN fused convs")
+    obs = _obs(cfg, 2)
+    args = (obs[K.POINT_MAP], obs[K.POINT_MASK], obs[K.RGB], torch.rand(2, 64, 3) * 0.3)
+    a, b = fp32(*args), bf16(*args)
+    assert b.dtype == torch.float32 and bf16._folded[1].dtype == torch.bfloat16
+    assert 0 < ((a - b).norm() / a.norm()) < 0.02

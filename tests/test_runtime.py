@@ -221,5 +221,6 @@ def test_precision_resolves_to_an_autocast_dtype_with_a_reason():
     dtype, reason = autocast_dtype("auto")
     assert (dtype is torch.bfloat16) == native and why in reason
     assert autocast_dtype("auto", "meta")[0] is None  # no native bf16 known there: float32
+    assert "train.encoder_precision='fp32'" in autocast_dtype("fp32", setting="train.encoder_precision")[1]
     with pytest.raises(ValueError, match="precision"):
         autocast_dtype("fp16")

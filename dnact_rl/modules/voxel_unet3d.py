@@ -208,7 +208,11 @@ class FoldedUNet3D(nn.Module):
     """The frozen encoder's inference form: a :class:`VoxelUNet3D` in eval mode with every BatchNorm folded into its
     conv's weight and bias (once, when built) and every block one oneDNN op with its LeakyReLU fused, in
     ``torch.channels_last_3d`` memory. The same function as ``unet.eval()`` up to float32 rounding; no autograd (the
-    weights are buffers, the ops have no backward), CPU float32 only (:data:`ONEDNN_POINTWISE_AVAILABLE`).
+    weights are buffers, the ops have no backward), CPU only (:data:`ONEDNN_POINTWISE_AVAILABLE`).
+
+    ``dtype``: the arithmetic of the folded weights and every block (``torch.float32``, or ``torch.bfloat16``:
+    oneDNN's bf16 convolutions, ~1.4× faster where the CPU has avx512_bf16, ~0.4 % relative error in the output);
+    input and output stay float32 either way.
 
     Where the actor's ~19 ms went (the 32³ encoder 8–10 ms of it): per block a conv, a BatchNorm pass and a LeakyReLU
     pass over the whole volume, and the first conv's 10-channel channel-first input at half oneDNN's channels-last
@@ -221,11 +225,13 @@ class FoldedUNet3D(nn.Module):
     _BLOCKS = ("conv0", "conv1", "conv2", "conv3", "conv4", "conv5", "conv6", "conv7", "conv8", "conv9", "conv10",
                "conv11", "conv13", "conv15", "conv17", "conv19")
 
-    def __init__(self, unet: VoxelUNet3D) -> None:
+    def __init__(self, unet: VoxelUNet3D, dtype: torch.dtype = torch.float32) -> None:
         super().__init__()
         if not isinstance(unet, VoxelUNet3D):
             raise TypeError(f"expected a VoxelUNet3D, got {type(unet).__name__}")
-        self.in_channels, self.out_channels = unet.in_channels, unet.out_channels
+        if dtype not in (torch.float32, torch.bfloat16):
+            raise ValueError(f"FoldedUNet3D runs in float32 or bfloat16, got {dtype}")
+        self.in_channels, self.out_channels, self.dtype = unet.in_channels, unet.out_channels, dtype
         # per block: transposed, kernel, stride, padding, dilation, groups, output padding, LeakyReLU slope
         self.blocks: dict[str, tuple] = {}
         with torch.no_grad():
@@ -237,13 +243,14 @@ class FoldedUNet3D(nn.Module):
                 shape = [1] * block.conv.weight.dim()
                 shape[axis] = -1
                 bias = block.conv.bias if block.conv.bias is not None else torch.zeros_like(norm.running_mean)
-                self.register_buffer(f"{name}_weight", (block.conv.weight * scale.reshape(shape)).contiguous(), persistent=False)
-                self.register_buffer(f"{name}_bias", (bias - norm.running_mean) * scale + norm.bias, persistent=False)
+                weight = (block.conv.weight * scale.reshape(shape)).to(dtype).contiguous()  # folded in float32, then cast
+                self.register_buffer(f"{name}_weight", weight, persistent=False)
+                self.register_buffer(f"{name}_bias", ((bias - norm.running_mean) * scale + norm.bias).to(dtype), persistent=False)
                 c = block.conv
                 self.blocks[name] = (block.transposed, list(c.kernel_size), list(c.stride), list(c.padding), list(c.dilation),
                                      c.groups, list(getattr(c, "output_padding", (0, 0, 0))), float(block.act.negative_slope))
-            self.register_buffer("out_weight", unet.conv_out.weight.detach().clone(), persistent=False)
-            self.register_buffer("out_bias", unet.conv_out.bias.detach().clone(), persistent=False)
+            self.register_buffer("out_weight", unet.conv_out.weight.detach().to(dtype, copy=True), persistent=False)
+            self.register_buffer("out_bias", unet.conv_out.bias.detach().to(dtype, copy=True), persistent=False)
 
     def _block(self, name: str, x: Tensor, output_size: Sequence[int] | None = None) -> Tensor:
         transposed, kernel, stride, padding, dilation, groups, output_padding, slope = self.blocks[name]
@@ -259,11 +266,12 @@ class FoldedUNet3D(nn.Module):
 
     @torch.no_grad()
     def forward(self, voxels: Tensor) -> Tensor:
-        """voxels (B, C_in, X, Y, Z) → volume feature (B, out_channels, X, Y, Z), channels-last memory."""
+        """voxels (B, C_in, X, Y, Z) float32 → volume feature (B, out_channels, X, Y, Z) float32, channels-last memory."""
         if voxels.dim() != 5 or voxels.shape[1] != self.in_channels:
             raise ValueError(f"expected voxels of shape (B, {self.in_channels}, X, Y, Z), got {tuple(voxels.shape)}")
         if voxels.device.type != "cpu" or voxels.dtype != torch.float32:
             raise ValueError(f"FoldedUNet3D runs float32 CPU tensors, got {voxels.dtype} on {voxels.device}")
-        x = _unet_body(self._block, voxels)
-        return torch.ops.mkldnn._convolution_pointwise(x, self.out_weight, self.out_bias, [0, 0, 0], [1, 1, 1], [1, 1, 1],
-                                                       1, "none", [], "")
+        x = _unet_body(self._block, voxels.to(self.dtype))  # .to keeps the channels-last strides
+        out = torch.ops.mkldnn._convolution_pointwise(x, self.out_weight, self.out_bias, [0, 0, 0], [1, 1, 1], [1, 1, 1],
+                                                      1, "none", [], "")
+        return out.to(torch.float32)

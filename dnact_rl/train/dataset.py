@@ -11,7 +11,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import Tensor, nn
 
 from dnact_rl import keys as K
-from dnact_rl.agent import SemanticFeatures
+from dnact_rl.agent import semantic_features
 from dnact_rl.config import DNActConfig
 
 
@@ -32,7 +32,7 @@ def compute_semantic_features(dataset: TensorDictBase, encoder: nn.Module, cfg: 
     missing = [k for k in (K.POINT_MAP, K.POINT_MASK, K.RGB, K.POINTS) if k not in dataset.keys()]
     if missing:
         raise KeyError(f"compute_semantic_features: the dataset lacks {missing}")
-    module = encoder if isinstance(encoder, SemanticFeatures) else SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution)
+    module = semantic_features(cfg, encoder)
     module.eval()
     device = next(module.encoder.parameters()).device
     n = dataset.shape[0]

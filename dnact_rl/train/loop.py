@@ -16,7 +16,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from dnact_rl import keys as K
-from dnact_rl.agent import DNActModel, SemanticFeatures, make_network
+from dnact_rl.agent import DNActModel, SemanticFeatures, make_network, semantic_features
 from dnact_rl.config import DNActConfig
 from dnact_rl.modules.pointnext import num_parameters
 from dnact_rl.objectives.dnact_loss import DNActLoss
@@ -185,7 +185,7 @@ def _train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path
         model.instruction_whitening.fit(dataset[K.LANG_EMB])
     semantic = None
     if use_vs and encoder is not None:
-        semantic = encoder if isinstance(encoder, SemanticFeatures) else SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution)
+        semantic = semantic_features(cfg, encoder)
     views = cfg.train.point_views
     if views:
         t0 = time.perf_counter()

@@ -147,6 +147,29 @@ def test_folded_encoder_computes_the_eval_encoder(shape):
 
 
 @pytest.mark.skipif(not voxel_unet3d.ONEDNN_POINTWISE_AVAILABLE, reason="this torch build has no oneDNN fused convs")
+@pytest.mark.parametrize("shape", [(1, 32, 32, 32), (2, 17, 13, 9)])
+def test_folded_encoder_in_bfloat16_is_the_eval_encoder_to_bf16_rounding(shape):
+    """FoldedUNet3D(dtype=bfloat16) (train.encoder_precision): float32 in, float32 channels-last out, its weights in
+    bfloat16; the eval encoder's output to bf16's rounding through 17 layers (< 2 % relative, per channel and whole)."""
+    torch.manual_seed(0)
+    encoder = _with_running_statistics(VoxelUNet3D(tiny_config().encoder))
+    folded = voxel_unet3d.FoldedUNet3D(encoder, torch.bfloat16)
+    x = torch.rand(shape[0], 10, *shape[1:]).contiguous(memory_format=torch.channels_last_3d)
+    with torch.no_grad():
+        reference = encoder(x)
+    out = folded(x)
+    assert out.dtype == torch.float32 and out.shape == reference.shape
+    assert out.is_contiguous(memory_format=torch.channels_last_3d)
+    assert {b.dtype for b in folded.buffers()} == {torch.bfloat16}
+    error = (out - reference).norm() / reference.norm()
+    assert 0 < error < 0.02  # not float32's result: the arithmetic did change
+    per_channel = (out - reference).square().sum((0, 2, 3, 4)).sqrt() / reference.square().sum((0, 2, 3, 4)).sqrt()
+    assert per_channel.max() < 0.05
+    with pytest.raises(ValueError, match="float32 or bfloat16"):
+        voxel_unet3d.FoldedUNet3D(encoder, torch.float16)
+
+
+@pytest.mark.skipif(not voxel_unet3d.ONEDNN_POINTWISE_AVAILABLE, reason="this torch build has no oneDNN fused convs")
 def test_folded_encoder_refuses_what_it_cannot_run():
     folded = voxel_unet3d.FoldedUNet3D(VoxelUNet3D(tiny_config().encoder).eval())
     with pytest.raises(ValueError, match="float32 CPU"):
