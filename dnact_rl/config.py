@@ -684,8 +684,11 @@ def tiny_config() -> DNActConfig:
         # intervals (docs/tiny-preset.md "Throughput, issue 22")
         # 4 fixed point views per keyframe with their neighbours computed once: cached step 82 -> 66 ms, success within the
         # intervals (docs/tiny-preset.md "Throughput, issue 22")
+        # the frozen encoder in bf16 where the CPU has it (v_s cache and actor): actor 17.9 -> 14.4 ms, success within
+        # the intervals (docs/tiny-preset.md "The frozen encoder in bfloat16")
         train=TrainConfig(batch_size=16, lr=1e-3, lr_schedule="cosine", iterations=3000, checkpoint_every=1000, log_every=25, augment=False,
-                          point_pool=4, point_views=4, buffer_storage="memory", threads=1, precision="auto"),
+                          point_pool=4, point_views=4, buffer_storage="memory", threads=1, precision="auto",
+                          encoder_precision="auto"),
         # one trained policy, the paper's 25 test episodes per task; units of 5 episodes keep both workers busy
         eval=EvalConfig(episodes_per_task=25, seeds=(0,), validation_episodes=2, train_per_seed=False, unit_episodes=5),
     )
@@ -707,8 +710,10 @@ def paper_tasks_config() -> DNActConfig:
         # two checkpoints chosen between on validation (the best one is tested too)
         "train.checkpoint_every": 8000,
         "train.log_every": 50,
-        # fresh point draws every step, as the issue-26 units trained so far (point views unmeasured at this preset)
+        # fresh point draws every step and the frozen encoder in float32, as the issue-26 units trained (docs/paper-tasks.md
+        # "Throughput (issue 22)": the views measured here, success held; a changed train config retrains their DNAct)
         "train.point_views": 0,
+        "train.encoder_precision": "fp32",
     })
 
 

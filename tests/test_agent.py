@@ -201,7 +201,7 @@ def test_semantic_features_follow_train_encoder_precision():
     dtype it cannot run is refused by name."""
     from dnact_rl.agent import SemanticFeatures, semantic_features
     from dnact_rl.modules import voxel_unet3d
-    cfg = make_config("smoke")
+    cfg = make_config("smoke", **{"train.encoder_precision": "fp32"})
     torch.manual_seed(0)
     encoder = VoxelUNet3D(cfg.encoder)
     fp32 = semantic_features(cfg, encoder)

@@ -14,7 +14,7 @@ import torch
 from tensordict import TensorDict
 
 from dnact_rl import keys as K
-from dnact_rl.agent import DNActModel, SemanticFeatures, make_network
+from dnact_rl.agent import DNActModel, SemanticFeatures, make_network, semantic_features
 from dnact_rl.config import make_config
 from dnact_rl.actions import action_sequences
 from dnact_rl.data.points import sample_points
@@ -210,8 +210,12 @@ def test_sigkilled_training_resumes_from_its_last_complete_checkpoint(tmp_path, 
 
 
 # ----------------------------------------------------------------------------- v_s cache
-def test_cached_and_recomputed_semantic_features_agree():
-    cfg = smoke_cfg()
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_cached_and_recomputed_semantic_features_agree(precision):
+    """The v_s cache and the recompute path (train.augment) read the same frozen encoder in the same arithmetic
+    (train.encoder_precision), in any chunking, and give the network the same v_f."""
+    cfg = smoke_cfg(**{"train.encoder_precision": precision})
+    tol = 1e-5 if precision == "fp32" else 2e-2  # bf16: oneDNN's kernels may differ between batch sizes
     data = synthetic_dataset(cfg)
     torch.manual_seed(1)
     enc = VoxelUNet3D(cfg.encoder)
@@ -222,12 +226,12 @@ def test_cached_and_recomputed_semantic_features_agree():
                 m.running_var.uniform_(0.5, 1.5)
     cache = compute_semantic_features(data, enc, cfg, batch_size=5)
     assert cache[K.SEMANTIC_FEATURES].shape == (len(data), data[K.POINTS].shape[-2], cfg.encoder.out_channels)
-    recompute = SemanticFeatures(enc, cfg.env.bounds, cfg.voxel.resolution, chunk=1)
+    recompute = SemanticFeatures(enc, cfg.env.bounds, cfg.voxel.resolution, chunk=1, dtype=semantic_features(cfg, enc).dtype)
     recompute.train()  # the training-mode call must not switch the frozen encoder to batch statistics
     rows = torch.tensor([7, 0, 3])
     b = data[rows]
     live = recompute(b[K.POINT_MAP], b[K.POINT_MASK], b[K.RGB], b[K.POINTS])
-    assert torch.allclose(live, cache[K.SEMANTIC_FEATURES][rows], atol=1e-5)
+    assert torch.allclose(live, cache[K.SEMANTIC_FEATURES][rows], atol=tol * live.abs().max().item())
     assert live.abs().mean() > 1e-3
     # the whole training network gives the same v_f either way
     model = DNActModel(cfg)
@@ -236,7 +240,7 @@ def test_cached_and_recomputed_semantic_features_agree():
     with torch.no_grad():
         f1 = make_network(cfg, model)(cached_td)[K.FUSED_FEATURE]
         f2 = make_network(cfg, model, recompute)(b.clone())[K.FUSED_FEATURE]
-    assert torch.allclose(f1, f2, atol=1e-4)
+    assert torch.allclose(f1, f2, atol=1e-4 if precision == "fp32" else tol * f1.abs().max().item())
 
 
 def test_semantic_cache_needs_the_observation_keys():
