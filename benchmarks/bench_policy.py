@@ -61,7 +61,7 @@ from tensordict import TensorDict  # noqa: E402
 
 from dnact_rl import keys as K  # noqa: E402
 from dnact_rl.agent import (ActionDecoder, DiffusionActionSampler, DNActModel, SemanticFeatures, head_in_keys, make_actor,  # noqa: E402
-                            make_network, semantic_features)
+                            encoder_arithmetic, make_network, semantic_features)
 from dnact_rl.config import PRESETS, make_config  # noqa: E402
 from dnact_rl.data.points import sample_points  # noqa: E402
 from dnact_rl.modules import point_kernels  # noqa: E402
@@ -331,7 +331,7 @@ def main(argv: list[str] | None = None) -> int:
           f"old = the preset with {changed or 'no lever changed'}, new = {cfg.train.precision} arithmetic, "
           f"train.point_views={cfg.train.point_views} "
           f"({autocast_dtype(cfg.train.precision, device.type)[1]}), frozen encoder "
-          f"{autocast_dtype(cfg.train.encoder_precision, 'cpu', 'train.encoder_precision')[1].replace(' autocast', '')}")
+          f"{encoder_arithmetic(cfg)[1]}")
     print(f"  cached train step   old {s_old * 1e3:8.1f} ms   new {s_new * 1e3:8.1f} ms   {s_old / s_new:5.2f} x   (goal >= 2x)")
     print(f"  full actor          old {a_old * 1e3:8.1f} ms   new {a_new * 1e3:8.1f} ms   {a_old / a_new:5.2f} x   (goal: new <= 15 ms)")
     e_old, e_new, e_fold, e_bf16 = encoder_ab(cfg, device, args.repeats)

@@ -335,16 +335,20 @@ def head_in_keys(cfg: DNActConfig) -> dict[str, str]:
     return keys
 
 
+def encoder_arithmetic(cfg: DNActConfig) -> tuple[torch.dtype | None, str]:
+    """``train.encoder_precision`` resolved for the CPU (where the folded form runs): ``(torch.bfloat16 or None, why)``."""
+    from dnact_rl.runtime import autocast_dtype
+
+    return autocast_dtype(cfg.train.encoder_precision, "cpu", "train.encoder_precision", label="bf16")
+
+
 def semantic_features(cfg: DNActConfig, encoder: nn.Module) -> SemanticFeatures:
     """``encoder`` itself when it already is a :class:`SemanticFeatures`, else one around it with the config's
     bounds, resolution and ``train.encoder_precision`` (resolved for the CPU, where the folded form runs; logged)."""
     if isinstance(encoder, SemanticFeatures):
         return encoder
-    from dnact_rl.runtime import autocast_dtype
-
-    dtype, why = autocast_dtype(cfg.train.encoder_precision, "cpu", "train.encoder_precision")
-    if dtype is not None:
-        log.info("frozen encoder arithmetic: %s", why)
+    dtype, why = encoder_arithmetic(cfg)
+    log.info("frozen encoder arithmetic: %s", why)
     return SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution, dtype=dtype or torch.float32)
 
 

@@ -350,9 +350,10 @@ def native_bf16(device_type: str = "cpu") -> tuple[bool, str]:
     return bool(found), f"CPU with {' and '.join(found)}" if found else "CPU without avx512_bf16 or AMX"
 
 
-def autocast_dtype(precision: str, device_type: str = "cpu", setting: str = "train.precision") -> tuple[Any, str]:
-    """``train.precision`` (or another precision ``setting``, e.g. ``train.encoder_precision``) resolved for
-    ``device_type``: ``(torch.bfloat16 or None for float32, why)``.
+def autocast_dtype(precision: str, device_type: str = "cpu", setting: str = "train.precision",
+                   label: str = "bf16 autocast") -> tuple[Any, str]:
+    """``train.precision`` (or another precision ``setting``, e.g. ``train.encoder_precision``, whose bf16 is ``label``)
+    resolved for ``device_type``: ``(torch.bfloat16 or None for float32, why)``.
 
     ``"fp32"`` → None; ``"bf16"`` → bfloat16 (even where it is emulated); ``"auto"`` → bfloat16 where
     :func:`native_bf16` holds, else None. The reason is a short phrase for the log and the run's params.
@@ -365,5 +366,5 @@ def autocast_dtype(precision: str, device_type: str = "cpu", setting: str = "tra
 
     native, why = native_bf16(device_type)
     if precision == "bf16":
-        return torch.bfloat16, f"bf16 autocast ({setting}='bf16'; {why})"
-    return (torch.bfloat16, f"bf16 autocast ({why})") if native else (None, f"fp32 ({why}: no native bf16)")
+        return torch.bfloat16, f"{label} ({setting}='bf16'; {why})"
+    return (torch.bfloat16, f"{label} ({why})") if native else (None, f"fp32 ({why}: no native bf16)")

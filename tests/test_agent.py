@@ -199,7 +199,7 @@ def test_semantic_features_follow_train_encoder_precision():
     """semantic_features(cfg, encoder): train.encoder_precision picks the folded form's arithmetic ("bf16": v_s float32,
     within bf16's rounding of the float32 v_s; "fp32": float32), an existing SemanticFeatures passes through, and a
     dtype it cannot run is refused by name."""
-    from dnact_rl.agent import SemanticFeatures, semantic_features
+    from dnact_rl.agent import SemanticFeatures, encoder_arithmetic, semantic_features
     from dnact_rl.modules import voxel_unet3d
     cfg = make_config("smoke", **{"train.encoder_precision": "fp32"})
     torch.manual_seed(0)
@@ -207,6 +207,8 @@ def test_semantic_features_follow_train_encoder_precision():
     fp32 = semantic_features(cfg, encoder)
     bf16 = semantic_features(cfg.replace(**{"train.encoder_precision": "bf16"}), encoder)
     assert fp32.dtype == torch.float32 and bf16.dtype == torch.bfloat16
+    assert encoder_arithmetic(cfg) == (None, "fp32 (train.encoder_precision='fp32')")
+    assert encoder_arithmetic(cfg.replace(**{"train.encoder_precision": "bf16"}))[1].startswith("bf16 (train.encoder_precision='bf16'")
     assert semantic_features(cfg, bf16) is bf16
     with pytest.raises(ValueError, match="float32 or bfloat16"):
         SemanticFeatures(encoder, cfg.env.bounds, cfg.voxel.resolution, dtype=torch.float16)

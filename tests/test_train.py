@@ -323,6 +323,7 @@ def test_train_threads_hold_while_training_and_are_restored_after(tmp_path):
         logger = MemoryLogger()
         train_policy(cfg, synthetic_dataset(cfg, num_tasks=1), tmp_path, logger=logger, progress=False)
         assert logger.params["torch_threads"] == 1
+        assert logger.params["encoder_arithmetic"] == "no frozen encoder in training"  # learning from scratch
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)

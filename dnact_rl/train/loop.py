@@ -16,7 +16,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from dnact_rl import keys as K
-from dnact_rl.agent import DNActModel, SemanticFeatures, make_network, semantic_features
+from dnact_rl.agent import DNActModel, SemanticFeatures, encoder_arithmetic, make_network, semantic_features
 from dnact_rl.config import DNActConfig
 from dnact_rl.modules.pointnext import num_parameters
 from dnact_rl.objectives.dnact_loss import DNActLoss
@@ -226,9 +226,11 @@ def _train_policy(cfg: DNActConfig, dataset: TensorDictBase, out_dir: str | Path
     loss.train()
 
     if logger is not None and info.rank == 0:
+        encoder_why = encoder_arithmetic(cfg)[1] if semantic is not None else "no frozen encoder in training"
         logger.log_params({f"params/{k}": v for k, v in counts.items()} | {"world_size": info.world_size,
                                                                           "torch_threads": torch.get_num_threads(),
-                                                                          "train_arithmetic": precision_why})
+                                                                          "train_arithmetic": precision_why,
+                                                                          "encoder_arithmetic": encoder_why})
     log.info("parameters: %s", ", ".join(f"{k}={v:,}" for k, v in counts.items()))
 
     iterations = cfg.train.iterations
