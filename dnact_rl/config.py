@@ -684,7 +684,7 @@ def tiny_config() -> DNActConfig:
         # intervals (docs/tiny-preset.md "Throughput, issue 22")
         # 4 fixed point views per keyframe with their neighbours computed once: cached step 82 -> 66 ms, success within the
         # intervals (docs/tiny-preset.md "Throughput, issue 22")
-        # the frozen encoder in bf16 where the CPU has it (v_s cache and actor): actor 17.9 -> 14.4 ms, success within
+        # the frozen encoder in bf16 where the CPU has it (v_s cache and actor): actor 18.1 -> 14.3 ms, success within
         # the intervals (docs/tiny-preset.md "The frozen encoder in bfloat16")
         train=TrainConfig(batch_size=16, lr=1e-3, lr_schedule="cosine", iterations=3000, checkpoint_every=1000, log_every=25, augment=False,
                           point_pool=4, point_views=4, buffer_storage="memory", threads=1, precision="auto",
