@@ -338,10 +338,15 @@ class PointNeXtConfig(_Section):
     # above_height (world z, m; table top z = 0), so the objects are not outnumbered by the table
     above_table_fraction: float = 0.0
     above_height: float = 0.01
+    # departure at tiny (issue 22; "before" at paper-tasks and paper): where each ball's last LayerNorm → ReLU run —
+    # "before" the max over its k neighbours (PointNeXt's order: on B·M·k rows) or "after" it (on B·M rows)
+    pool_norm: str = "before"
     _retired = {"salient_colour": 0.0, "absolute_xy": True}
+    _added = {"pool_norm": "before"}
 
     def __post_init__(self) -> None:
         _positive(self, "num_points", "width", "num_stages", "stride", "radius", "num_neighbors", "blocks_per_stage")
+        _check(self.pool_norm in ("before", "after"), "pointnext.pool_norm", "must be 'before' or 'after'", self.pool_norm)
         _check(isinstance(self.above_table_fraction, (int, float)) and 0.0 <= self.above_table_fraction <= 1.0,
                "pointnext.above_table_fraction", "must be in [0, 1]", self.above_table_fraction)
 
@@ -359,9 +364,12 @@ class FusionConfig(_Section):
     sa_widths: tuple[int, ...] = (256, 512)
     sa_radius: tuple[float, ...] = (0.1, 0.2)
     num_neighbors: int = 32
+    pool_norm: str = "before"  # as pointnext.pool_norm, for the set abstractions' last layer
+    _added = {"pool_norm": "before"}
 
     def __post_init__(self) -> None:
         _positive(self, "language_proj_dim", "proprio_dim", "fused_dim", "num_neighbors")
+        _check(self.pool_norm in ("before", "after"), "fusion.pool_norm", "must be 'before' or 'after'", self.pool_norm)
         _check(len(self.sa_points) == len(self.sa_widths) == len(self.sa_radius) and len(self.sa_points) > 0,
                "fusion.sa_points", "must have the same non-zero length as sa_widths and sa_radius", self.sa_points)
 

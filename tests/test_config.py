@@ -153,6 +153,15 @@ def test_fields_added_later_keep_stored_stage_keys_at_their_old_value():
         TrainConfig(precision="fp16")
 
 
+@pytest.mark.parametrize("section", ["pointnext", "fusion"])
+def test_pool_norm_is_validated_and_its_old_value_keeps_stage_keys(section):
+    cfg = make_config("paper")
+    assert getattr(cfg, section).pool_norm == "before" and "pool_norm" not in getattr(cfg, section).hashed_dict()
+    assert cfg.replace(**{f"{section}.pool_norm": "after"}).section_hash(section) != cfg.section_hash(section)
+    with pytest.raises(ConfigError, match=f"{section}.pool_norm"):
+        make_config("tiny", **{f"{section}.pool_norm": "middle"})
+
+
 @pytest.mark.parametrize("value", [-1, 2.5, True])
 def test_pretrain_demos_per_task_must_be_a_non_negative_int(value):
     with pytest.raises(ConfigError, match="pretrain.demos_per_task"):

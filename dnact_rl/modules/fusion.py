@@ -50,7 +50,8 @@ class FusionDecoder(nn.Module):
         self.input_dim = in_dim
         self.sa = nn.ModuleList()
         for m, w, r in zip(cfg.sa_points, cfg.sa_widths, cfg.sa_radius):
-            self.sa.append(SetAbstraction(in_dim, w, r, cfg.num_neighbors, num_centroids=m, num_layers=2))
+            self.sa.append(SetAbstraction(in_dim, w, r, cfg.num_neighbors, num_centroids=m, num_layers=2,
+                                          pool_norm=cfg.pool_norm))
             in_dim = w
         self.global_mlp = mlp([in_dim + 3, cfg.fused_dim], last_act=False)
 

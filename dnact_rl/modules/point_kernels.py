@@ -15,6 +15,9 @@ searches were ~70 % of the PointNeXt forward pass. Here each is one compiled, se
   sort's: the result is then exactly ``topk(k, largest=False, sorted=True)``.
 * :func:`ball_rows` — the ball query's result (``topk``, then the points outside the radius replaced
   by the nearest) from one pass that keeps only the points inside the ball; ties flagged likewise.
+* :func:`max_middle` / :func:`max_middle_backward` — the neighbour max pool and its gradient: ``torch.max(dim=1)``'s
+  values and first indices in one pass (torch's CPU kernel for a max with indices over a middle axis runs ~20× slower
+  than ``amax``), and the gradient scattered back as bits (no arithmetic, so any float dtype).
 
 ``tests/modules/test_point_kernels.py`` checks each against the ops it replaces. Compiled on first
 use and cached on disk next to this file (``cache=True``; a read-only install compiles once per
@@ -30,6 +33,9 @@ except ImportError:  # pragma: no cover - numba is a declared dependency; the to
     numba = None
 
 AVAILABLE = numba is not None
+#: the neighbour max pool through :func:`max_middle` (where :data:`AVAILABLE`); False: ``torch.max`` (the benchmark's
+#: "before" build)
+MAX_POOL = True
 
 
 def _njit(fn):
@@ -235,4 +241,98 @@ def smallest_k_columns(values: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarr
     return out_v, out_i, flagged
 
 
-__all__ = ["AVAILABLE", "fps", "smallest_k_rows", "smallest_k_columns", "ball_rows"]
+@_njit
+def _max_middle_kernel(x, out, idx):  # pragma: no cover - compiled
+    """Max over the middle axis of ``x (R, k, C)`` with its first index, as ``torch.max(dim=1)``: a NaN wins (the first)."""
+    R, k, C = x.shape
+    for r in range(R):
+        o = out[r]
+        ix = idx[r]
+        row = x[r, 0]
+        for c in range(C):
+            o[c] = row[c]
+            ix[c] = 0
+        for j in range(1, k):
+            row = x[r, j]
+            for c in range(C):
+                v = row[c]
+                b = o[c]
+                if v > b or (v != v and b == b):
+                    o[c] = v
+                    ix[c] = j
+
+
+@_njit
+def _bf16_key(b):  # pragma: no cover - compiled
+    """An int32 whose order is that of the bfloat16 value with bits ``b`` (int16), −0 equal to +0 (NaN: not ordered)."""
+    b = np.int32(b)
+    return -(b & 0x7FFF) if b < 0 else b
+
+
+@_njit
+def _max_middle_bf16_kernel(x, out, idx):  # pragma: no cover - compiled
+    """:func:`_max_middle_kernel` of bfloat16 values given as their int16 bits, compared through :func:`_bf16_key`."""
+    R, k, C = x.shape
+    key = np.empty(C, dtype=np.int32)
+    nan = np.empty(C, dtype=np.bool_)
+    for r in range(R):
+        o = out[r]
+        ix = idx[r]
+        row = x[r, 0]
+        for c in range(C):
+            v = row[c]
+            o[c] = v
+            ix[c] = 0
+            key[c] = _bf16_key(v)
+            nan[c] = (np.int32(v) & 0x7FFF) > 0x7F80
+        for j in range(1, k):
+            row = x[r, j]
+            for c in range(C):
+                if nan[c]:
+                    continue
+                v = row[c]
+                kv = _bf16_key(v)
+                if (np.int32(v) & 0x7FFF) > 0x7F80:
+                    nan[c] = True
+                    o[c] = v
+                    ix[c] = j
+                elif kv > key[c]:
+                    key[c] = kv
+                    o[c] = v
+                    ix[c] = j
+
+
+@_njit
+def _max_middle_backward_kernel(grad, idx, k, out):  # pragma: no cover - compiled
+    """``out (R, k, C)``: ``grad (R, C)`` at each column's winning row ``idx (R, C)``, zero elsewhere (copied as bits)."""
+    R, C = grad.shape
+    for r in range(R):
+        g = grad[r]
+        ix = idx[r]
+        for j in range(k):
+            o = out[r, j]
+            for c in range(C):
+                o[c] = g[c] if ix[c] == j else 0
+
+
+def max_middle(x: np.ndarray, bf16_bits: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Max over the middle axis: x (R, k, C) C-contiguous, float32 — or with ``bf16_bits`` the int16 bits of bfloat16
+    values —, k ≤ 127 → (values (R, C) of x's dtype, indices (R, C) int8): ``torch.max(x, dim=1)`` — the same values,
+    the first index of equal maxima (−0 equal to +0), NaN propagated — in one pass."""
+    R, k, C = x.shape
+    out = np.empty((R, C), dtype=x.dtype)
+    idx = np.empty((R, C), dtype=np.int8)
+    (_max_middle_bf16_kernel if bf16_bits else _max_middle_kernel)(x, out, idx)
+    return out, idx
+
+
+def max_middle_backward(grad_bits: np.ndarray, idx: np.ndarray, k: int) -> np.ndarray:
+    """The gradient of :func:`max_middle`: grad_bits (R, C) — the output gradient's bits, int16 for bfloat16, int32 for
+    float32 — and its indices (R, C) → (R, k, C) of the same dtype, the gradient at the winning row, zero elsewhere."""
+    R, C = grad_bits.shape
+    out = np.empty((R, k, C), dtype=grad_bits.dtype)
+    _max_middle_backward_kernel(grad_bits, idx, k, out)
+    return out
+
+
+__all__ = ["AVAILABLE", "fps", "smallest_k_rows", "smallest_k_columns", "ball_rows", "max_middle", "max_middle_backward"]

@@ -24,7 +24,9 @@ points (the same values bit for bit, so the same neighbours, without recomputing
 ``index_add_`` instead of advanced indexing's ``index_put_``); the neighbour max pool is
 ``max`` (a scatter backward instead of ``amax``'s mask-and-divide; where a padded ball repeats
 its nearest point the gradient goes to one copy instead of being split over identical ones,
-which sums to the same gradient of the shared source point).
+which sums to the same gradient of the shared source point), computed on CPU by a compiled kernel
+(:func:`neighbour_max`: ``max``'s values and first indices bit for bit, 5–7× faster forward + backward than
+torch's kernel for a max with indices over a middle axis).
 
 Every index the forward searches depends on the points only: :meth:`PointNeXt.plan` returns them, and a forward
 given that plan skips the search (``train.point_views`` computes the plans of fixed point views once, with the
@@ -339,6 +341,43 @@ def narrow_linear(x: Tensor, weight: Tensor) -> Tensor:
     return _NarrowLinear.apply(x, weight)
 
 
+_BITS = {torch.float32: torch.int32, torch.bfloat16: torch.int16}
+
+
+class _NeighbourMax(torch.autograd.Function):
+    """``h.max(dim=2).values`` of ``h (B, M, k, C)`` through :func:`point_kernels.max_middle` (values, first indices)
+    and its gradient through :func:`point_kernels.max_middle_backward` — what ``max`` computes, bit for bit, forward
+    and backward, in float32 or bfloat16 (compared on their bits, no conversion)."""
+
+    @staticmethod
+    def forward(ctx, h: Tensor) -> Tensor:
+        B, M, k, C = h.shape
+        x = h.detach().reshape(B * M, k, C).contiguous()
+        bf16 = x.dtype == torch.bfloat16
+        values, idx = point_kernels.max_middle((x.view(torch.int16) if bf16 else x).numpy(), bf16_bits=bf16)
+        ctx.save_for_backward(torch.from_numpy(idx))
+        ctx.shape, ctx.dtype = (B, M, k, C), h.dtype
+        out = torch.from_numpy(values)
+        return (out.view(torch.bfloat16) if bf16 else out).view(B, M, C)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:
+        (idx,) = ctx.saved_tensors
+        B, M, k, C = ctx.shape
+        g = grad.to(ctx.dtype).reshape(B * M, C).contiguous()
+        out = point_kernels.max_middle_backward(g.view(_BITS[ctx.dtype]).numpy(), idx.numpy(), k)
+        return torch.from_numpy(out).view(ctx.dtype).view(B, M, k, C)
+
+
+def neighbour_max(h: Tensor) -> Tensor:
+    """Max pool over each ball's neighbours: h (B, M, k, C) → (B, M, C), as ``h.max(dim=2).values`` (the compiled
+    kernel on CPU where numba is available and k ≤ 127, ``max`` elsewhere)."""
+    if (point_kernels.AVAILABLE and point_kernels.MAX_POOL and h.device.type == "cpu" and h.dim() == 4 and h.shape[2] <= 127
+            and h.dtype in _BITS and h.numel() > 0):
+        return _NeighbourMax.apply(h)
+    return h.max(dim=2).values
+
+
 def mlp(dims: list[int] | tuple[int, ...], last_act: bool = True) -> nn.Sequential:
     """Linear → LayerNorm → ReLU for each consecutive pair of ``dims`` (the last without norm/act unless ``last_act``)."""
     layers: list[nn.Module] = []
@@ -382,12 +421,28 @@ class GroupedLinear(nn.Module):
         return narrow_linear(rel, self.offset.weight)
 
 
-def grouped_mlp(in_dim: int, out_dim: int, num_layers: int) -> tuple[GroupedLinear, nn.Sequential]:
-    """First layer as :class:`GroupedLinear`, then LayerNorm → ReLU (→ Linear → LayerNorm → ReLU)×(num_layers−1)."""
-    rest: list[nn.Module] = [nn.LayerNorm(out_dim), nn.ReLU(inplace=True)]
+POOL_NORMS = ("before", "after")
+
+
+def grouped_mlp(in_dim: int, out_dim: int, num_layers: int,
+                pool_norm: str = "before") -> tuple[GroupedLinear, nn.Sequential, nn.Module]:
+    """A shared MLP over each ball, as ``(first, grouped, pooled)``: the ball's features are
+    ``grouped(first(...))`` (B, M, k, C_out), max-pooled over the k neighbours, then ``pooled`` (B, M, C_out).
+
+    ``pool_norm="before"`` (PointNeXt's order): first layer as :class:`GroupedLinear`, then LayerNorm → ReLU
+    (→ Linear → LayerNorm → ReLU)×(num_layers−1) on every neighbour, max, and ``pooled`` the identity.
+    ``pool_norm="after"``: the last layer's LayerNorm → ReLU move behind the max (``pooled``), so they run on
+    M rows instead of M·k (ReLU commutes with the max, LayerNorm does not: a different function, same parameters).
+    """
+    if pool_norm not in POOL_NORMS:
+        raise ValueError(f"pool_norm must be one of {POOL_NORMS}, got {pool_norm!r}")
+    rest: list[nn.Module] = []
     for _ in range(num_layers - 1):
-        rest += [nn.Linear(out_dim, out_dim), nn.LayerNorm(out_dim), nn.ReLU(inplace=True)]
-    return GroupedLinear(in_dim, out_dim), nn.Sequential(*rest)
+        rest += [nn.LayerNorm(out_dim), nn.ReLU(inplace=True), nn.Linear(out_dim, out_dim)]
+    last = [nn.LayerNorm(out_dim), nn.ReLU(inplace=True)]
+    if pool_norm == "before":
+        return GroupedLinear(in_dim, out_dim), nn.Sequential(*rest, *last), nn.Identity()
+    return GroupedLinear(in_dim, out_dim), nn.Sequential(*rest), nn.Sequential(*last)
 
 
 def _relative(xyz: Tensor, idx: Tensor, centres: Tensor, radius: float) -> Tensor:
@@ -404,13 +459,14 @@ class SetAbstraction(nn.Module):
     """
 
     def __init__(self, in_dim: int, out_dim: int, radius: float, num_neighbors: int, *,
-                 num_centroids: int | None = None, stride: int | None = None, num_layers: int = 2) -> None:
+                 num_centroids: int | None = None, stride: int | None = None, num_layers: int = 2,
+                 pool_norm: str = "before") -> None:
         super().__init__()
         if (num_centroids is None) == (stride is None):
             raise ValueError("SetAbstraction needs exactly one of num_centroids or stride")
         self.num_centroids, self.stride = num_centroids, stride
         self.radius, self.num_neighbors = float(radius), int(num_neighbors)
-        self.first, self.mlp = grouped_mlp(in_dim, out_dim, num_layers)
+        self.first, self.mlp, self.pooled = grouped_mlp(in_dim, out_dim, num_layers, pool_norm)
 
     def sample(self, xyz: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
         """Centroids and their balls (no autograd): xyz (B, N, 3) → ``(new_xyz (B, M, 3), idx (B, M, k) into N,
@@ -423,7 +479,7 @@ class SetAbstraction(nn.Module):
         [, constant (B, C_c): the last C_c input channels, equal at every point (:class:`GroupedLinear`)] → (B, M, C_out)."""
         rel = _relative(xyz, idx, new_xyz, self.radius)
         h = self.mlp(self.first(features, idx, rel, constant))  # (B, M, k, C_out)
-        return h.max(dim=2).values
+        return self.pooled(neighbour_max(h))
 
     def neighbourhood(self, xyz: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
         """:meth:`sample` as indices: xyz (B, N, 3) → ``(centre_idx (B, M) into N, idx (B, M, k) into N, sq_dist)``."""
@@ -451,15 +507,15 @@ class InvResMLP(nn.Module):
 
     ``x + pointwise(local_aggregation(x))`` then ReLU; local aggregation is a one-layer
     shared MLP over (relative xyz / r, neighbour features) with max pooling, pointwise is
-    ``C → expansion·C → C``.
+    ``C → expansion·C → C``; ``pool_norm`` as in :func:`grouped_mlp`.
 
     Forward: ``xyz (B, N, 3), features (B, N, C) → (B, N, C)``.
     """
 
-    def __init__(self, dim: int, radius: float, num_neighbors: int, expansion: int = 4) -> None:
+    def __init__(self, dim: int, radius: float, num_neighbors: int, expansion: int = 4, pool_norm: str = "before") -> None:
         super().__init__()
         self.radius, self.num_neighbors = float(radius), int(num_neighbors)
-        self.first, self.local = grouped_mlp(dim, dim, 1)
+        self.first, self.local, self.pooled = grouped_mlp(dim, dim, 1, pool_norm)
         self.pointwise = nn.Sequential(nn.Linear(dim, dim * expansion), nn.LayerNorm(dim * expansion), nn.ReLU(inplace=True),
                                        nn.Linear(dim * expansion, dim), nn.LayerNorm(dim))
         self.act = nn.ReLU(inplace=True)
@@ -473,7 +529,7 @@ class InvResMLP(nn.Module):
         if idx is None:
             idx = self.neighbourhood(xyz)
         rel = _relative(xyz, idx, xyz, self.radius)
-        h = self.local(self.first(features, idx, rel)).max(dim=2).values
+        h = self.pooled(neighbour_max(self.local(self.first(features, idx, rel))))
         return self.act(features + self.pointwise(h))
 
 
@@ -529,8 +585,10 @@ class PointNeXt(nn.Module):
         self.blocks = nn.ModuleList()
         for s in range(cfg.num_stages):
             r = cfg.radius * 2 ** s
-            self.down.append(SetAbstraction(widths[s], widths[s + 1], r, cfg.num_neighbors, stride=cfg.stride, num_layers=1))
-            self.blocks.append(nn.ModuleList(InvResMLP(widths[s + 1], r * 2, cfg.num_neighbors) for _ in range(cfg.blocks_per_stage)))
+            self.down.append(SetAbstraction(widths[s], widths[s + 1], r, cfg.num_neighbors, stride=cfg.stride, num_layers=1,
+                                            pool_norm=cfg.pool_norm))
+            self.blocks.append(nn.ModuleList(InvResMLP(widths[s + 1], r * 2, cfg.num_neighbors, pool_norm=cfg.pool_norm)
+                                             for _ in range(cfg.blocks_per_stage)))
         self.up = nn.ModuleList(FeaturePropagation(widths[s + 1], widths[s], widths[s]) for s in reversed(range(cfg.num_stages)))
         self.head = nn.Linear(w, w)
 
@@ -602,5 +660,5 @@ def num_parameters(module: nn.Module, trainable_only: bool = False) -> int:
     return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
 
 
-__all__ = ["PointNeXt", "SetAbstraction", "GroupedLinear", "grouped_mlp", "InvResMLP", "FeaturePropagation", "farthest_point_sample", "knn",
+__all__ = ["PointNeXt", "SetAbstraction", "GroupedLinear", "grouped_mlp", "POOL_NORMS", "neighbour_max", "InvResMLP", "FeaturePropagation", "farthest_point_sample", "knn",
            "smallest_k", "ball_query", "distance_matrix", "group", "mlp", "num_parameters"]

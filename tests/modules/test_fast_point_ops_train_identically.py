@@ -51,9 +51,9 @@ def _ref_ball(xyz, centres, radius, k):
     return torch.where(d > radius * radius, idx[..., :1], idx)
 
 
-def _ref_grouped(first, rest, features, xyz, centres, idx, radius):
+def _ref_grouped(first, rest, pooled, features, xyz, centres, idx, radius):
     rel = (_ref_group(xyz, idx) - centres.unsqueeze(2)) / radius
-    return rest(_ref_group(first.feature(features), idx) + first.offset(rel)).amax(dim=2)
+    return pooled(rest(_ref_group(first.feature(features), idx) + first.offset(rel)).amax(dim=2))
 
 
 def _ref_set_abstraction(sa, xyz, features, constant=None, neighbours=None):  # searches its own neighbours
@@ -63,12 +63,12 @@ def _ref_set_abstraction(sa, xyz, features, constant=None, neighbours=None):  # 
     m = min(sa.num_centroids if sa.num_centroids is not None else max(1, N // sa.stride), N)
     new_xyz = _ref_group(xyz, _ref_fps(xyz, m).unsqueeze(-1)).squeeze(2)
     idx = _ref_ball(xyz, new_xyz, sa.radius, sa.num_neighbors)
-    return new_xyz, _ref_grouped(sa.first, sa.mlp, features, xyz, new_xyz, idx, sa.radius)
+    return new_xyz, _ref_grouped(sa.first, sa.mlp, sa.pooled, features, xyz, new_xyz, idx, sa.radius)
 
 
 def _ref_inv_res(block, xyz, features):
     idx = _ref_ball(xyz, xyz, block.radius, block.num_neighbors)
-    h = _ref_grouped(block.first, block.local, features, xyz, xyz, idx, block.radius)
+    h = _ref_grouped(block.first, block.local, block.pooled, features, xyz, xyz, idx, block.radius)
     return block.act(features + block.pointwise(h))
 
 
@@ -190,9 +190,10 @@ def test_square_distances_are_symmetric_bit_for_bit():
         assert torch.equal(pn._square_distances(a, b), pn._square_distances(b, a).transpose(1, 2))
 
 
+@pytest.mark.parametrize("pool_norm", ["before", "after"])
 @pytest.mark.parametrize("kind", ["uniform", "grid", "duplicates"])
-def test_pointnext_outputs_and_gradients_match_the_reference(kind, monkeypatch):
-    cfg = make_config("tiny").pointnext
+def test_pointnext_outputs_and_gradients_match_the_reference(kind, pool_norm, monkeypatch):
+    cfg = make_config("tiny", **{"pointnext.pool_norm": pool_norm}).pointnext
     torch.manual_seed(0)
     net = pn.PointNeXt(cfg)
     xyz = _clouds(kind, B=4, N=256)
@@ -220,8 +221,9 @@ def test_pointnext_outputs_and_gradients_match_the_reference(kind, monkeypatch):
         torch.testing.assert_close(g, r, rtol=1e-9, atol=1e-12)
 
 
-def test_fusion_outputs_and_gradients_match_the_reference(monkeypatch):
-    cfg = make_config("tiny")
+@pytest.mark.parametrize("pool_norm", ["before", "after"])
+def test_fusion_outputs_and_gradients_match_the_reference(pool_norm, monkeypatch):
+    cfg = make_config("tiny", **{"fusion.pool_norm": pool_norm})
     torch.manual_seed(0)
     fusion = FusionDecoder(cfg.fusion, 24, cfg.pointnext.width, 32, 18)
     g = torch.Generator().manual_seed(3)

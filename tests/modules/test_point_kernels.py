@@ -132,3 +132,51 @@ def test_ball_query_with_nan_distances_is_the_reference():
     d[0, 3, 7] = float("nan")
     d[1, :, 2:] = float("nan")  # rows with fewer than k other values: topk keeps NaN, and `NaN > r2` is False
     assert torch.equal(pn.ball_query(xyz, xyz[:, :10], 0.05, 8, d), _reference_ball(d, 0.05, 8))
+
+
+def _pool_input(dtype: torch.dtype, seed: int = 0) -> torch.Tensor:
+    """(B, M, k, C) neighbour features with repeated neighbours (a padded ball), ±0, ±inf and NaN among them."""
+    g = torch.Generator().manual_seed(seed)
+    h = torch.randn(3, 20, 9, 17, generator=g)
+    h[:, :, 4] = h[:, :, 1]  # a padded ball repeats its nearest point: equal maxima, the first must win
+    h[0, 0, :, 0] = torch.tensor([0.0, -0.0, 0.0, -0.0, 0.0, -0.0, 0.0, -0.0, 0.0])
+    h[0, 1, :, 0] = torch.tensor([-0.0, 0.0, -0.0, 0.0, -0.0, 0.0, -0.0, 0.0, -0.0])
+    h[0, 2, 3, 1], h[0, 2, 6, 1] = float("nan"), float("nan")
+    h[0, 3, 5, 2], h[0, 4, :, 3] = float("inf"), float("-inf")
+    return h.to(dtype)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_neighbour_max_is_torch_max_bit_for_bit_forward_and_backward(dtype):
+    h = _pool_input(dtype).requires_grad_()
+    grad = torch.randn(3, 20, 17, generator=torch.Generator().manual_seed(1)).to(dtype)
+    ref = h.max(dim=2).values
+    ref_grad, = torch.autograd.grad(ref, h, grad)
+    out = pn.neighbour_max(h)
+    out_grad, = torch.autograd.grad(out, h, grad)
+    bits = torch.int16 if dtype == torch.bfloat16 else torch.int32
+    assert out.dtype == dtype and out.shape == (3, 20, 17)
+    assert torch.equal(out.view(bits), ref.view(bits))  # the same bits: −0 stays −0, NaN propagates
+    assert torch.equal(out_grad.view(bits), ref_grad.view(bits))  # the gradient at the first maximum, as max's
+
+
+def test_neighbour_max_falls_back_to_torch_where_the_kernel_is_off(monkeypatch):
+    h = _pool_input(torch.float32)
+
+    def kernel(*args, **kwargs):
+        raise AssertionError("the kernel ran")
+
+    monkeypatch.setattr(pk, "max_middle", kernel)
+    with pytest.raises(AssertionError, match="the kernel ran"):
+        pn.neighbour_max(h)
+    assert torch.equal(pn.neighbour_max(h.double()).view(torch.int64), h.double().max(dim=2).values.view(torch.int64))
+    monkeypatch.setattr(pk, "MAX_POOL", False)
+    assert torch.equal(pn.neighbour_max(h).view(torch.int32), h.max(dim=2).values.view(torch.int32))
+
+
+def test_max_middle_kernel_on_arrays():
+    x = np.array([[[1.0, -2.0], [3.0, -2.0], [3.0, np.nan]]], dtype=np.float32)  # (R=1, k=3, C=2)
+    values, idx = pk.max_middle(x)
+    assert values[0, 0] == 3.0 and idx[0, 0] == 1 and np.isnan(values[0, 1]) and idx[0, 1] == 2
+    g = np.array([[5, 7]], dtype=np.int32)
+    assert pk.max_middle_backward(g, idx, 3).tolist() == [[[0, 0], [5, 0], [0, 7]]]

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from dnact_rl.config import PointNeXtConfig
-from dnact_rl.modules.pointnext import (FeaturePropagation, InvResMLP, PointNeXt, SetAbstraction, ball_query,
+from dnact_rl.modules.pointnext import (FeaturePropagation, InvResMLP, PointNeXt, SetAbstraction, ball_query, num_parameters,
                                         farthest_point_sample, group, knn)
 
 
@@ -121,3 +121,32 @@ def test_forward_with_its_plan_equals_forward_searching_neighbours():
     b = net(xyz, feats)
     gb, = torch.autograd.grad(b.square().sum(), feats)
     assert torch.equal(a, b) and torch.equal(ga, gb)
+
+
+def test_pool_norm_after_moves_the_last_norm_behind_the_max_and_keeps_the_parameters():
+    """``pool_norm="after"``: the ball's last LayerNorm → ReLU run on the pooled (B, M, C) rows; the same parameters
+    (so the same count), another function; "before" keeps PointNeXt's order and the old state-dict names."""
+    from dnact_rl.modules.pointnext import grouped_mlp
+
+    first, grouped, pooled = grouped_mlp(8, 16, 2, "before")
+    assert isinstance(pooled, torch.nn.Identity)
+    assert [type(m).__name__ for m in grouped] == ["LayerNorm", "ReLU", "Linear", "LayerNorm", "ReLU"]  # as stored
+    first, grouped, pooled = grouped_mlp(8, 16, 2, "after")
+    assert [type(m).__name__ for m in grouped] == ["LayerNorm", "ReLU", "Linear"]
+    assert [type(m).__name__ for m in pooled] == ["LayerNorm", "ReLU"]
+    with pytest.raises(ValueError, match="pool_norm"):
+        grouped_mlp(8, 16, 1, "between")
+
+    cfg = PointNeXtConfig(num_points=64, width=8, num_stages=2, stride=4, radius=0.2, num_neighbors=8)
+    before = PointNeXt(cfg)
+    after = PointNeXt(PointNeXtConfig(**{**cfg.to_dict(), "pool_norm": "after"}))
+    assert num_parameters(before) == num_parameters(after)
+    def moved(name: str) -> str:  # the set abstractions' and blocks' one LayerNorm now sits behind the max
+        return name.replace(".mlp.0.", ".pooled.0.").replace(".local.0.", ".pooled.0.") if name.startswith(("down.", "blocks.")) else name
+
+    after.load_state_dict({moved(k): v for k, v in before.state_dict().items()})
+    xyz, f = 0.3 * torch.rand(2, 64, 3), torch.rand(2, 64, 6)
+    a, b = before(xyz, f), after(xyz, f)
+    assert a.shape == b.shape and not torch.allclose(a, b)  # LayerNorm does not commute with the max
+    b.square().mean().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in after.parameters())
