@@ -3,8 +3,8 @@
 Prints, in one run (all numbers measured here, medians over ``--repeats``):
 
 0. **the throughput levers** (issue 22): the cached training step and the full actor of the preset as it was
-   before them (:data:`LEVERS_OFF`, and the balls max-pooled by torch's ``max`` instead of the compiled
-   ``point_kernels.max_middle``) against the preset as it is now, built from the same seed and alternated in
+   before them (:data:`LEVERS_OFF`, and the balls max-pooled and the feature propagations interpolated by torch's
+   ops instead of the compiled ``point_kernels.max_middle`` and ``interpolate``) against the preset as it is now, built from the same seed and alternated in
    this process. Goal: the new step ≥ 2× faster (CPU time), the new actor ≤ 15 ms (the old actor runs the frozen
    encoder as its module in float32, the new one its folded inference form, ``voxel_unet3d.FoldedUNet3D``, in the
    arithmetic of ``train.encoder_precision``). Beside them, the frozen encoder's batch-1 forward with its large
@@ -205,7 +205,7 @@ def _parts(cfg, device: torch.device, seed: int = 0):
     return encoder, model, opt, loss, batch, cached
 
 
-def levers_ab(old_cfg, new_cfg, device: torch.device, repeats: int, rounds: int = 6) -> dict[str, tuple[float, float]]:
+def levers_ab(old_cfg, new_cfg, device: torch.device, repeats: int, rounds: int = 10) -> dict[str, tuple[float, float]]:
     """Median cached train step and full actor (policy head) of ``old_cfg`` and ``new_cfg``, alternated over
     ``rounds``: ``{"step": (old, new), "actor": (old, new)}`` in seconds of :data:`_clock`."""
     runs = {}
@@ -216,15 +216,15 @@ def levers_ab(old_cfg, new_cfg, device: torch.device, repeats: int, rounds: int 
             if isinstance(sem, SemanticFeatures):
                 sem.fold = name == "new"
         obs = batch[0].select(K.POINT_MAP, K.POINT_MASK, K.RGB, K.PROPRIO, K.LANG_EMB)
-        kernel = name == "new"  # the old build pools the balls with torch's max (point_kernels.MAX_POOL)
+        kernel = name == "new"  # the old build pools and interpolates with torch's ops (point_kernels.MAX_POOL, INTERPOLATE)
 
         def step(lo=loss, o=opt, c=cached, kernel=kernel):
-            point_kernels.MAX_POOL = kernel
+            point_kernels.MAX_POOL = point_kernels.INTERPOLATE = kernel
             return train_step(lo, o, c)
 
         @torch.no_grad()
         def act(a=actor, ob=obs, kernel=kernel):
-            point_kernels.MAX_POOL = kernel
+            point_kernels.MAX_POOL = point_kernels.INTERPOLATE = kernel
             return a(ob.clone())
 
         runs[name] = (step, act)
@@ -233,7 +233,7 @@ def levers_ab(old_cfg, new_cfg, device: torch.device, repeats: int, rounds: int 
         for name, (step, act) in runs.items():
             times["step"][name].append(_median_time(step, repeats))
             times["actor"][name].append(_median_time(act, repeats))
-    point_kernels.MAX_POOL = True
+    point_kernels.MAX_POOL = point_kernels.INTERPOLATE = True
     return {k: (statistics.median(v["old"]), statistics.median(v["new"])) for k, v in times.items()}
 
 
@@ -304,11 +304,11 @@ def real_train_rates(cfg, old_cfg, workdir: str, steps: int, rounds: int = 3) ->
     rates: dict[str, list[float]] = {"old": [], "new": []}
     for _ in range(rounds):
         for name, c in (("old", old_cfg), ("new", cfg)):
-            point_kernels.MAX_POOL = name == "new"  # the old build pools the balls with torch's max
+            point_kernels.MAX_POOL = point_kernels.INTERPOLATE = name == "new"  # the old build: torch's pool and interpolation
             with tempfile.TemporaryDirectory() as out:
                 result = train_policy(c.replace(**over), dataset.clone(), out, encoder=encoder, progress=False)
             rates[name].append(1.0 / result.metrics["step_seconds"])
-    point_kernels.MAX_POOL = True
+    point_kernels.MAX_POOL = point_kernels.INTERPOLATE = True
     return rates["old"], rates["new"]
 
 
@@ -347,7 +347,7 @@ def main(argv: list[str] | None = None) -> int:
           f"train.point_views={cfg.train.point_views} "
           f"({autocast_dtype(cfg.train.precision, device.type)[1]}), frozen encoder "
           f"{encoder_arithmetic(cfg)[1]}, pool_norm pointnext={cfg.pointnext.pool_norm} fusion={cfg.fusion.pool_norm}; "
-          f"old pools the balls with torch's max, new with the compiled kernel")
+          f"old pools the balls and interpolates with torch's ops, new with the compiled kernels")
     print(f"  cached train step   old {s_old * 1e3:8.1f} ms   new {s_new * 1e3:8.1f} ms   {s_old / s_new:5.2f} x   (goal >= 2x)")
     print(f"  full actor          old {a_old * 1e3:8.1f} ms   new {a_new * 1e3:8.1f} ms   {a_old / a_new:5.2f} x   (goal: new <= 15 ms)")
     e_old, e_new, e_fold, e_bf16 = encoder_ab(cfg, device, args.repeats)

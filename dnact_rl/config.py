@@ -679,10 +679,12 @@ def tiny_config() -> DNActConfig:
         render=RenderConfig(hidden_dim=64, num_layers=2, ray_batch=256, num_samples=24, num_importance=8, pos_freqs=8, dir_freqs=2,
                             density_bias_init=-6.0, normalize_features=True, depth_weight=0.1),
         pretrain=PretrainConfig(iterations=600, lr=2e-3, log_every=20, eval_every=100, checkpoint_every=200, eval_keyframes=4),
-        # half of the points above the table, where the objects are
+        # half of the points above the table, where the objects are; each ball's last LayerNorm after its max pool:
+        # cached step 1.17-1.34x, validation 72.0 vs 69.3 % (docs/tiny-preset.md "The balls' last norm after the pool")
         pointnext=PointNeXtConfig(num_points=512, width=16, num_stages=2, stride=4, radius=0.08, num_neighbors=8,
-                                  above_table_fraction=0.5),
-        fusion=FusionConfig(language_proj_dim=32, proprio_dim=16, fused_dim=128, sa_points=(64, 16), sa_widths=(64, 128), sa_radius=(0.15, 0.3), num_neighbors=8),
+                                  above_table_fraction=0.5, pool_norm="after"),
+        fusion=FusionConfig(language_proj_dim=32, proprio_dim=16, fused_dim=128, sa_points=(64, 16), sa_widths=(64, 128), sa_radius=(0.15, 0.3), num_neighbors=8,
+                            pool_norm="after"),
         diffusion=DiffusionConfig(down_dims=(32, 64), kernel_size=3, step_embed_dim=32, cond_embed_dim=64, num_inference_steps=100),
         # point-vote translation and language that selects (docs/paper-vs-code.md "Departures")
         policy=PolicyConfig(hidden_dim=128, translation="point_vote", instruction_whitening=True, language_film=True, pooled_heads=True),
@@ -722,6 +724,8 @@ def paper_tasks_config() -> DNActConfig:
         # "Throughput (issue 22)": the views measured here, success held; a changed train config retrains their DNAct)
         "train.point_views": 0,
         "train.encoder_precision": "fp32",
+        "pointnext.pool_norm": "before",
+        "fusion.pool_norm": "before",
     })
 
 

@@ -44,7 +44,11 @@ def test_paper_presets_train_the_papers_ten_tasks():
 
 def test_paper_tasks_has_the_tiny_sizes_and_more_steps():
     t, p = make_config("tiny"), make_config("paper-tasks")
-    assert (p.voxel, p.encoder, p.pointnext, p.fusion, p.policy, p.loss) == (t.voxel, t.encoder, t.pointnext, t.fusion, t.policy, t.loss)
+    assert (p.voxel, p.encoder, p.policy, p.loss) == (t.voxel, t.encoder, t.policy, t.loss)
+    # the same sizes; the balls' norm where PointNeXt has it, as the issue-26 units trained (their stage keys hold)
+    assert (p.pointnext.pool_norm, p.fusion.pool_norm, t.pointnext.pool_norm, t.fusion.pool_norm) == ("before", "before", "after", "after")
+    assert p.pointnext.hashed_dict() == {k: v for k, v in t.pointnext.hashed_dict().items() if k != "pool_norm"}
+    assert p.fusion.hashed_dict() == {k: v for k, v in t.fusion.hashed_dict().items() if k != "pool_norm"}
     assert p.train.iterations > t.train.iterations and p.pretrain.iterations > t.pretrain.iterations
 
 

@@ -18,6 +18,8 @@ searches were ~70 % of the PointNeXt forward pass. Here each is one compiled, se
 * :func:`max_middle` / :func:`max_middle_backward` — the neighbour max pool and its gradient: ``torch.max(dim=1)``'s
   values and first indices in one pass (torch's CPU kernel for a max with indices over a middle axis runs ~20× slower
   than ``amax``), and the gradient scattered back as bits (no arithmetic, so any float dtype).
+* :func:`interpolate` / :func:`interpolate_backward` — the feature propagation's inverse-distance 3-NN
+  interpolation (gather, weight, sum) and its gradient in one pass each, the same float32 products and order.
 
 ``tests/modules/test_point_kernels.py`` checks each against the ops it replaces. Compiled on first
 use and cached on disk next to this file (``cache=True``; a read-only install compiles once per
@@ -36,6 +38,8 @@ AVAILABLE = numba is not None
 #: the neighbour max pool through :func:`max_middle` (where :data:`AVAILABLE`); False: ``torch.max`` (the benchmark's
 #: "before" build)
 MAX_POOL = True
+#: the feature propagation's interpolation through :func:`interpolate` (where :data:`AVAILABLE`); False: torch's ops
+INTERPOLATE = True
 
 
 def _njit(fn):
@@ -315,6 +319,56 @@ def _max_middle_backward_kernel(grad, idx, k, out):  # pragma: no cover - compil
                 o[c] = g[c] if ix[c] == j else 0
 
 
+@_njit
+def _interpolate_kernel(features, idx, w, out):  # pragma: no cover - compiled
+    """``out[b, n] = Σ_j w[b, n, j] · features[b, idx[b, n, j]]``, summed in j's order (as ``(gather · w).sum(2)``)."""
+    B, N, K = idx.shape
+    C = features.shape[2]
+    for b in range(B):
+        for n in range(N):
+            o = out[b, n]
+            w0 = w[b, n, 0]
+            f = features[b, idx[b, n, 0]]
+            for c in range(C):
+                o[c] = w0 * f[c]
+            for j in range(1, K):
+                wj = w[b, n, j]
+                f = features[b, idx[b, n, j]]
+                for c in range(C):
+                    o[c] = o[c] + wj * f[c]
+
+
+@_njit
+def _interpolate_backward_kernel(grad, idx, w, out):  # pragma: no cover - compiled
+    """``out[b, idx[b, n, j]] += w[b, n, j] · grad[b, n]`` in (b, n, j) order (as the gather's ``index_add_``)."""
+    B, N, K = idx.shape
+    C = grad.shape[2]
+    for b in range(B):
+        for n in range(N):
+            g = grad[b, n]
+            for j in range(K):
+                wj = w[b, n, j]
+                o = out[b, idx[b, n, j]]
+                for c in range(C):
+                    o[c] = o[c] + wj * g[c]
+
+
+def interpolate(features: np.ndarray, idx: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Weighted sum of gathered rows: features (B, M, C), idx (B, N, K) int64 into M, w (B, N, K), all float32 and
+    C-contiguous → (B, N, C) float32, ``(features[idx] · w).sum(K)`` with the same products and summation order."""
+    out = np.empty((idx.shape[0], idx.shape[1], features.shape[2]), dtype=np.float32)
+    _interpolate_kernel(features, idx, w, out)
+    return out
+
+
+def interpolate_backward(grad: np.ndarray, idx: np.ndarray, w: np.ndarray, num_rows: int) -> np.ndarray:
+    """The gradient of :func:`interpolate` with respect to its features: grad (B, N, C) → (B, num_rows, C), the
+    products ``w · grad`` added into the gathered rows in the order the gather's ``index_add_`` adds them."""
+    out = np.zeros((idx.shape[0], num_rows, grad.shape[2]), dtype=np.float32)
+    _interpolate_backward_kernel(grad, idx, w, out)
+    return out
+
+
 def max_middle(x: np.ndarray, bf16_bits: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Max over the middle axis: x (R, k, C) C-contiguous, float32 — or with ``bf16_bits`` the int16 bits of bfloat16
     values —, k ≤ 127 → (values (R, C) of x's dtype, indices (R, C) int8): ``torch.max(x, dim=1)`` — the same values,
@@ -335,4 +389,5 @@ def max_middle_backward(grad_bits: np.ndarray, idx: np.ndarray, k: int) -> np.nd
     return out
 
 
-__all__ = ["AVAILABLE", "fps", "smallest_k_rows", "smallest_k_columns", "ball_rows", "max_middle", "max_middle_backward"]
+__all__ = ["AVAILABLE", "fps", "smallest_k_rows", "smallest_k_columns", "ball_rows", "max_middle", "max_middle_backward",
+           "interpolate", "interpolate_backward"]

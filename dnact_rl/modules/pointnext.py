@@ -369,6 +369,35 @@ class _NeighbourMax(torch.autograd.Function):
         return torch.from_numpy(out).view(ctx.dtype).view(B, M, k, C)
 
 
+class _Interpolate(torch.autograd.Function):
+    """``(group(features, idx) * w.unsqueeze(-1)).sum(2)`` through :func:`point_kernels.interpolate` (float32, the
+    weights without gradient), its features' gradient through :func:`point_kernels.interpolate_backward`: the same
+    products and sums in the same order, bit for bit."""
+
+    @staticmethod
+    def forward(ctx, features: Tensor, idx: Tensor, w: Tensor) -> Tensor:
+        idx, w = idx.contiguous(), w.contiguous()
+        out = point_kernels.interpolate(features.detach().contiguous().numpy(), idx.numpy(), w.numpy())
+        ctx.save_for_backward(idx, w)
+        ctx.num_rows = features.shape[1]
+        return torch.from_numpy(out)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, None, None]:
+        idx, w = ctx.saved_tensors
+        out = point_kernels.interpolate_backward(grad.to(torch.float32).contiguous().numpy(), idx.numpy(), w.numpy(), ctx.num_rows)
+        return torch.from_numpy(out), None, None
+
+
+def interpolate(features: Tensor, idx: Tensor, w: Tensor) -> Tensor:
+    """Inverse-distance interpolation: features (B, M, C), idx (B, N, k) into M, w (B, N, k) → (B, N, C),
+    ``Σ_j w_j features[idx_j]`` (the compiled kernel for float32 on CPU with weights that need no gradient)."""
+    if (point_kernels.AVAILABLE and point_kernels.INTERPOLATE and features.device.type == "cpu" and features.dtype == torch.float32
+            and w.dtype == torch.float32 and not w.requires_grad and idx.dim() == 3 and features.dim() == 3 and idx.numel() > 0):
+        return _Interpolate.apply(features, idx.long(), w)
+    return (group(features, idx) * w.unsqueeze(-1).to(features.dtype)).sum(2)
+
+
 def neighbour_max(h: Tensor) -> Tensor:
     """Max pool over each ball's neighbours: h (B, M, k, C) → (B, M, C), as ``h.max(dim=2).values`` (the compiled
     kernel on CPU where numba is available and k ≤ 127, ``max`` elsewhere)."""
@@ -556,7 +585,7 @@ class FeaturePropagation(nn.Module):
         d, idx = self.neighbourhood(fine_xyz, coarse_xyz, sq_dist) if neighbours is None else neighbours
         w = 1.0 / (d.sqrt() + 1e-8)
         w = w / w.sum(-1, keepdim=True)
-        interp = (group(coarse_features, idx) * w.unsqueeze(-1).to(coarse_features.dtype)).sum(2)
+        interp = interpolate(coarse_features, idx, w)
         return self.mlp(torch.cat([interp, fine_features], dim=-1))
 
 
@@ -660,5 +689,5 @@ def num_parameters(module: nn.Module, trainable_only: bool = False) -> int:
     return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
 
 
-__all__ = ["PointNeXt", "SetAbstraction", "GroupedLinear", "grouped_mlp", "POOL_NORMS", "neighbour_max", "InvResMLP", "FeaturePropagation", "farthest_point_sample", "knn",
+__all__ = ["PointNeXt", "SetAbstraction", "GroupedLinear", "grouped_mlp", "POOL_NORMS", "neighbour_max", "interpolate", "InvResMLP", "FeaturePropagation", "farthest_point_sample", "knn",
            "smallest_k", "ball_query", "distance_matrix", "group", "mlp", "num_parameters"]

@@ -268,8 +268,10 @@ def _fixed_batch(cfg, B: int, seed: int = 0):
     }, batch_size=[B])
 
 
-def test_training_steps_reach_the_reference_losses_and_parameters(monkeypatch):
-    cfg = make_config("tiny", **{"pointnext.num_points": 256, "fusion.sa_points": (32, 8)})
+@pytest.mark.parametrize("pool_norm", ["before", "after"])
+def test_training_steps_reach_the_reference_losses_and_parameters(pool_norm, monkeypatch):
+    cfg = make_config("tiny", **{"pointnext.num_points": 256, "fusion.sa_points": (32, 8), "pointnext.pool_norm": pool_norm,
+                                 "fusion.pool_norm": pool_norm})
     batch = _fixed_batch(cfg, B=4)
 
     def train(dtype, steps: int = 4, reference: bool = False):
@@ -292,7 +294,11 @@ def test_training_steps_reach_the_reference_losses_and_parameters(monkeypatch):
     ref64, ref_params64 = train(torch.float64, reference=True)
     for a, b in zip(losses32, ref32):
         assert a.keys() == b.keys()
-        np.testing.assert_allclose([a[k] for k in a], [b[k] for k in a], rtol=1e-5)
+        if pool_norm == "before":  # float32 within rounding after 4 steps
+            np.testing.assert_allclose([a[k] for k in a], [b[k] for k in a], rtol=1e-5)
+        # with the norm after the max, max's tie rule (the first of a padded ball's repeated neighbours takes the
+        # gradient, amax splits it: g/3 · 3 ≠ g in float32) seeds float32 differences that Adam's normalised steps
+        # grow to ~1e-3 in 4 steps; float64 below shows the two compute the same function
     for a, b in zip(losses64, ref64):
         np.testing.assert_allclose([a[k] for k in a], [b[k] for k in a], rtol=1e-10)
     # float64: gradients agree to ~1e-14, far below Adam's eps, so the parameters agree to < 1e-6 · lr (the

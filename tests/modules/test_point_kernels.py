@@ -180,3 +180,34 @@ def test_max_middle_kernel_on_arrays():
     assert values[0, 0] == 3.0 and idx[0, 0] == 1 and np.isnan(values[0, 1]) and idx[0, 1] == 2
     g = np.array([[5, 7]], dtype=np.int32)
     assert pk.max_middle_backward(g, idx, 3).tolist() == [[[0, 0], [5, 0], [0, 7]]]
+
+
+@pytest.mark.parametrize("shape", [(3, 40, 11, 5), (2, 64, 16, 32)])  # (B, N, M, C)
+def test_interpolation_kernel_is_the_torch_ops_bit_for_bit(shape):
+    B, N, M, C = shape
+    g = torch.Generator().manual_seed(0)
+    features = torch.randn(B, M, C, generator=g, requires_grad=True)
+    idx = torch.randint(0, M, (B, N, 3), generator=g)
+    idx[:, :4] = idx[:, :1]  # repeated neighbours: their gradients add into one row
+    w = torch.rand(B, N, 3, generator=g)
+    w = w / w.sum(-1, keepdim=True)
+    grad = torch.randn(B, N, C, generator=g)
+    ref = (pn.group(features, idx) * w.unsqueeze(-1)).sum(2)
+    ref_grad, = torch.autograd.grad(ref, features, grad)
+    out = pn.interpolate(features, idx, w)
+    out_grad, = torch.autograd.grad(out, features, grad)
+    assert torch.equal(out, ref) and torch.equal(out_grad, ref_grad)
+
+
+def test_interpolation_falls_back_to_torch_for_other_dtypes_and_weights_with_gradients(monkeypatch):
+    def kernel(*args, **kwargs):
+        raise AssertionError("the kernel ran")
+
+    monkeypatch.setattr(pk, "interpolate", kernel)
+    features, idx = torch.randn(2, 8, 4), torch.randint(0, 8, (2, 5, 3))
+    w = torch.rand(2, 5, 3)
+    with pytest.raises(AssertionError, match="the kernel ran"):
+        pn.interpolate(features, idx, w)
+    for f, ww in ((features.double(), w.double()), (features.bfloat16(), w), (features, w.clone().requires_grad_())):
+        ref = (pn.group(f, idx) * ww.unsqueeze(-1).to(f.dtype)).sum(2)
+        assert torch.equal(pn.interpolate(f, idx, ww), ref)
