@@ -680,7 +680,7 @@ def tiny_config() -> DNActConfig:
                             density_bias_init=-6.0, normalize_features=True, depth_weight=0.1),
         pretrain=PretrainConfig(iterations=600, lr=2e-3, log_every=20, eval_every=100, checkpoint_every=200, eval_keyframes=4),
         # half of the points above the table, where the objects are; each ball's last LayerNorm after its max pool:
-        # cached step 1.16-1.34x, validation 70.7 vs 72.0 % over two seeds (docs/tiny-preset.md "Each ball's last norm ...")
+        # cached step 1.16-1.34x, validation 74.2 vs 76.4 % over three seeds (docs/tiny-preset.md "Each ball's last norm ...")
         pointnext=PointNeXtConfig(num_points=512, width=16, num_stages=2, stride=4, radius=0.08, num_neighbors=8,
                                   above_table_fraction=0.5, pool_norm="after"),
         fusion=FusionConfig(language_proj_dim=32, proprio_dim=16, fused_dim=128, sa_points=(64, 16), sa_widths=(64, 128), sa_radius=(0.15, 0.3), num_neighbors=8,
