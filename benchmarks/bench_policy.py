@@ -205,6 +205,12 @@ def _parts(cfg, device: torch.device, seed: int = 0):
     return encoder, model, opt, loss, batch, cached
 
 
+def _pool_kernels(on: bool) -> None:
+    """The balls' max pool and the propagations' interpolation through the compiled kernels (the preset as it is) or
+    through torch's ops (as before issue 22): ``point_kernels.MAX_POOL`` and ``INTERPOLATE``."""
+    point_kernels.MAX_POOL = point_kernels.INTERPOLATE = on
+
+
 def levers_ab(old_cfg, new_cfg, device: torch.device, repeats: int, rounds: int = 10) -> dict[str, tuple[float, float]]:
     """Median cached train step and full actor (policy head) of ``old_cfg`` and ``new_cfg``, alternated over
     ``rounds``: ``{"step": (old, new), "actor": (old, new)}`` in seconds of :data:`_clock`."""
@@ -216,15 +222,15 @@ def levers_ab(old_cfg, new_cfg, device: torch.device, repeats: int, rounds: int 
             if isinstance(sem, SemanticFeatures):
                 sem.fold = name == "new"
         obs = batch[0].select(K.POINT_MAP, K.POINT_MASK, K.RGB, K.PROPRIO, K.LANG_EMB)
-        kernel = name == "new"  # the old build pools and interpolates with torch's ops (point_kernels.MAX_POOL, INTERPOLATE)
+        kernel = name == "new"  # the old build pools and interpolates with torch's ops
 
         def step(lo=loss, o=opt, c=cached, kernel=kernel):
-            point_kernels.MAX_POOL = point_kernels.INTERPOLATE = kernel
+            _pool_kernels(kernel)
             return train_step(lo, o, c)
 
         @torch.no_grad()
         def act(a=actor, ob=obs, kernel=kernel):
-            point_kernels.MAX_POOL = point_kernels.INTERPOLATE = kernel
+            _pool_kernels(kernel)
             return a(ob.clone())
 
         runs[name] = (step, act)
@@ -233,7 +239,7 @@ def levers_ab(old_cfg, new_cfg, device: torch.device, repeats: int, rounds: int 
         for name, (step, act) in runs.items():
             times["step"][name].append(_median_time(step, repeats))
             times["actor"][name].append(_median_time(act, repeats))
-    point_kernels.MAX_POOL = point_kernels.INTERPOLATE = True
+    _pool_kernels(True)
     return {k: (statistics.median(v["old"]), statistics.median(v["new"])) for k, v in times.items()}
 
 
@@ -304,11 +310,11 @@ def real_train_rates(cfg, old_cfg, workdir: str, steps: int, rounds: int = 3) ->
     rates: dict[str, list[float]] = {"old": [], "new": []}
     for _ in range(rounds):
         for name, c in (("old", old_cfg), ("new", cfg)):
-            point_kernels.MAX_POOL = point_kernels.INTERPOLATE = name == "new"  # the old build: torch's pool and interpolation
+            _pool_kernels(name == "new")  # the old build: torch's pool and interpolation
             with tempfile.TemporaryDirectory() as out:
                 result = train_policy(c.replace(**over), dataset.clone(), out, encoder=encoder, progress=False)
             rates[name].append(1.0 / result.metrics["step_seconds"])
-    point_kernels.MAX_POOL = point_kernels.INTERPOLATE = True
+    _pool_kernels(True)
     return rates["old"], rates["new"]
 
 

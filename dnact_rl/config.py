@@ -322,6 +322,10 @@ class PretrainConfig(_Section):
         _check(0 <= self.holdout_fraction < 1, "pretrain.holdout_fraction", "must be in [0, 1)", self.holdout_fraction)
 
 
+#: where a ball's last LayerNorm → ReLU runs: on every neighbour before the max pool (PointNeXt) or after it
+POOL_NORMS = ("before", "after")
+
+
 @dataclass
 class PointNeXtConfig(_Section):
     """PointNeXt point encoder trained from scratch (v_p)."""
@@ -346,7 +350,7 @@ class PointNeXtConfig(_Section):
 
     def __post_init__(self) -> None:
         _positive(self, "num_points", "width", "num_stages", "stride", "radius", "num_neighbors", "blocks_per_stage")
-        _check(self.pool_norm in ("before", "after"), "pointnext.pool_norm", "must be 'before' or 'after'", self.pool_norm)
+        _check(self.pool_norm in POOL_NORMS, "pointnext.pool_norm", f"must be one of {POOL_NORMS}", self.pool_norm)
         _check(isinstance(self.above_table_fraction, (int, float)) and 0.0 <= self.above_table_fraction <= 1.0,
                "pointnext.above_table_fraction", "must be in [0, 1]", self.above_table_fraction)
 
@@ -369,7 +373,7 @@ class FusionConfig(_Section):
 
     def __post_init__(self) -> None:
         _positive(self, "language_proj_dim", "proprio_dim", "fused_dim", "num_neighbors")
-        _check(self.pool_norm in ("before", "after"), "fusion.pool_norm", "must be 'before' or 'after'", self.pool_norm)
+        _check(self.pool_norm in POOL_NORMS, "fusion.pool_norm", f"must be one of {POOL_NORMS}", self.pool_norm)
         _check(len(self.sa_points) == len(self.sa_widths) == len(self.sa_radius) and len(self.sa_points) > 0,
                "fusion.sa_points", "must have the same non-zero length as sa_widths and sa_radius", self.sa_points)
 

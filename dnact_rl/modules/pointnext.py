@@ -47,7 +47,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from dnact_rl.config import PointNeXtConfig
+from dnact_rl.config import POOL_NORMS, PointNeXtConfig
 from dnact_rl.modules import point_kernels
 
 _CHUNK_ELEMENTS = 1 << 23  # max B*M*N distances computed at once (32 MB of float32)
@@ -450,9 +450,6 @@ class GroupedLinear(nn.Module):
         return narrow_linear(rel, self.offset.weight)
 
 
-POOL_NORMS = ("before", "after")
-
-
 def grouped_mlp(in_dim: int, out_dim: int, num_layers: int,
                 pool_norm: str = "before") -> tuple[GroupedLinear, nn.Sequential, nn.Module]:
     """A shared MLP over each ball, as ``(first, grouped, pooled)``: the ball's features are
@@ -689,5 +686,5 @@ def num_parameters(module: nn.Module, trainable_only: bool = False) -> int:
     return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
 
 
-__all__ = ["PointNeXt", "SetAbstraction", "GroupedLinear", "grouped_mlp", "POOL_NORMS", "neighbour_max", "interpolate", "InvResMLP", "FeaturePropagation", "farthest_point_sample", "knn",
+__all__ = ["PointNeXt", "SetAbstraction", "GroupedLinear", "grouped_mlp", "neighbour_max", "interpolate", "InvResMLP", "FeaturePropagation", "farthest_point_sample", "knn",
            "smallest_k", "ball_query", "distance_matrix", "group", "mlp", "num_parameters"]
