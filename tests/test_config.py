@@ -170,3 +170,21 @@ def test_pool_norm_is_validated_and_its_old_value_keeps_stage_keys(section):
 def test_pretrain_demos_per_task_must_be_a_non_negative_int(value):
     with pytest.raises(ConfigError, match="pretrain.demos_per_task"):
         make_config("tiny", **{"pretrain.demos_per_task": value})
+
+
+def test_demo_perturbation_is_validated_and_off_keeps_stage_keys():
+    cfg = make_config("paper-tasks")
+    assert (cfg.demos.perturb_trans, cfg.demos.perturb_rot) == (0.0, 0.0)
+    assert not {"perturb_trans", "perturb_rot"} & set(cfg.demos.hashed_dict())
+    assert cfg.replace(**{"demos.perturb_trans": 0.005}).section_hash("demos") != cfg.section_hash("demos")
+    for field, bad in (("perturb_trans", -0.001), ("perturb_trans", 0.2), ("perturb_rot", -1.0), ("perturb_rot", 45.0)):
+        with pytest.raises(ConfigError, match=f"demos.{field}"):
+            make_config("paper-tasks", **{f"demos.{field}": bad})
+
+
+def test_noise_predictor_precision_is_validated_and_auto_keeps_stage_keys():
+    cfg = make_config("paper-tasks")
+    assert cfg.diffusion.precision == "auto" and "precision" not in cfg.diffusion.hashed_dict()
+    assert cfg.replace(**{"diffusion.precision": "fp32"}).section_hash("diffusion") != cfg.section_hash("diffusion")
+    with pytest.raises(ConfigError, match="diffusion.precision"):
+        make_config("tiny", **{"diffusion.precision": "bf16"})

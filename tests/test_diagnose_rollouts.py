@@ -52,8 +52,8 @@ class PerturbedOracle(TensorDictModuleBase):
         return td
 
 
-def _shadow(policy, **kw):
-    return shadow_rollouts(policy, small_cfg(), list(TOY_TASKS), "validation", env_factory=RecordingFactory(),
+def _shadow(policy, split="validation", **kw):
+    return shadow_rollouts(policy, small_cfg(), list(TOY_TASKS), split, env_factory=RecordingFactory(),
                            num_variations=TOY_VARIATIONS, **kw)
 
 
@@ -114,3 +114,30 @@ def test_an_unbound_shadow_says_so_and_the_reports_are_written(tmp_path):
     lines = csv_path.read_text().splitlines()
     assert len(lines) == 1 + sum(len(e.keyframes) for e in eps) and lines[0].startswith("task,variation,env_seed")
     assert plot_shadow(rows, tmp_path / "r.png").stat().st_size > 0
+
+
+def test_the_train_split_replays_the_stored_demos_scenes(tmp_path):
+    """``split="train"``: the first N demos of each task in the store, each played from its own env seed and
+    variation (the scenes the policy was trained on); without a store, or for a task it lacks, a clear error."""
+    import importlib.util
+
+    from storage.demo_store import DemoStore
+
+    spec = importlib.util.spec_from_file_location("synthetic_demos", Path(__file__).parent / "storage" / "synthetic_demos.py")
+    synthetic = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(synthetic)
+    store = DemoStore(tmp_path / "store")
+    stored = {"Toy-ReachA-v0": [(3, 1), (7, 0), (9, 1)], "Toy-ReachB-v0": [(4, 2), (5, 0)]}
+    for t, (task, demos) in enumerate(stored.items()):
+        for seed, variation in demos:
+            store.write_episode(**synthetic.synthetic_episode(env_id=task, seed=seed, task_id=t, variation=variation))
+    eps = _shadow(OraclePolicy(), episodes=2, split="train", demos=tmp_path / "store")
+    assert [(e.task, e.env_seed, e.variation) for e in eps] == [
+        ("Toy-ReachA-v0", 3, 1), ("Toy-ReachA-v0", 7, 0), ("Toy-ReachB-v0", 4, 2), ("Toy-ReachB-v0", 5, 0)]
+    assert all(e.success and e.first_off(3.0, 10.0) is None for e in eps)
+    with pytest.raises(DiagnoseError, match="demo store"):
+        _shadow(OraclePolicy(), episodes=2, split="train")
+    empty = DemoStore(tmp_path / "empty")
+    empty.write_episode(**synthetic.synthetic_episode(env_id="Toy-ReachA-v0", seed=0))
+    with pytest.raises(DiagnoseError, match="no demos of Toy-ReachB-v0"):
+        _shadow(OraclePolicy(), episodes=2, split="train", demos=tmp_path / "empty")

@@ -5,6 +5,7 @@ Examples::
     dnact diagnose --checkpoint runs/tiny/train/dnact-KEY/run/checkpoints/step_003000 --demos runs/tiny/collect/tiny-KEY
     dnact diagnose --checkpoint CKPT --demos TRAIN_STORE --heldout HELDOUT_STORE --out runs/diag --json
     dnact diagnose --checkpoint CKPT --rollouts 10      # + 10 validation episodes per task, the expert shadowing the policy
+    dnact diagnose --checkpoint CKPT --rollouts 10 --split train --demos runs/tiny/collect/tiny-KEY  # its training scenes
 """
 from __future__ import annotations
 
@@ -43,8 +44,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="also play EPISODES episodes per task (the evaluation protocol's, --split) with the task's "
                         "scripted expert shadowing the policy from the same states: where each episode first leaves "
                         "the expert's keyframes (OUT/rollouts.{md,csv,png}; docs/diagnose.md)")
-    p.add_argument("--split", choices=("validation", "test"), default="validation",
-                   help="episodes of --rollouts (default validation: decisions are made there)")
+    p.add_argument("--split", choices=("validation", "test", "train"), default="validation",
+                   help="episodes of --rollouts (default validation: decisions are made there; train: the scenes of "
+                        "the first EPISODES training demos of each task in --demos — does the closed loop reproduce "
+                        "what the policy was trained on?)")
     p.add_argument("--seeds", type=_seeds, default=None, help="--rollouts: evaluation seeds, e.g. 0,1 (default: the checkpoint's eval.seeds)")
     p.add_argument("--trans-tol", type=float, default=3.0, help="--rollouts: cm beyond which a keyframe is off (default 3)")
     p.add_argument("--rot-tol", type=float, default=10.0, help="--rollouts: degrees beyond which a keyframe is off (default 10)")
@@ -82,6 +85,8 @@ def _diagnose(args: argparse.Namespace) -> int:
         raise DiagnoseError(f"--trans-tol and --rot-tol must be > 0, got {args.trans_tol} and {args.rot_tol}")
     if args.demos is None and not args.rollouts:
         raise DiagnoseError("give --demos (stored keyframes), --rollouts EPISODES, or both")
+    if args.split == "train" and (args.demos is None or "fit" not in resolve_splits(args.demos, args.heldout)):
+        raise DiagnoseError("--split train replays the training demos' scenes: give their store (or collect stage) as --demos")
     if not args.checkpoint.is_dir():
         raise DiagnoseError(f"checkpoint folder {args.checkpoint} does not exist")
     doc: dict = {}
@@ -123,12 +128,14 @@ def _shadowed(args: argparse.Namespace, out: Path) -> tuple[list[dict], dict[str
     try:
         actor, cfg = load_policy(args.checkpoint)
         tasks = list(args.tasks) if args.tasks else default_tasks(cfg)
+        demos = resolve_splits(args.demos, args.heldout)["fit"] if args.split == "train" else None
         episodes = shadow_rollouts(actor, cfg, tasks, args.split, episodes=args.rollouts, seeds=args.seeds,
-                                   progress=not args.no_progress)
+                                   progress=not args.no_progress, demos=demos)
     finally:
         torch.set_num_threads(threads)
     rows = summarise_shadow(episodes, args.trans_tol, args.rot_tol)
-    title = (f"{args.checkpoint.name}: {args.rollouts} {args.split} episodes per task, the expert shadowing "
+    what = "training-demo scenes" if args.split == "train" else f"{args.split} episodes"
+    title = (f"{args.checkpoint.name}: {args.rollouts} {what} per task, the expert shadowing "
              f"(off: > {args.trans_tol:g} cm, > {args.rot_tol:g}°, or another gripper / collision flag)")
     files = {"csv": write_shadow_csv(episodes, out / "rollouts.csv"), "png": plot_shadow(rows, out / "rollouts.png", title)}
     atomic_write_text(out / "rollouts.md", f"{title}\n\n{format_shadow(rows)}\n")

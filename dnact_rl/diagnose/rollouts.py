@@ -34,6 +34,7 @@ from tensordict.nn import TensorDictModuleBase
 from dnact_rl import keys
 from dnact_rl.diagnose.data import DiagnoseError
 from dnact_rl.diagnose.metrics import SELECTION_RADIUS
+from dnact_rl.evaluation.results import EpisodeSpec
 
 #: a keyframe is *off* when its rotation is farther than this from the expert's (degrees; bins are 5° wide,
 #: so one bin on each of two axes is ~7°)
@@ -155,18 +156,50 @@ class ExpertShadow(TensorDictModuleBase):
         return out
 
 
+#: ``shadow_rollouts`` split that replays the training demos' own scenes (their env seeds and variations)
+TRAIN_SCENES = "train"
+
+
+def demo_scene_schedule(store_root: str | Path, tasks: Sequence[str], episodes: int) -> list[EpisodeSpec]:
+    """The first ``episodes`` stored demos of each task in ``store_root`` as episodes to play: each demo's env seed
+    and variation (``meta``), so a rollout starts from the scene the demo started from. The ``seed`` field is -1
+    (no evaluation seed)."""
+    from storage.demo_store import DemoStore
+
+    if episodes < 1:
+        raise DiagnoseError(f"episodes per task must be >= 1, got {episodes}")
+    store = DemoStore(store_root)
+    out: list[EpisodeSpec] = []
+    for task in tasks:
+        ids = store.episode_ids(task)[:episodes]
+        if not ids:
+            raise DiagnoseError(f"the demo store {store_root} has no demos of {task}")
+        for i, eid in enumerate(ids):
+            meta = store.read_header(eid)["meta"]
+            out.append(EpisodeSpec(task=task, variation=int(meta["variation"]), seed=-1, episode=i, env_seed=int(meta["seed"])))
+    return out
+
+
 def shadow_rollouts(actor: TensorDictModuleBase, cfg: Any, tasks: Sequence[str], split: str = "validation",
                     episodes: int | None = None, seeds: Sequence[int] | None = None, env_factory: Any = None,
-                    num_variations: Mapping[str, int] | None = None, progress: bool = False) -> list[ShadowEpisode]:
+                    num_variations: Mapping[str, int] | None = None, progress: bool = False,
+                    demos: str | Path | None = None) -> list[ShadowEpisode]:
     """Play the protocol's episodes of ``tasks`` (``split``, ``episodes`` per task and seed) with ``actor``,
     the expert shadowing it (:class:`ExpertShadow`): one :class:`ShadowEpisode` per episode, in play order.
+    ``split=TRAIN_SCENES`` plays the scenes of the first ``episodes`` training demos of each task in the store
+    ``demos`` instead (:func:`demo_scene_schedule`: does the closed loop reproduce what the policy was trained on?).
     ``env_factory`` / ``num_variations`` as in :func:`~dnact_rl.evaluation.rollout.evaluate_policy` (default: the suite's)."""
     from dnact_rl.evaluation.protocol import episode_schedule, keyframe_budget
     from dnact_rl.evaluation.rollout import make_env_factory, run_episodes
 
     if not tasks:
         raise DiagnoseError("shadow_rollouts needs at least one task")
-    schedule = episode_schedule(cfg, list(tasks), split, seeds, episodes, num_variations)
+    if split == TRAIN_SCENES:
+        if demos is None:
+            raise DiagnoseError(f"split {TRAIN_SCENES!r} replays the training demos' scenes: give their demo store")
+        schedule = demo_scene_schedule(demos, list(tasks), int(episodes or cfg.eval.validation_episodes))
+    else:
+        schedule = episode_schedule(cfg, list(tasks), split, seeds, episodes, num_variations)
     factory = env_factory if env_factory is not None else make_env_factory(cfg)
     if hasattr(actor, "eval"):
         actor.eval()

@@ -133,3 +133,47 @@ def test_demo_of_every_task_replays_to_success(tmp_path, task):
         assert sim.success()
     finally:
         sim.close()
+
+
+def test_perturb_keyframe_moves_the_pose_within_two_sigma_and_keeps_the_flags():
+    from dnact_rl.data.collect import perturb_keyframe
+    from dnact_rl.geometry import top_down_quat
+
+    a = np.concatenate([[0.1, -0.2, 0.3], top_down_quat(0.4), [1.0, 0.0]]).astype(np.float32)
+    moves, angles = [], []
+    for seed in range(200):
+        b = perturb_keyframe(a, np.random.default_rng(seed), 0.005, 2.0)
+        assert b.shape == (9,) and b.dtype == np.float32
+        assert np.array_equal(b[7:], a[7:])
+        assert np.isclose(np.linalg.norm(b[3:7]), 1.0, atol=1e-5) and b[3] >= 0
+        moves.append(np.abs(b[:3] - a[:3]).max())
+        angles.append(float(quaternion_angle(torch.from_numpy(a[3:7]), torch.from_numpy(b[3:7]))))  # degrees
+    assert max(moves) <= 0.010 + 1e-6 and np.mean(moves) > 0.002
+    assert max(angles) <= np.sqrt(3) * 4.0 + 1e-3 and np.mean(angles) > 1.0
+    # deterministic in its generator; zero noise is the identity
+    assert np.array_equal(perturb_keyframe(a, np.random.default_rng(7), 0.005, 2.0), perturb_keyframe(a, np.random.default_rng(7), 0.005, 2.0))
+    assert np.array_equal(perturb_keyframe(a, np.random.default_rng(7), 0.0, 0.0), a)
+
+
+def test_perturbed_demo_executes_moved_keyframes_and_labels_them_with_the_expert(tmp_path):
+    """DART-style demos: the arm goes where the noise sends it, the targets stay the expert's own keyframes, computed
+    from the states the perturbed executions left; held-out collections (an explicit seed offset) stay clean."""
+    from dnact_rl.data.collect import collect_demos
+    from storage.demo_store import DemoStore
+
+    cfg = _cfg(1).replace(**{"demos.perturb_trans": 0.01, "demos.perturb_rot": 3.0})
+    collect_demos(cfg, tmp_path / "noisy", tasks=[FAST_TASK], progress=False)
+    collect_demos(cfg, tmp_path / "clean", tasks=[FAST_TASK], progress=False, seed_offset=0)
+    noisy, clean = DemoStore(tmp_path / "noisy"), DemoStore(tmp_path / "clean")
+    ep_n = noisy.load_episode(noisy.episode_ids()[0])
+    ep_c = clean.load_episode(clean.episode_ids()[0])
+    assert ep_n.meta["seed"] == ep_c.meta["seed"]
+    assert ep_c.meta["perturb"] is None and ep_n.meta["perturb"] == {"trans": 0.01, "rot_deg": 3.0}
+    for ep in (ep_n, ep_c):
+        targets, expert = ep.keyframes[keys.ACTION].numpy(), ep.extra["expert_actions"].numpy()
+        assert np.allclose(targets[:, :3], expert[:, :3], atol=1e-6)  # the label is the expert's command
+    # where the arm arrived: the clean demo within millimetres of its commands, the perturbed one moved off them
+    def arrival_error(ep):
+        tcp = ep.steps["tcp_pose"].numpy()[ep.meta["keyframe_frames"], :3]
+        return np.linalg.norm(tcp - ep.keyframes[keys.ACTION].numpy()[:, :3], axis=1).max()
+    assert arrival_error(ep_c) < 0.005 < arrival_error(ep_n)

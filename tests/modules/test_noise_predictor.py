@@ -116,3 +116,73 @@ def test_the_loss_and_the_sampler_share_one_noise_schedule():
     assert dict(loss._scheduler.config) == dict(sampler.scheduler.config)
     torch.testing.assert_close(loss._scheduler.alphas_cumprod, sampler.scheduler.alphas_cumprod)
     assert sampler.scheduler.config.num_train_timesteps == cfg.diffusion.num_train_timesteps
+
+
+@pytest.mark.parametrize("transposed,kw", [
+    (False, dict(kernel_size=3, padding=1)), (False, dict(kernel_size=5, padding=2)), (False, dict(kernel_size=1)),
+    (False, dict(kernel_size=3, stride=2, padding=1)), (True, dict(kernel_size=4, stride=2, padding=1)),
+])
+@pytest.mark.parametrize("length", [1, 2, 4, 8])
+def test_short_convolutions_as_one_dense_matmul_equal_torchs_values_and_gradients(transposed, kw, length):
+    from torch import nn
+
+    from dnact_rl.modules.noise_predictor import ShortConv1d, ShortConvTranspose1d
+
+    torch.manual_seed(length)
+    short = (ShortConvTranspose1d if transposed else ShortConv1d)(6, 5, **kw).double()
+    ref = (nn.ConvTranspose1d if transposed else nn.Conv1d)(6, 5, **kw).double()
+    ref.load_state_dict(short.state_dict())  # the same parameters under the same names
+    x = torch.randn(3, 6, length, dtype=torch.float64, requires_grad=True)
+    y, y_ref = short(x), ref(x)
+    assert y.shape == y_ref.shape
+    torch.testing.assert_close(y, y_ref, rtol=0, atol=1e-12)
+    g = torch.autograd.grad(y.square().sum(), [x, short.weight, short.bias])
+    g_ref = torch.autograd.grad(y_ref.square().sum(), [x, ref.weight, ref.bias])
+    for a, b in zip(g, g_ref):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+
+
+def test_short_convolutions_fall_back_to_torchs_beyond_the_dense_size(monkeypatch):
+    from dnact_rl.modules import noise_predictor
+
+    conv = noise_predictor.ShortConv1d(4, 4, 3, padding=1)
+    calls = []
+    monkeypatch.setattr(noise_predictor.ShortConv1d, "_dense_forward", lambda self, x, t: calls.append(t) or torch.zeros(()))
+    conv(torch.randn(2, 4, 8))
+    assert len(calls) == 1
+    monkeypatch.setattr(noise_predictor, "DENSE_CONV_MAX_ENTRIES", 4 * 4 * 8 * 8 - 1)
+    assert conv(torch.randn(2, 4, 8)).shape == (2, 4, 8) and len(calls) == 1  # torch's convolution ran
+    monkeypatch.setattr(noise_predictor, "DENSE_CONV", False)
+    monkeypatch.setattr(noise_predictor, "DENSE_CONV_MAX_ENTRIES", 1 << 20)
+    assert conv(torch.randn(2, 4, 2)).shape == (2, 4, 2) and len(calls) == 1
+
+
+def test_float32_precision_runs_outside_autocast_and_equals_the_plain_forward():
+    """``diffusion.precision="fp32"``: under a bf16 autocast the prediction is the float32 one, to the bit; "auto"
+    follows the autocast (bf16 matmuls, a different prediction)."""
+    from dataclasses import replace
+
+    torch.manual_seed(0)
+    cfg = DiffusionConfig(down_dims=(16, 32), kernel_size=3, step_embed_dim=16, cond_embed_dim=32)
+    net32 = ConditionalUnet1D(9, 24, replace(cfg, precision="fp32"))
+    auto = ConditionalUnet1D(9, 24, cfg)
+    auto.load_state_dict(net32.state_dict())
+    x, t, c = torch.randn(3, 4, 9), torch.randint(0, 100, (3,)), torch.randn(3, 24)
+    plain = net32(x, t, c)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y32 = net32(x, t, c.bfloat16())
+        y_auto = auto(x, t, c)
+    assert y32.dtype == torch.float32 and torch.equal(y32, net32(x, t, c.bfloat16().float()))
+    assert torch.allclose(plain, y32, atol=1e-2)  # only the condition's bf16 rounding differs
+    assert not torch.equal(y_auto.float(), plain)
+
+
+def test_short_convolutions_run_torchs_convolution_under_autocast(monkeypatch):
+    from dnact_rl.modules import noise_predictor
+
+    conv = noise_predictor.ShortConv1d(4, 4, 3, padding=1)
+    calls = []
+    monkeypatch.setattr(noise_predictor.ShortConv1d, "_dense_forward", lambda self, x, t: calls.append(t) or torch.zeros(()))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert conv(torch.randn(2, 4, 2)).dtype == torch.bfloat16
+    assert not calls
