@@ -164,8 +164,7 @@ class DemoConfig(_Section):
     """Expert demonstrations and keyframe extraction."""
 
     _section = "demos"
-    _retired = {"intermediate_every": 0}
-    _added = {"perturb_trans": 0.0, "perturb_rot": 0.0}
+    _retired = {"intermediate_every": 0, "perturb_trans": 0.0, "perturb_rot": 0.0}
     tasks: tuple[str, ...] = ()  # empty = every task of the suite
     demos_per_task: int = 50
     seed_offset: int = 0  # demo seeds are seed_offset + i; evaluation seeds start at 10_000
@@ -182,18 +181,9 @@ class DemoConfig(_Section):
     # the evaluation seeds (eval.seed_base >= 10_000); 0 = collect none
     holdout_per_task: int = 10
     holdout_seed_offset: int = 5_000
-    # departure (0 = the expert's own executions, every preset): DART-style demos — each training demo's keyframes
-    # executed with their pose moved by N(0, perturb_trans) m per axis and N(0, perturb_rot)° about each axis
-    # (clipped at 2σ), labelled with the expert's own keyframes from the states that leaves (held-out demos clean)
-    perturb_trans: float = 0.0
-    perturb_rot: float = 0.0
 
     def __post_init__(self) -> None:
         _positive(self, "demos_per_task", "velocity_threshold", "action_seq_len", "max_attempts_factor")
-        _non_negative(self, "perturb_trans", "perturb_rot")
-        _check(self.perturb_trans <= 0.05, "demos.perturb_trans", "must be <= 0.05 m (a keyframe moved further is another task)",
-               self.perturb_trans)
-        _check(self.perturb_rot <= 30.0, "demos.perturb_rot", "must be <= 30 degrees", self.perturb_rot)
         _check(self.target_pose in ("commanded", "measured"), "demos.target_pose", "must be 'commanded' or 'measured'", self.target_pose)
         _non_negative(self, "seed_offset", "stopped_buffer", "holdout_per_task")
         attempts = 1 + self.max_attempts_factor  # a task makes at most demos × (1 + factor) attempts, one seed each

@@ -172,15 +172,18 @@ def test_pretrain_demos_per_task_must_be_a_non_negative_int(value):
         make_config("tiny", **{"pretrain.demos_per_task": value})
 
 
-def test_demo_perturbation_is_validated_and_off_keeps_stage_keys():
-    cfg = make_config("paper-tasks")
-    assert (cfg.demos.perturb_trans, cfg.demos.perturb_rot) == (0.0, 0.0)
-    assert not {"perturb_trans", "perturb_rot"} & set(cfg.demos.hashed_dict())
-    assert cfg.replace(**{"demos.perturb_trans": 0.005}).section_hash("demos") != cfg.section_hash("demos")
-    for field, bad in (("perturb_trans", -0.001), ("perturb_trans", 0.2), ("perturb_rot", -1.0), ("perturb_rot", 45.0)):
-        with pytest.raises(ConfigError, match=f"demos.{field}"):
-            make_config("paper-tasks", **{f"demos.{field}": bad})
 
+def test_the_retired_demo_perturbation_loads_only_at_zero():
+    """``demos.perturb_trans`` / ``perturb_rot`` (DART-style demos, measured and not kept: docs/experiments.md): a saved
+    config holding them at 0 loads, any other value names the field."""
+    from dnact_rl.config import DNActConfig
+
+    d = json.loads(make_config("paper-tasks").to_json())
+    d["demos"] |= {"perturb_trans": 0.0, "perturb_rot": 0.0}
+    assert DNActConfig.from_json(json.dumps(d)) == make_config("paper-tasks")
+    d["demos"]["perturb_trans"] = 0.005
+    with pytest.raises(ConfigError, match="demos.perturb_trans was removed"):
+        DNActConfig.from_json(json.dumps(d))
 
 def test_noise_predictor_precision_is_validated_and_auto_keeps_stage_keys():
     cfg = make_config("paper-tasks")

@@ -51,12 +51,10 @@ from dnact_rl.data.keyframes import arrival_frames, extract_keyframes
 log = logging.getLogger(__name__)
 
 __all__ = ["CANDIDATES_EXTRA", "CollectReport", "ExpertRun", "TaskCollectStats", "build_episode", "collect_demos",
-           "expert_candidates", "keyframe_targets", "perturb_keyframe", "run_expert_episode"]
+           "expert_candidates", "keyframe_targets", "run_expert_episode"]
 
 ARM_JOINTS = 7
 _STEP_FIELDS = ("qpos", "qvel", "gripper_open", "tcp_pose", "action", "state")
-#: noise draws a perturbed collection tries on one seed (after the first) before the expert's own execution
-PERTURB_DRAWS = 4
 #: ``extra.<name>`` of an episode holding :func:`expert_candidates` ``(K, V, 3)`` float32.
 CANDIDATES_EXTRA = "candidate_trans"
 
@@ -120,44 +118,14 @@ def _robot_record(sim: Any, gripper_open: float, keyframe_action: np.ndarray) ->
             "action": hold, "state": sim.get_state(), "keyframe_action": np.asarray(keyframe_action, np.float32)}
 
 
-def perturb_keyframe(action: np.ndarray, rng: np.random.Generator, trans_sigma: float, rot_sigma_deg: float) -> np.ndarray:
-    """``action`` (9,) with its pose moved by noise (DART-style demos): every translation axis by N(0, trans_sigma) m,
-    the orientation by a world-frame rotation vector of N(0, rot_sigma_deg)° per axis, each clipped at ±2σ; the
-    gripper and collision flags unchanged."""
-    from dnact_rl.geometry import quat_multiply
-
-    a = np.asarray(action, dtype=np.float64).reshape(9).copy()
-    if trans_sigma > 0:
-        a[:3] += np.clip(rng.normal(0.0, trans_sigma, 3), -2 * trans_sigma, 2 * trans_sigma)
-    if rot_sigma_deg > 0:
-        sigma = np.radians(rot_sigma_deg)
-        v = np.clip(rng.normal(0.0, sigma, 3), -2 * sigma, 2 * sigma)
-        angle = float(np.linalg.norm(v))
-        if angle > 0:
-            dq = np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * v / angle])
-            q = quat_multiply(dq, a[3:7] / np.linalg.norm(a[3:7]))
-            a[3:7] = q if q[0] >= 0 else -q
-    return a.astype(np.float32)
-
-
-def run_expert_episode(sim: Any, seed: int, variation: int, max_keyframes: int, perturb_trans: float = 0.0,
-                       perturb_rot: float = 0.0, draw: int = 0) -> ExpertRun:
-    """Reset ``sim`` to ``(seed, variation)`` and execute the task's scripted expert, recording every step.
-
-    ``perturb_trans`` (m) / ``perturb_rot`` (°) > 0: every keyframe is *executed* with its pose
-    moved by :func:`perturb_keyframe` (noise drawn from ``(seed, draw)``), while the recorded ``keyframe_action`` —
-    the label of the state it reaches — stays the expert's own; the expert computes each next keyframe from the state
-    the perturbed one left (DART, Laskey et al. 2017: demos that visit the states an imprecise policy reaches, labelled
-    by the expert there). ``ExpertRun.expert_actions`` are the expert's (unperturbed) actions.
-    """
+def run_expert_episode(sim: Any, seed: int, variation: int, max_keyframes: int) -> ExpertRun:
+    """Reset ``sim`` to ``(seed, variation)`` and execute the task's scripted expert, recording every step."""
     t0 = time.perf_counter()
     sim.reset(seed=seed, variation=variation)
     first = _robot_record(sim, sim.gripper_open, np.full(9, np.nan, np.float32))
     records = [first]
     executed: list[np.ndarray] = []
     error = None
-    perturb = perturb_trans > 0 or perturb_rot > 0
-    rng = np.random.default_rng([int(seed), int(draw), 0xDA27]) if perturb else None
     try:
         expert = sim.unwrapped.expert_keyframes()
         for _ in range(int(max_keyframes)):
@@ -165,10 +133,7 @@ def run_expert_episode(sim: Any, seed: int, variation: int, max_keyframes: int, 
                 a = np.asarray(next(expert), dtype=np.float32).reshape(-1)
             except StopIteration:
                 break
-            # the generator computes each keyframe from the state when it is asked for (it cannot be peeked at), so
-            # the last keyframe is perturbed too; an attempt the noise makes fail is a failed attempt like any other
-            run_a = perturb_keyframe(a, rng, perturb_trans, perturb_rot) if perturb else a
-            res = sim.execute_keyframe(run_a, record=True)
+            res = sim.execute_keyframe(a, record=True)
             executed.append(a)
             for st in res.steps:
                 records.append({**{k: np.asarray(st[k]) for k in _STEP_FIELDS}, "keyframe_action": a})
@@ -307,8 +272,7 @@ def expert_candidates(sim: Any, states: np.ndarray, num_variations: int) -> np.n
 
 # ----------------------------------------------------------------------------- collection
 def collect_demos(cfg: Any, out_dir: str | Path, tasks: Sequence[str] | None = None, progress: bool = True,
-                  retry_failed: bool = False, seed_offset: int | None = None, demos_per_task: int | None = None,
-                  perturb: bool | None = None) -> CollectReport:
+                  retry_failed: bool = False, seed_offset: int | None = None, demos_per_task: int | None = None) -> CollectReport:
     """Collect ``cfg.demos.demos_per_task`` successful expert demos of every task into ``out_dir``.
 
     ``tasks`` defaults to ``cfg.demos.tasks`` or, when that is empty, ``envs.list_tasks()``.
@@ -316,9 +280,6 @@ def collect_demos(cfg: Any, out_dir: str | Path, tasks: Sequence[str] | None = N
     ``demos.holdout_seed_offset`` / ``demos.holdout_per_task``).
     Resumes: existing episodes and known failed attempts are skipped (see the module docstring);
     ``retry_failed=True`` attempts the known failures again (e.g. after fixing a task's expert).
-    ``perturb``: execute with ``demos.perturb_trans`` / ``perturb_rot`` (:func:`run_expert_episode`); default: only
-    the training demos (``seed_offset`` not given) — held-out and variant demos (an explicit ``seed_offset``) are the
-    expert's own executions, so the diagnostic compares against the expert's states.
     """
     import envs
     from envs.simulator import KeyframeSimulator
@@ -334,9 +295,6 @@ def collect_demos(cfg: Any, out_dir: str | Path, tasks: Sequence[str] | None = N
     if N < 1 or first_seed < 0:
         raise ValueError(f"collect_demos needs demos_per_task >= 1 and seed_offset >= 0, got {N} and {first_seed}")
     max_failed = N * int(cfg.demos.max_attempts_factor)
-    if perturb is None:
-        perturb = seed_offset is None
-    noise = (float(cfg.demos.perturb_trans), float(cfg.demos.perturb_rot)) if perturb else (0.0, 0.0)
     report = CollectReport(Path(out_dir), {})
     for env_id in task_list:
         spec = envs.task_spec(env_id)
@@ -369,18 +327,7 @@ def collect_demos(cfg: Any, out_dir: str | Path, tasks: Sequence[str] | None = N
                     continue
                 if sim is None:
                     sim = KeyframeSimulator(env_id, cfg.env, render=False)
-                perturbed = any(noise)
-                run = run_expert_episode(sim, seed, variation, expert_budget, *noise)
-                # perturbed executions: the same scene with other noise draws, then the expert's own, before a seed
-                # counts as failed — so a perturbed store holds the scenes a clean one would (contact keyframes such
-                # as PutInSafe's 5-mm grasp fail under most draws)
-                for draw in range(1, PERTURB_DRAWS + 1 if any(noise) else 0):
-                    if run.success:
-                        break
-                    stats.physics_seconds += run.seconds
-                    last = draw == PERTURB_DRAWS
-                    run = run_expert_episode(sim, seed, variation, expert_budget, *((0.0, 0.0) if last else noise), draw=draw)
-                    perturbed = not last
+                run = run_expert_episode(sim, seed, variation, expert_budget)
                 stats.physics_seconds += run.seconds
                 if not run.success:
                     stats.failed += 1
@@ -399,7 +346,6 @@ def collect_demos(cfg: Any, out_dir: str | Path, tasks: Sequence[str] | None = N
                         "keyframe_rule": {"velocity_threshold": cfg.demos.velocity_threshold, "stopped_buffer": cfg.demos.stopped_buffer},
                         "target_pose": cfg.demos.target_pose,
                         "num_expert_keyframes": int(len(run.expert_actions)),
-                        "perturb": {"trans": noise[0], "rot_deg": noise[1]} if perturbed else None,
                     }
                     keyframes, render_s = build_episode(sim, run, cfg, meta)
                     stats.render_seconds += render_s
