@@ -392,14 +392,10 @@ class DiffusionConfig(_Section):
     n_groups: int = 8
     step_embed_dim: int = 128
     cond_embed_dim: int = 128  # [step embedding, v_f] projected once to this size; FiLM layers read it
-    # "auto": the noise predictor runs under the train step's arithmetic (train.precision); "fp32": always float32,
-    # outside any autocast — its tensors are (B, ≤256, ≤8), too small for bf16 matmuls to repay the casts
-    precision: str = "auto"
-    _added = {"precision": "auto"}
+    _retired = {"precision": "auto"}  # the noise predictor in float32 under a bf16 step: docs/experiments.md
 
     def __post_init__(self) -> None:
         _positive(self, "num_train_timesteps", "num_inference_steps", "kernel_size", "n_groups", "step_embed_dim", "cond_embed_dim")
-        _check(self.precision in ("auto", "fp32"), "diffusion.precision", "must be 'auto' or 'fp32'", self.precision)
         _check(self.step_embed_dim % 2 == 0, "diffusion.step_embed_dim", "must be even (sinusoidal embedding)", self.step_embed_dim)
         _check(self.num_inference_steps <= self.num_train_timesteps, "diffusion.num_inference_steps",
                f"must be <= num_train_timesteps={self.num_train_timesteps}", self.num_inference_steps)

@@ -172,12 +172,9 @@ def test_pretrain_demos_per_task_must_be_a_non_negative_int(value):
         make_config("tiny", **{"pretrain.demos_per_task": value})
 
 
-
 def test_the_retired_demo_perturbation_loads_only_at_zero():
     """``demos.perturb_trans`` / ``perturb_rot`` (DART-style demos, measured and not kept: docs/experiments.md): a saved
     config holding them at 0 loads, any other value names the field."""
-    from dnact_rl.config import DNActConfig
-
     d = json.loads(make_config("paper-tasks").to_json())
     d["demos"] |= {"perturb_trans": 0.0, "perturb_rot": 0.0}
     assert DNActConfig.from_json(json.dumps(d)) == make_config("paper-tasks")
@@ -185,9 +182,12 @@ def test_the_retired_demo_perturbation_loads_only_at_zero():
     with pytest.raises(ConfigError, match="demos.perturb_trans was removed"):
         DNActConfig.from_json(json.dumps(d))
 
-def test_noise_predictor_precision_is_validated_and_auto_keeps_stage_keys():
-    cfg = make_config("paper-tasks")
-    assert cfg.diffusion.precision == "auto" and "precision" not in cfg.diffusion.hashed_dict()
-    assert cfg.replace(**{"diffusion.precision": "fp32"}).section_hash("diffusion") != cfg.section_hash("diffusion")
-    with pytest.raises(ConfigError, match="diffusion.precision"):
-        make_config("tiny", **{"diffusion.precision": "bf16"})
+
+def test_the_retired_noise_predictor_precision_loads_only_at_auto():
+    """``diffusion.precision`` (the noise predictor in float32 under a bf16 step, measured and not kept)."""
+    d = json.loads(make_config("tiny").to_json())
+    d["diffusion"]["precision"] = "auto"
+    assert DNActConfig.from_json(json.dumps(d)) == make_config("tiny")
+    d["diffusion"]["precision"] = "fp32"
+    with pytest.raises(ConfigError, match="diffusion.precision was removed"):
+        DNActConfig.from_json(json.dumps(d))

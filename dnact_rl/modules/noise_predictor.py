@@ -38,100 +38,12 @@ class SinusoidalStepEmbedding(nn.Module):
         return torch.cat([args.sin(), args.cos()], dim=-1)
 
 
-#: the small convolutions as one matmul with their dense (C_out·T_out) × (C_in·T_in) matrix (:class:`ShortConv1d`);
-#: ``False`` runs torch's convolution (``benchmarks/bench_policy.py``'s old build; nothing in the library sets it)
-DENSE_CONV = True
-#: the largest dense matrix (entries) a short convolution is computed with; longer sequences use torch's convolution
-DENSE_CONV_MAX_ENTRIES = 1 << 20
-
-
-def _dense_index(c_out: int, c_in: int, kernel: int, t_in: int, t_out: int, stride: int, padding: int,
-                 transposed: bool) -> Tensor:
-    """Index (C_out·T_out, C_in·T_in) into ``[weight.flatten(), 0]`` that lays a 1-D convolution's weight out as its
-    dense matrix: entry (o·T_out + t, i·T_in + u) is tap k = u − t·stride + padding of ``weight[o, i]`` (weight
-    (C_out, C_in, K)) or, ``transposed``, tap k = t − u·stride + padding of ``weight[i, o]`` (weight (C_in, C_out, K));
-    the zero (index C_in·C_out·K) where no tap connects them."""
-    o = torch.arange(c_out).view(-1, 1, 1, 1)
-    t = torch.arange(t_out).view(1, -1, 1, 1)
-    i = torch.arange(c_in).view(1, 1, -1, 1)
-    u = torch.arange(t_in).view(1, 1, 1, -1)
-    if transposed:
-        k = t - u * stride + padding
-        flat = (i * c_out + o) * kernel + k
-    else:
-        k = u - t * stride + padding
-        flat = (o * c_in + i) * kernel + k
-    zero = c_out * c_in * kernel
-    return torch.where((k >= 0) & (k < kernel), flat, torch.full_like(flat, zero)).reshape(c_out * t_out, c_in * t_in)
-
-
-class _ShortConv:
-    """Mixin of :class:`ShortConv1d` / :class:`ShortConvTranspose1d`: the dense matrix and its index cache."""
-
-    _transposed_layout = False
-
-    def _dense_forward(self, x: Tensor, t_out: int) -> Tensor:
-        (k,), (stride,), (pad,) = self.kernel_size, self.stride, self.padding
-        t_in = x.shape[-1]
-        cache = self.__dict__.setdefault("_dense_indices", {})
-        key = (t_in, x.device)
-        if key not in cache:  # index tensors per sequence length, outside the state dict
-            cache[key] = _dense_index(self.out_channels, self.in_channels, k, t_in, t_out, stride, pad,
-                                      self._transposed_layout).to(x.device)
-        w = self.weight.reshape(-1)
-        dense = torch.cat([w, w.new_zeros(1)])[cache[key]]  # (C_out·T_out, C_in·T_in)
-        flat = x.reshape(x.shape[0], -1)
-        if self.bias is None:
-            y = flat @ dense.t()
-        else:
-            y = torch.addmm(self.bias.repeat_interleave(t_out), flat, dense.t())
-        return y.view(x.shape[0], self.out_channels, t_out)
-
-
-class ShortConv1d(_ShortConv, nn.Conv1d):
-    """``nn.Conv1d`` (same parameters, state-dict names and function) that, on a short sequence, runs as one matmul
-    with its dense (C_out·T_out × C_in·T_in) matrix, gathered from the weight (:func:`_dense_index`). The noise
-    predictor's sequences are 1–8 long, where oneDNN's per-call cost dominates a convolution (forward + backward
-    ~0.2 ms at (16, 64, 2)). The same sums in another order (float rounding). Forward: (B, C_in, T) → (B, C_out, T_out)."""
-
-    def forward(self, x: Tensor) -> Tensor:
-        if not _dense(self, x):
-            return super().forward(x)
-        (k,), (stride,), (pad,) = self.kernel_size, self.stride, self.padding
-        return self._dense_forward(x, (x.shape[-1] + 2 * pad - k) // stride + 1)
-
-
-class ShortConvTranspose1d(_ShortConv, nn.ConvTranspose1d):
-    """``nn.ConvTranspose1d`` as one dense matmul on short sequences, like :class:`ShortConv1d`.
-    Forward: (B, C_in, T) → (B, C_out, T_out)."""
-
-    _transposed_layout = True
-
-    def forward(self, x: Tensor, output_size: list[int] | None = None) -> Tensor:
-        if output_size is not None or not _dense(self, x):
-            return super().forward(x, output_size)
-        (k,), (stride,), (pad,), (extra,) = self.kernel_size, self.stride, self.padding, self.output_padding
-        return self._dense_forward(x, (x.shape[-1] - 1) * stride - 2 * pad + k + extra)
-
-
-def _dense(conv: nn.Module, x: Tensor) -> bool:
-    """Whether ``conv`` (ungrouped, undilated, zero-padded) runs densely on ``x`` (B, C_in, T): on CPU in float32 only —
-    under a bf16 autocast the casts of the larger dense matrix cost what the matmul saves (the noise predictor
-    forward + backward at tiny sizes: 10.4 ms as convolutions, 11.2 dense under autocast; 9.9 → 7.8 in float32)."""
-    if not DENSE_CONV or x.dim() != 3 or conv.groups != 1 or conv.dilation != (1,) or conv.padding_mode != "zeros":
-        return False
-    if x.device.type != "cpu" or torch.is_autocast_enabled("cpu"):  # measured on CPU only
-        return False
-    t = x.shape[-1]
-    return conv.in_channels * conv.out_channels * t * t * max(1, conv.stride[0]) <= DENSE_CONV_MAX_ENTRIES
-
-
 class Conv1dBlock(nn.Module):
     """``Conv1d → GroupNorm → Mish``: (B, C_in, T) → (B, C_out, T)."""
 
     def __init__(self, in_dim: int, out_dim: int, kernel_size: int, n_groups: int) -> None:
         super().__init__()
-        self.block = nn.Sequential(ShortConv1d(in_dim, out_dim, kernel_size, padding=kernel_size // 2),
+        self.block = nn.Sequential(nn.Conv1d(in_dim, out_dim, kernel_size, padding=kernel_size // 2),
                                    nn.GroupNorm(n_groups, out_dim), nn.Mish())
 
     def forward(self, x: Tensor) -> Tensor:
@@ -150,7 +62,7 @@ class ConditionalResidualBlock1D(nn.Module):
         self.block1 = Conv1dBlock(in_dim, out_dim, kernel_size, n_groups)
         self.block2 = Conv1dBlock(out_dim, out_dim, kernel_size, n_groups)
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * out_dim))
-        self.residual = ShortConv1d(in_dim, out_dim, 1) if in_dim != out_dim else nn.Identity()
+        self.residual = nn.Conv1d(in_dim, out_dim, 1) if in_dim != out_dim else nn.Identity()
         self.out_dim = out_dim
 
     def forward(self, x: Tensor, cond: Tensor | None = None, film: Tensor | None = None) -> Tensor:
@@ -196,7 +108,7 @@ class ConditionalUnet1D(nn.Module):
             self.down.append(nn.ModuleList([
                 ConditionalResidualBlock1D(a, b, c, k, g),
                 ConditionalResidualBlock1D(b, b, c, k, g),
-                ShortConv1d(b, b, 3, stride=2, padding=1) if not last else nn.Identity(),
+                nn.Conv1d(b, b, 3, stride=2, padding=1) if not last else nn.Identity(),
             ]))
         mid = cfg.down_dims[-1]
         self.mid = nn.ModuleList([ConditionalResidualBlock1D(mid, mid, c, k, g), ConditionalResidualBlock1D(mid, mid, c, k, g)])
@@ -205,9 +117,9 @@ class ConditionalUnet1D(nn.Module):
             self.up.append(nn.ModuleList([
                 ConditionalResidualBlock1D(2 * b, a, c, k, g),
                 ConditionalResidualBlock1D(a, a, c, k, g),
-                ShortConvTranspose1d(a, a, 4, stride=2, padding=1),
+                nn.ConvTranspose1d(a, a, 4, stride=2, padding=1),
             ]))
-        self.final = nn.Sequential(Conv1dBlock(cfg.down_dims[0], cfg.down_dims[0], k, g), ShortConv1d(cfg.down_dims[0], action_dim, 1))
+        self.final = nn.Sequential(Conv1dBlock(cfg.down_dims[0], cfg.down_dims[0], k, g), nn.Conv1d(cfg.down_dims[0], action_dim, 1))
         self.horizon_multiple = 2 ** (len(cfg.down_dims) - 1)
 
     def films(self, c: Tensor) -> list[Tensor]:
@@ -221,13 +133,6 @@ class ConditionalUnet1D(nn.Module):
         return list(out.split([b.film[1].out_features for b in blocks], dim=-1))
 
     def forward(self, noisy_actions: Tensor, timesteps: Tensor, cond: Tensor) -> Tensor:
-        device = noisy_actions.device.type
-        if self.cfg.precision == "fp32" and torch.is_autocast_enabled(device):  # diffusion.precision: float32 here
-            with torch.autocast(device, enabled=False):
-                return self._predict(noisy_actions.float(), timesteps, cond.float())
-        return self._predict(noisy_actions, timesteps, cond)
-
-    def _predict(self, noisy_actions: Tensor, timesteps: Tensor, cond: Tensor) -> Tensor:
         if noisy_actions.dim() < 2 or noisy_actions.shape[-1] != self.action_dim:
             raise ValueError(f"expected noisy_actions of shape (..., T, {self.action_dim}), got {tuple(noisy_actions.shape)}")
         lead, T = noisy_actions.shape[:-2], noisy_actions.shape[-2]
