@@ -47,6 +47,7 @@ CASES = {
     "diagnose/nothing": ("diagnose --checkpoint {ck} --out {root}/d", "--rollouts"),
     "diagnose/rollouts": ("diagnose --checkpoint {ck} --rollouts -1 --out {root}/d", "--rollouts"),
     "diagnose/rollout-task": ("diagnose --checkpoint {ck} --rollouts 1 --tasks DNAct-Nope-v0 --out {root}/d", "DNAct-Nope-v0"),
+    "diagnose/train-split": ("diagnose --checkpoint {ck} --rollouts 1 --split train --out {root}/d", "--demos"),
     "collect/set": ("collect --out {root}/c " + " ".join(BAD_SET), "train.batch_size"),
     "collect/task": ("collect --out {root}/c --preset smoke --tasks DNAct-Nope-v0", "DNAct-Nope-v0"),
     "extract-features/set": ("extract-features --demos {store} --out {root}/f " + " ".join(BAD_SET), "train.batch_size"),

@@ -44,7 +44,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="also play EPISODES episodes per task (the evaluation protocol's, --split) with the task's "
                         "scripted expert shadowing the policy from the same states: where each episode first leaves "
                         "the expert's keyframes (OUT/rollouts.{md,csv,png}; docs/diagnose.md)")
-    p.add_argument("--split", choices=("validation", "test", "train"), default="validation",
+    p.add_argument("--split", choices=("validation", "test", "train"), default="validation",  # train: rollouts.TRAIN_SCENES
                    help="episodes of --rollouts (default validation: decisions are made there; train: the scenes of "
                         "the first EPISODES training demos of each task in --demos — does the closed loop reproduce "
                         "what the policy was trained on?)")
@@ -74,7 +74,7 @@ def resolve_splits(demos: Path, heldout: Path | None) -> dict[str, Path]:
 
 def _diagnose(args: argparse.Namespace) -> int:
     from dnact_rl.diagnose import DiagnoseError, diagnose_checkpoint, format_table
-    from dnact_rl.diagnose.rollouts import format_shadow
+    from dnact_rl.diagnose.rollouts import TRAIN_SCENES, format_shadow
 
     out = args.out if args.out is not None else Path("runs/diagnose") / args.checkpoint.name
     if args.max_episodes < 0:
@@ -85,7 +85,7 @@ def _diagnose(args: argparse.Namespace) -> int:
         raise DiagnoseError(f"--trans-tol and --rot-tol must be > 0, got {args.trans_tol} and {args.rot_tol}")
     if args.demos is None and not args.rollouts:
         raise DiagnoseError("give --demos (stored keyframes), --rollouts EPISODES, or both")
-    if args.split == "train" and (args.demos is None or "fit" not in resolve_splits(args.demos, args.heldout)):
+    if args.split == TRAIN_SCENES and (args.demos is None or "fit" not in resolve_splits(args.demos, args.heldout)):
         raise DiagnoseError("--split train replays the training demos' scenes: give their store (or collect stage) as --demos")
     if not args.checkpoint.is_dir():
         raise DiagnoseError(f"checkpoint folder {args.checkpoint} does not exist")
@@ -116,7 +116,8 @@ def _shadowed(args: argparse.Namespace, out: Path) -> tuple[list[dict], dict[str
     """``--rollouts``: the checkpoint's policy played with the expert shadowing it; the summary rows and files."""
     import torch
 
-    from dnact_rl.diagnose.rollouts import format_shadow, plot_shadow, shadow_rollouts, summarise_shadow, write_shadow_csv
+    from dnact_rl.diagnose.rollouts import (TRAIN_SCENES, format_shadow, plot_shadow, shadow_rollouts, summarise_shadow,
+                                            write_shadow_csv)
     from dnact_rl.evaluation.protocol import default_tasks
     from dnact_rl.train import load_policy
     from storage.atomic import atomic_write_text
@@ -128,13 +129,13 @@ def _shadowed(args: argparse.Namespace, out: Path) -> tuple[list[dict], dict[str
     try:
         actor, cfg = load_policy(args.checkpoint)
         tasks = list(args.tasks) if args.tasks else default_tasks(cfg)
-        demos = resolve_splits(args.demos, args.heldout)["fit"] if args.split == "train" else None
+        demos = resolve_splits(args.demos, args.heldout)["fit"] if args.split == TRAIN_SCENES else None
         episodes = shadow_rollouts(actor, cfg, tasks, args.split, episodes=args.rollouts, seeds=args.seeds,
                                    progress=not args.no_progress, demos=demos)
     finally:
         torch.set_num_threads(threads)
     rows = summarise_shadow(episodes, args.trans_tol, args.rot_tol)
-    what = "training-demo scenes" if args.split == "train" else f"{args.split} episodes"
+    what = "training-demo scenes" if args.split == TRAIN_SCENES else f"{args.split} episodes"
     title = (f"{args.checkpoint.name}: {args.rollouts} {what} per task, the expert shadowing "
              f"(off: > {args.trans_tol:g} cm, > {args.rot_tol:g}°, or another gripper / collision flag)")
     files = {"csv": write_shadow_csv(episodes, out / "rollouts.csv"), "png": plot_shadow(rows, out / "rollouts.png", title)}

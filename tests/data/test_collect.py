@@ -133,4 +133,3 @@ def test_demo_of_every_task_replays_to_success(tmp_path, task):
         assert sim.success()
     finally:
         sim.close()
-
