@@ -85,14 +85,14 @@ def _diagnose(args: argparse.Namespace) -> int:
         raise DiagnoseError(f"--trans-tol and --rot-tol must be > 0, got {args.trans_tol} and {args.rot_tol}")
     if args.demos is None and not args.rollouts:
         raise DiagnoseError("give --demos (stored keyframes), --rollouts EPISODES, or both")
-    if args.split == TRAIN_SCENES and (args.demos is None or "fit" not in resolve_splits(args.demos, args.heldout)):
+    splits = resolve_splits(args.demos, args.heldout) if args.demos is not None else {}
+    if args.split == TRAIN_SCENES and "fit" not in splits:
         raise DiagnoseError("--split train replays the training demos' scenes: give their store (or collect stage) as --demos")
     if not args.checkpoint.is_dir():
         raise DiagnoseError(f"checkpoint folder {args.checkpoint} does not exist")
     doc: dict = {}
     text: list[str] = []
     if args.demos is not None:
-        splits = resolve_splits(args.demos, args.heldout)
         res = diagnose_checkpoint(args.checkpoint, splits, tasks=args.tasks, max_episodes=args.max_episodes or None,
                                   out_dir=out, simulate=not args.no_simulate)
         doc |= {"rows": res.rows, "files": {k: str(v) for k, v in res.files.items()},
@@ -102,7 +102,7 @@ def _diagnose(args: argparse.Namespace) -> int:
                  f"{sizes}; candidates recomputed through the simulator for {len(res.simulated)} episode(s)",
                  f"written: {', '.join(str(p) for p in res.files.values())}"]
     if args.rollouts:
-        rows, files = _shadowed(args, out)
+        rows, files = _shadowed(args, out, splits.get("fit") if args.split == TRAIN_SCENES else None)
         doc["rollouts"] = {"rows": rows, "files": {k: str(v) for k, v in files.items()}}
         text += [format_shadow(rows), f"written: {', '.join(str(p) for p in files.values())}"]
     if args.json:
@@ -112,8 +112,9 @@ def _diagnose(args: argparse.Namespace) -> int:
     return 0
 
 
-def _shadowed(args: argparse.Namespace, out: Path) -> tuple[list[dict], dict[str, Path]]:
-    """``--rollouts``: the checkpoint's policy played with the expert shadowing it; the summary rows and files."""
+def _shadowed(args: argparse.Namespace, out: Path, demos: Path | None) -> tuple[list[dict], dict[str, Path]]:
+    """``--rollouts``: the checkpoint's policy played with the expert shadowing it; the summary rows and files.
+    ``demos``: the training store whose scenes ``--split train`` replays."""
     import torch
 
     from dnact_rl.diagnose.rollouts import (TRAIN_SCENES, format_shadow, plot_shadow, shadow_rollouts, summarise_shadow,
@@ -129,7 +130,6 @@ def _shadowed(args: argparse.Namespace, out: Path) -> tuple[list[dict], dict[str
     try:
         actor, cfg = load_policy(args.checkpoint)
         tasks = list(args.tasks) if args.tasks else default_tasks(cfg)
-        demos = resolve_splits(args.demos, args.heldout)["fit"] if args.split == TRAIN_SCENES else None
         episodes = shadow_rollouts(actor, cfg, tasks, args.split, episodes=args.rollouts, seeds=args.seeds,
                                    progress=not args.no_progress, demos=demos)
     finally:
